@@ -1,0 +1,90 @@
+"""Exact clearance and penetration between the spindle's parts and the supports.
+
+For each (part, support) pair and each configuration:
+
+- ``overlap``: the two polygons' interiors intersect (exact: a vertex strictly inside the
+  other polygon, or two edges crossing properly);
+- ``distance``: where they do not overlap, the Euclidean distance between them [m] (exact:
+  for disjoint polygons it is attained between a vertex of one and an edge of the other);
+- ``depth``: where they overlap, the vertex penetration depth [m]: the largest distance
+  from a vertex of either polygon lying inside the other to that other's boundary. It is
+  the depth of a corner pushed into a face, the only way quasi-static motion from free
+  space penetrates; for crossings with no vertex inside it is 0 while ``overlap`` is True.
+- ``signed``: ``distance`` where free, ``-depth`` where overlapping.
+
+Vectorised over any number of configurations; the head and the body are not checked
+against each other (the head slides inside the body).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbd.task.geometry import PARTS, TaskGeometry
+from pbd.task.planar import points_in_polygon, segment_projection, segments_cross
+
+
+@dataclass(frozen=True)
+class Clearance:
+    """Per-pair results, arrays of shape (N, n_pairs); ``pairs`` names the columns."""
+
+    pairs: tuple[tuple[str, str], ...]
+    overlap: np.ndarray
+    distance: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def signed(self) -> np.ndarray:
+        return np.where(self.overlap, -self.depth, self.distance)
+
+    @property
+    def min_signed(self) -> np.ndarray:
+        """Smallest signed clearance over all pairs, (N,) [m]."""
+        return self.signed.min(axis=-1)
+
+    @property
+    def max_depth(self) -> np.ndarray:
+        """Deepest penetration over all pairs, (N,) [m] (0 where nothing overlaps)."""
+        return np.where(self.overlap, self.depth, 0.0).max(axis=-1)
+
+
+def polygon_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Overlap, distance and vertex depth of polygons a (..., na, 2) and b (..., nb, 2).
+
+    Returns three arrays of shape (...): overlap (bool), distance [m] (valid where not
+    overlapping), depth [m] (valid where overlapping).
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    shape = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    a = np.broadcast_to(a, shape + a.shape[-2:])
+    b = np.broadcast_to(b, shape + b.shape[-2:])
+    a_next, b_next = np.roll(a, -1, axis=-2), np.roll(b, -1, axis=-2)
+    _, d_ab = segment_projection(a, b, b_next)  # a's vertices to b's edges (..., na, nb)
+    _, d_ba = segment_projection(b, a, a_next)  # b's vertices to a's edges (..., nb, na)
+    near_a = d_ab.min(axis=-1)  # (..., na) distance of each a vertex to b's boundary
+    near_b = d_ba.min(axis=-1)
+    a_in = points_in_polygon(a, b) & (near_a > 0)
+    b_in = points_in_polygon(b, a) & (near_b > 0)
+    cross = segments_cross(a, a_next, b, b_next).any(axis=(-1, -2))
+    overlap = a_in.any(axis=-1) | b_in.any(axis=-1) | cross
+    depth = np.maximum(np.where(a_in, near_a, 0.0).max(axis=-1), np.where(b_in, near_b, 0.0).max(axis=-1))
+    distance = np.minimum(near_a.min(axis=-1), near_b.min(axis=-1))
+    return overlap, distance, depth
+
+
+def clearance(task: TaskGeometry, q: np.ndarray) -> Clearance:
+    """Clearance of every (part, support) pair for configurations q (N, 4)."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    pairs, ov, di, de = [], [], [], []
+    for part in PARTS:
+        verts = task.part_vertices(q, part)
+        for s in task.supports:
+            o, d, p = polygon_pair(verts, s.polygon.vertices)
+            pairs.append((part, s.name))
+            ov.append(o)
+            di.append(d)
+            de.append(p)
+    return Clearance(tuple(pairs), np.stack(ov, -1), np.stack(di, -1), np.stack(de, -1))
