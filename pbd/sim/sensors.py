@@ -1,0 +1,147 @@
+"""What the recording equipment and the operator make of the true motion.
+
+- a magnetic motion tracker: white noise (about 0.5 mm, 0.1 degree, 0.3 mm on delta), and
+  optionally the imperfections of real recordings (slow drift, rare outliers);
+- force/torque sensors under each support: the reaction wrench of the contact forces, an
+  impact spike when a contact forms, and sensor noise;
+- an operator annotating contact states from video: the right formations, but each change
+  time off by up to ``label_shift`` seconds, and too-brief states not noticed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbd.task.contacts import FREE
+from pbd.task.geometry import TaskGeometry
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Noise and error levels.
+
+    position_noise [m], angle_noise [rad], delta_noise [m]: tracker white noise (1 sigma)
+    drift [m]: random-walk tracker drift reached over a demonstration (0 = none)
+    outlier_rate: fraction of samples replaced by a gross tracker error (0 = none)
+    force_noise [N], moment_noise [N*m]: force sensor noise (1 sigma)
+    spike_gain [N*s/m], spike_floor [N], spike_tau [s]: impact spike when a contact forms
+    label_shift [s]: largest error of an operator's change time; label_min [s]: shortest
+    state an operator notices
+    """
+
+    position_noise: float = 0.0005
+    angle_noise: float = np.deg2rad(0.1)
+    delta_noise: float = 0.0003
+    drift: float = 0.0
+    outlier_rate: float = 0.0
+    force_noise: float = 0.05
+    moment_noise: float = 0.005
+    spike_gain: float = 60.0
+    spike_floor: float = 1.5
+    spike_tau: float = 0.012
+    label_shift: float = 0.25
+    label_min: float = 0.08
+
+
+def tracker_readings(q: np.ndarray, s: SensorModel, rng: np.random.Generator, rate_hz: float) -> np.ndarray:
+    """Measured (y, z, theta, delta) for true configurations q (N, 4)."""
+    n = len(q)
+    sigma = np.array([s.position_noise, s.position_noise, s.angle_noise, s.delta_noise])
+    out = q + rng.normal(size=(n, 4)) * sigma
+    if s.drift > 0 and n > 1:
+        walk = np.cumsum(rng.normal(size=(n, 2)), axis=0)
+        walk /= max(np.abs(walk).max(), 1e-12)
+        out[:, :2] += s.drift * walk
+    if s.outlier_rate > 0:
+        hit = rng.random(n) < s.outlier_rate
+        out[hit, :2] += rng.normal(scale=0.01, size=(hit.sum(), 2))
+        out[hit, 2] += rng.normal(scale=0.05, size=hit.sum())
+    return out
+
+
+def support_wrenches(task: TaskGeometry, q: np.ndarray, contacts: list, forces: list, rate_hz: float,
+                     s: SensorModel, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Reaction wrench under each support: columns f_<name>_y, f_<name>_z [N], m_<name>_x [N*m].
+
+    contacts[k], forces[k]: the touching primitive contacts of sample k and their forces [N].
+    The moment is about the support's sensor origin, positive about the task x axis.
+    """
+    n = len(q)
+    names = task.support_names
+    f = {nm: np.zeros((n, 2)) for nm in names}
+    m = {nm: np.zeros(n) for nm in names}
+    # contact point and direction of the force on the support, per sample
+    events = []  # (sample, support, point, direction) of contacts that just formed
+    prev: set = set()
+    for k in range(n):
+        now = set()
+        c, s_ = np.cos(q[k, 2]), np.sin(q[k, 2])
+        r = np.array([[c, -s_], [s_, c]])
+        for contact, lam in zip(contacts[k], forces[k]):
+            sup = task.support(contact.support)
+            if contact.type == "VE":
+                normal = sup.polygon.normals[contact.edge]
+                x = task.to_task(q[k], contact.part, task.part_polygon(contact.part).vertices[[contact.vertex]])[0]
+                direction = -normal
+            else:
+                x = sup.polygon.vertices[contact.vertex]
+                direction = r @ task.part_polygon(contact.part).normals[contact.edge]
+            force = lam * direction
+            f[contact.support][k] += force
+            arm = x - sup.sensor_origin
+            m[contact.support][k] += arm[0] * force[1] - arm[1] * force[0]
+            now.add(contact)
+            if contact not in prev:
+                events.append((k, contact.support, x, direction))
+        prev = now
+    # impact spikes: proportional to how fast the contact closed, decaying quickly
+    t_rel = np.arange(n) / rate_hz
+    vel = np.gradient(q, axis=0) * rate_hz if n > 1 else np.zeros_like(q)
+    for k, sup_name, x, direction in events:
+        speed = float(np.linalg.norm(vel[max(k - 1, 0), :2])) + 0.1 * float(abs(vel[max(k - 1, 0), 2]))
+        amp = s.spike_floor + s.spike_gain * speed
+        rows = slice(k, min(n, k + int(8 * s.spike_tau * rate_hz) + 2))
+        shape = amp * np.exp(-(t_rel[rows] - t_rel[k]) / s.spike_tau)
+        sup = task.support(sup_name)
+        f[sup_name][rows] += shape[:, None] * direction
+        arm = x - sup.sensor_origin
+        m[sup_name][rows] += shape * (arm[0] * direction[1] - arm[1] * direction[0])
+    out: dict[str, np.ndarray] = {}
+    for nm in names:
+        out[f"f_{nm}_y"] = f[nm][:, 0] + rng.normal(scale=s.force_noise, size=n)
+        out[f"f_{nm}_z"] = f[nm][:, 1] + rng.normal(scale=s.force_noise, size=n)
+        out[f"m_{nm}_x"] = m[nm] + rng.normal(scale=s.moment_noise, size=n)
+    return out
+
+
+def _runs(states: list[str]) -> list[tuple[int, int, str]]:
+    runs = []
+    start = 0
+    for k in range(1, len(states) + 1):
+        if k == len(states) or states[k] != states[start]:
+            runs.append((start, k, states[start]))
+            start = k
+    return runs
+
+
+def operator_labels(t: np.ndarray, states: list[str], s: SensorModel, rng: np.random.Generator) -> list[str]:
+    """An operator's annotation of the true states: brief states merged into the one before,
+    each change time moved by up to ``label_shift``, order kept."""
+    runs = [r for r in _runs(states) if t[min(r[1], len(t) - 1)] - t[r[0]] >= s.label_min or r[0] == 0]
+    merged: list[tuple[int, str]] = []
+    for start, _, label in runs:
+        if merged and merged[-1][1] == label:
+            continue
+        merged.append((start, label))
+    if not merged:
+        return [FREE] * len(t)
+    starts = [t[st] for st, _ in merged]
+    shifted = [starts[0]]
+    for i, ts in enumerate(starts[1:], start=1):
+        moved = ts + rng.uniform(-s.label_shift, s.label_shift)
+        shifted.append(max(moved, shifted[-1] + 1.0 / 120.0))
+    idx = np.searchsorted(np.array(shifted), t, side="right") - 1
+    idx = np.clip(idx, 0, len(merged) - 1)
+    return [merged[i][1] for i in idx]

@@ -1,0 +1,110 @@
+"""The demonstration simulator: a person showing the spindle assembly, with ground truth.
+
+Pipeline for one demonstration:
+
+1. a strategy (:mod:`pbd.sim.strategies`) gives the hand's commanded configuration at the
+   simulation rate, with the deliberately injected suboptimal phases marked;
+2. a slight physiological tremor is added to the command;
+3. the quasi-static contact model (:mod:`pbd.sim.quasistatic`) gives the true configuration,
+   its contacts and their forces;
+4. sensors (:mod:`pbd.sim.sensors`) give what a magnetic tracker, the supports' force
+   sensors and an operator watching the video would have recorded.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pbd.errors import SimulationError
+from pbd.io.demo import Demonstration, truth_geometry
+from pbd.sim.features import task_features
+from pbd.sim.quasistatic import GripModel, QuasiStaticContact
+from pbd.sim.sensors import SensorModel, operator_labels, support_wrenches, tracker_readings
+from pbd.sim.strategies import STRATEGIES, strategy_plan
+from pbd.task.contacts import formation_label
+from pbd.task.geometry import TaskGeometry
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """rate_hz: output sample rate [Hz]; tremor: hand tremor amplitude (y, z [m], theta [rad])."""
+
+    rate_hz: float = 120.0
+    tremor: tuple[float, float, float] = (0.00015, 0.00015, 0.0015)
+    grip: GripModel = field(default_factory=GripModel)
+    sensors: SensorModel = field(default_factory=SensorModel)
+
+
+def _tremor(n: int, rate_hz: float, amp, rng: np.random.Generator) -> np.ndarray:
+    """Band-limited (about 2-8 Hz) tremor, (n, 4), zero on delta."""
+    out = np.zeros((n, 4))
+    t = np.arange(n) / rate_hz
+    for j, a in enumerate(amp):
+        f = rng.uniform(2.0, 8.0, size=4)
+        ph = rng.uniform(0, 2 * np.pi, size=4)
+        out[:, j] = a / 2 * np.sin(2 * np.pi * f[None, :] * t[:, None] + ph[None, :]).sum(axis=1)
+    return out
+
+
+def simulate_demo(task: TaskGeometry, index: int, seed: int, config: SimulatorConfig | None = None,
+                  name: str | None = None) -> Demonstration:
+    """Simulate demonstration number ``index`` of a set made with ``seed``.
+
+    Deterministic for (task, index, seed, config). Raises SimulationError if the strategy
+    cannot be carried out on this geometry.
+    """
+    cfg = config or SimulatorConfig()
+    rng = np.random.default_rng([seed, index])
+    feat = task_features(task)
+    plan = strategy_plan(index, feat, rng)
+    t, cmd, noise = plan.sample(cfg.rate_hz)
+    # tremor fades in after the start and out as the hand lets go in the final phase
+    release = t[-1] - plan.phases[-1].duration
+    envelope = np.clip(t / 0.3, 0, 1) * np.clip((release - t) / 0.3, 0, 1)
+    cmd = cmd + _tremor(len(t), cfg.rate_hz, cfg.tremor, rng) * envelope[:, None]
+    model = QuasiStaticContact(task, cfg.grip)
+    n = len(t)
+    q = np.empty((n, 4))
+    states: list[str] = []
+    contacts, forces = [], []
+    current = cmd[0].copy()
+    current[3] = 0.0
+    for k in range(n):
+        try:
+            st = model.project(current, cmd[k])
+        except SimulationError as exc:
+            raise SimulationError(f"demo {index} ({plan.name}) at t = {t[k]:.3f} s: {exc}") from None
+        current = st.q
+        q[k] = current
+        contacts.append(st.contacts)
+        forces.append(st.forces)
+        states.append(formation_label(st.contacts))
+    wrench = support_wrenches(task, q, contacts, forces, cfg.rate_hz, cfg.sensors, rng)
+    measured = tracker_readings(q, cfg.sensors, rng, cfg.rate_hz)
+    labels = operator_labels(t, states, cfg.sensors, rng)
+    demo = Demonstration(
+        name=name or f"demo{index + 1}",
+        t=t,
+        q=measured,
+        wrench=wrench,
+        label=labels,
+        true_q=q,
+        true_state=states,
+        true_noise=noise.astype(int),
+        rate_hz=cfg.rate_hz,
+        source="simulator",
+        seed=seed,
+        truth_geometry=truth_geometry(task),
+        meta={"task": "spindle-assembly", "strategy": plan.name, "demo_index": index},
+    )
+    log.info("simulated %s (%s): %d samples, %.1f s", demo.name, plan.name, n, t[-1])
+    return demo
+
+
+def strategy_names() -> list[str]:
+    return [s[0] for s in STRATEGIES]

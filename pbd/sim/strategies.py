@@ -1,0 +1,312 @@
+"""How a person tries the task: strategies as sequences of intended sub-goals.
+
+A strategy is a :class:`Plan`: phases of commanded motion of the hand, each a path in
+C-space over a duration, timed with a minimum-jerk profile (how people move). Contacts
+are kept by commanding a little past them (``press``): the grip is compliant, so the
+quasi-static model turns that into a contact force.
+
+Each phase may be marked as deliberately injected suboptimal behaviour (``noise``); the
+simulator writes it to the ``true_noise`` column. Every position is expressed relative to
+the task's features (:mod:`pbd.sim.features`), never as reference numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from pbd.sim.features import Features
+
+PathFn = Callable[[float], np.ndarray]
+
+
+def min_jerk(s: np.ndarray | float) -> np.ndarray:
+    """Minimum-jerk time scaling of s in [0, 1]."""
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+@dataclass
+class Phase:
+    """duration [s]; path(s) -> commanded q for s in [0, 1] (already time-scaled)."""
+
+    name: str
+    duration: float
+    path: PathFn
+    noise: bool = False
+
+
+@dataclass
+class Plan:
+    """A strategy being built: phases appended one after another from a start command."""
+
+    name: str
+    start: np.ndarray
+    phases: list[Phase] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.start = np.asarray(self.start, dtype=float)
+        self._end = self.start.copy()
+
+    @property
+    def end(self) -> np.ndarray:
+        return self._end.copy()
+
+    def move(self, target, duration: float, name: str = "move", noise: bool = False) -> "Plan":
+        a, b = self.end, np.asarray(target, dtype=float)
+        self.phases.append(Phase(name, duration, lambda s, a=a, b=b: a + min_jerk(s) * (b - a), noise))
+        self._end = b.copy()
+        return self
+
+    def path(self, fn: PathFn, duration: float, name: str = "path", noise: bool = False) -> "Plan":
+        """A phase along fn(u), u in [0, 1] min-jerk timed; fn(0) should be the current end."""
+        self.phases.append(Phase(name, duration, lambda s, fn=fn: fn(float(min_jerk(s))), noise))
+        self._end = np.asarray(fn(1.0), dtype=float).copy()
+        return self
+
+    def hold(self, duration: float, name: str = "hold", noise: bool = False, wiggle: np.ndarray | None = None,
+             rng: np.random.Generator | None = None) -> "Plan":
+        """Stay put; with ``wiggle`` (amplitudes per coordinate), make small ineffective motions."""
+        at = self.end
+        if wiggle is None:
+            self.phases.append(Phase(name, duration, lambda s, at=at: at, noise))
+            return self
+        rng = rng or np.random.default_rng(0)
+        k = max(2, int(duration * 3))
+        freqs = rng.uniform(1.0, 3.0, size=(k, 4))
+        phases = rng.uniform(0, 2 * np.pi, size=(k, 4))
+        amps = np.asarray(wiggle) / np.sqrt(k)
+
+        def fn(s, at=at):
+            env = np.sin(np.pi * s) ** 2  # start and end exactly at rest
+            return at + env * np.sum(amps * np.sin(2 * np.pi * freqs * s * duration + phases), axis=0)
+
+        self.phases.append(Phase(name, duration, fn, noise))
+        return self
+
+    @property
+    def duration(self) -> float:
+        return float(sum(p.duration for p in self.phases))
+
+    def sample(self, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Commanded configurations at rate_hz [Hz]: (t (N,), q_cmd (N, 4), noise (N,) 0/1)."""
+        n = int(np.floor(self.duration * rate_hz)) + 1
+        t = np.arange(n) / rate_hz
+        cmd = np.empty((n, 4))
+        noise = np.zeros(n, dtype=int)
+        bounds = np.cumsum([0.0] + [p.duration for p in self.phases])
+        which = np.clip(np.searchsorted(bounds, t, side="right") - 1, 0, len(self.phases) - 1)
+        for i, p in enumerate(self.phases):
+            rows = np.flatnonzero(which == i)
+            for r in rows:
+                # the path functions apply min-jerk timing themselves (s is linear time here)
+                cmd[r] = p.path((t[r] - bounds[i]) / p.duration)
+            noise[rows] = int(p.noise)
+        return t, cmd, noise
+
+
+# --- strategy building blocks -----------------------------------------------------------------
+
+
+class _Ctx:
+    """Features plus the random human variations of one demonstration."""
+
+    def __init__(self, feat: Features, rng: np.random.Generator):
+        self.f, self.rng = feat, rng
+        self.press = float(rng.uniform(0.002, 0.004))  # how far past a contact the hand pushes [m]
+        self.tilt = feat.entry_tilt() + float(rng.uniform(0.02, 0.10))
+        self.pace = float(rng.uniform(0.85, 1.2))  # slower or faster person
+
+    def dur(self, base: float) -> float:
+        return base * self.pace * float(self.rng.uniform(0.9, 1.1))
+
+    def entry_z(self, theta: float) -> float:
+        """Body-origin z that centres the tilted, extended spindle in the gap [m]."""
+        lo, hi = self.f.vertical_extent(theta)
+        return 0.5 * (self.f.seat.z_face + self.f.cap.z_face) - 0.5 * (lo + hi)
+
+    def outside(self, side: int) -> float:
+        """A y just outside the holder on one side (-1 left, +1 right) [m]."""
+        y0, y1 = self.f.holder_y
+        reach = self.f.extended
+        return (y0 - reach - 0.02) if side < 0 else (y1 + reach + 0.02)
+
+    def base_on(self, z_surface: float, theta: float, y: float, delta: float = 0.0) -> np.ndarray:
+        """Command putting the lowest base vertex at z_surface - press, body origin at y."""
+        off = self.f.base_low_offset(theta)
+        return np.array([y, z_surface - self.press - off[1], theta, delta])
+
+    def assembled(self) -> np.ndarray:
+        q = self.f.q_assembled.copy()
+        q[1] -= self.press
+        return q
+
+    def wiggle(self) -> np.ndarray:
+        return np.array([0.0008, 0.0008, 0.012, 0.0]) * float(self.rng.uniform(0.6, 1.3))
+
+
+def _approach(plan: Plan, c: _Ctx, theta: float, y_target: float) -> None:
+    z = c.entry_z(theta)
+    plan.move([y_target, z, theta, 0.0], c.dur(1.6), "approach")
+
+
+def _swing_in(plan: Plan, c: _Ctx, name: str = "swing") -> None:
+    """Pivot on the base to upright: the head meets the cap's face, compresses, springs in."""
+    start = plan.end
+    goal = c.assembled()
+
+    def fn(u, a=start, b=goal):
+        return a + u * (b - a)
+
+    plan.path(fn, c.dur(3.0), name)
+
+
+def _settle(plan: Plan, c: _Ctx) -> None:
+    plan.move(c.assembled(), c.dur(0.6), "settle")
+    plan.hold(c.dur(0.5), "release")
+
+
+def base_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Enter from one side, the head leaning back; base into the seat, then swing upright.
+
+    Injected: a hesitation with micro-motions before the swing; a corrected action that
+    forms a loop (lift the base off the floor and put it back).
+    """
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt  # the head leans towards the side we came from
+    plan = Plan(f"base-first-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    y_in = feat.q_assembled[0] - side * 0.004
+    _approach(plan, c, theta, y_in)
+    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    lifted = plan.end + np.array([0.0, 0.006 + c.press, 0.0, 0.0])
+    down = plan.end
+    plan.move(lifted, c.dur(0.6), "lift off (loop)", noise=True)
+    plan.move(down, c.dur(0.6), "put back (loop)", noise=True)
+    plan.hold(c.dur(0.8), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
+    _swing_in(plan, c)
+    _settle(plan, c)
+    return plan
+
+
+def base_first_floor_detour(feat: Features, rng: np.random.Generator, side: int = 1) -> Plan:
+    """Base first from the other side, with a detour along the seat floor: the base pushed
+    to the back of the rebate and brought back (an overly long path on one C-surface)."""
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt
+    plan = Plan(f"base-first-detour-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    y_in = feat.q_assembled[0] - side * 0.004
+    _approach(plan, c, theta, y_in)
+    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    here = plan.end
+    room = 0.35 * (feat.seat.width - np.ptp(feat.task.body.polygon.vertices[:, 0]))
+    plan.move(here + np.array([side * room, 0.0, 0.0, 0.0]), c.dur(0.8), "detour along floor", noise=True)
+    plan.move(here, c.dur(0.8), "detour back", noise=True)
+    _swing_in(plan, c)
+    _settle(plan, c)
+    return plan
+
+
+def head_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Head into the cap first, then swing the base across the seat's face into the seat."""
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt
+    plan = Plan(f"head-first-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    y_head = feat.q_assembled[0]
+    z_head = feat.cap.z_floor + c.press
+    rho0 = feat.extended
+    rho1 = z_head - (feat.q_assembled[1] - c.press)
+
+    def about_head(th, rho):
+        # body origin such that the head-top middle sits at (y_head, z_head) with radius rho
+        return np.array([y_head + rho * np.sin(th), z_head - rho * np.cos(th), th, 0.0])
+
+    start = about_head(theta, rho0 + 0.010)
+    _approach(plan, c, theta, start[0])
+    plan.move(start, c.dur(1.2), "head up into cap")
+    plan.move(about_head(theta, rho0), c.dur(0.8), "press head")
+    plan.hold(c.dur(0.6), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
+    plan.path(lambda u: about_head(theta * (1 - u), rho0 + u * (rho1 - rho0)), c.dur(3.2), "swing base in")
+    _settle(plan, c)
+    return plan
+
+
+def slide_along_faces(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Put the base on the face beside the seat, stand the spindle up (the head compressed
+    against the cap's face) and slide along both faces until it drops in and springs up.
+
+    Injected: a detour, sliding back along the faces and forward again.
+    """
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt
+    plan = Plan(f"slide-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    bv = feat.task.body.polygon.vertices[:, 0]
+    y_face = (feat.seat.y_lo - bv.max() - 0.03) if side < 0 else (feat.seat.y_hi - bv.min() + 0.03)
+    _approach(plan, c, theta, y_face)
+    plan.move(c.base_on(feat.seat.z_face, theta, y_face), c.dur(1.0), "base on face")
+    plan.move(c.base_on(feat.seat.z_face, 0.0, y_face), c.dur(1.6), "stand up")
+    back = plan.end + np.array([side * 0.02, 0.0, 0.0, 0.0])
+    fwd = plan.end
+    plan.move(back, c.dur(0.8), "detour back", noise=True)
+    plan.move(fwd, c.dur(0.8), "detour forward", noise=True)
+    over = c.base_on(feat.seat.z_face, 0.0, feat.q_assembled[0] - side * 0.001)
+    plan.move(over, c.dur(2.4), "slide along faces")
+    _settle(plan, c)
+    return plan
+
+
+def overshoot_and_correct(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Aim for the seat but land the base on the face beyond it; slide back into the seat
+    (a corrected action without a loop), then swing upright."""
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt
+    plan = Plan(f"overshoot-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    bv = feat.task.body.polygon.vertices[:, 0]
+    y_over = (feat.seat.y_hi - bv.min() + 0.012) if side < 0 else (feat.seat.y_lo - bv.max() - 0.012)
+    _approach(plan, c, theta, y_over)
+    plan.move(c.base_on(feat.seat.z_face, theta, y_over), c.dur(1.0), "base on far face", noise=True)
+    y_in = feat.q_assembled[0] - side * 0.004
+    plan.move(c.base_on(feat.seat.z_face, theta, y_in), c.dur(1.2), "slide back", noise=True)
+    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(0.8), "drop into seat")
+    _swing_in(plan, c)
+    _settle(plan, c)
+    return plan
+
+
+def corner_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Base first, but the base corner is jammed into the seat's inner corner (an
+    unnecessary extra contact state) before the swing; a hesitation on the way up."""
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt
+    plan = Plan(f"corner-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    y_in = feat.q_assembled[0] - side * 0.004
+    _approach(plan, c, theta, y_in)
+    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    here = plan.end
+    plan.move(here + np.array([-side * 0.015, 0.0, 0.0, 0.0]), c.dur(0.8), "into the corner", noise=True)
+    plan.move(here, c.dur(0.8), "out of the corner", noise=True)
+    start = plan.end
+    goal = c.assembled()
+    mid = start + 0.5 * (goal - start)
+    plan.path(lambda u: start + u * (mid - start), c.dur(1.5), "swing (first half)")
+    plan.hold(c.dur(0.7), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
+    plan.path(lambda u: mid + u * (goal - mid), c.dur(1.5), "swing (second half)")
+    _settle(plan, c)
+    return plan
+
+
+STRATEGIES: tuple[tuple[str, Callable[..., Plan], int], ...] = (
+    ("base-first", base_first, -1),
+    ("base-first-detour", base_first_floor_detour, +1),
+    ("head-first", head_first, -1),
+    ("slide", slide_along_faces, -1),
+    ("overshoot", overshoot_and_correct, -1),
+    ("corner", corner_first, +1),
+)
+
+
+def strategy_plan(index: int, feat: Features, rng: np.random.Generator) -> Plan:
+    """The plan of demonstration number ``index`` (strategies taken in turn)."""
+    _, build, side = STRATEGIES[index % len(STRATEGIES)]
+    return build(feat, rng, side=side)
