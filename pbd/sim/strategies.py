@@ -250,8 +250,10 @@ def slide_along_faces(feat: Features, rng: np.random.Generator, side: int = -1) 
     fwd = plan.end
     plan.move(back, c.dur(0.8), "detour back", noise=True)
     plan.move(fwd, c.dur(0.8), "detour forward", noise=True)
-    over = c.base_on(feat.seat.z_face, 0.0, feat.q_assembled[0] - side * 0.001)
-    plan.move(over, c.dur(2.4), "slide along faces")
+    # slide until the whole base is over the seat, then it drops in and the head springs up
+    y_past = (feat.seat.y_lo - bv.min() + 0.0015) if side < 0 else (feat.seat.y_hi - bv.max() - 0.0015)
+    y_past = min(y_past, feat.q_assembled[0]) if side < 0 else max(y_past, feat.q_assembled[0])
+    plan.move(c.base_on(feat.seat.z_face, 0.0, y_past), c.dur(2.4), "slide along faces")
     _settle(plan, c)
     return plan
 

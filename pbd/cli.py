@@ -1,0 +1,254 @@
+"""The ``pbd`` command line.
+
+Exit codes: 0 success, 1 a stage failed, 2 bad input (a bad file, option or config).
+Errors are one line on stderr; ``--debug`` adds the traceback for developers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from pbd.errors import InputError, PbdError
+
+log = logging.getLogger("pbd")
+
+EXAMPLES = {
+    "simulate": "example:\n  pbd simulate --task config/tasks/spindle.toml --demos 6 --seed 0 --out demos/",
+    "validate": "examples:\n  pbd validate demos/\n  pbd validate demos/demo1.csv --task config/tasks/spindle.toml",
+    "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
+}
+
+
+def _say(msg: str = "") -> None:
+    print(msg, flush=True)
+
+
+def _progress(i: int, n: int, what: str) -> None:
+    print(f"  [{i}/{n}] {what}", file=sys.stderr, flush=True)
+
+
+def _task(path: str | None):
+    from pbd.task.geometry import load_default_task, load_task
+
+    return load_task(path) if path else load_default_task()
+
+
+# --- simulate -----------------------------------------------------------------------------------
+
+
+def _simulate_one(args):
+    task_path, index, seed, config = args
+    from pbd.sim.simulator import simulate_demo
+    from pbd.task.geometry import load_default_task, load_task
+
+    task = load_task(task_path) if task_path else load_default_task()
+    return simulate_demo(task, index, seed, config)
+
+
+def simulate_set(task_path: str | None, demos: int, seed: int, config, jobs: int, progress=_progress):
+    """Simulate demonstrations 0..demos-1, in parallel processes when jobs > 1."""
+    work = [(task_path, i, seed, config) for i in range(demos)]
+    out = []
+    if jobs <= 1 or demos == 1:
+        for i, w in enumerate(work, 1):
+            d = _simulate_one(w)
+            progress(i, demos, f"{d.name} ({d.meta['strategy']}): {len(d.t)} samples")
+            out.append(d)
+        return out
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        for i, d in enumerate(pool.map(_simulate_one, work), 1):
+            progress(i, demos, f"{d.name} ({d.meta['strategy']}): {len(d.t)} samples")
+            out.append(d)
+    return out
+
+
+def _sim_config(args):
+    from dataclasses import replace
+
+    from pbd.sim.simulator import SimulatorConfig
+
+    cfg = SimulatorConfig(rate_hz=args.rate)
+    if args.rate <= 0 or not np.isfinite(args.rate):
+        raise InputError(f"--rate must be a positive number of Hz, got {args.rate}")
+    if args.drift < 0 or not 0 <= args.outliers < 1:
+        raise InputError("--drift must be >= 0 m and --outliers in [0, 1)")
+    return replace(cfg, sensors=replace(cfg.sensors, drift=args.drift, outlier_rate=args.outliers))
+
+
+def _print_checks(task, demos) -> bool:
+    from pbd.sim.checks import check_set
+
+    res = check_set(task, demos)
+    _say("  truth checks (ground truth, for evaluation only):")
+    _say(f"    {'demo':8s} {'samples':>7s} {'dur[s]':>6s} {'pen[mm]':>8s} {'assembled':>9s} "
+         f"{'agree@1um':>9s} {'agree@tol':>9s} {'max|phi|':>9s} {'noise':>6s}  states")
+    ok = True
+    for c in res.demos:
+        _say(f"    {c.name:8s} {c.samples:7d} {c.duration:6.1f} {c.max_penetration * 1e3:8.4f} "
+             f"{'yes' if c.ends_assembled else 'NO':>9s} {c.agreement:9.4f} {c.agreement_task_tol:9.4f} "
+             f"{c.max_phi:9.1e} {c.noise_fraction:6.2f}  {len(c.states)}")
+        ok &= c.max_penetration <= 2e-4 and c.ends_assembled and c.agreement >= 0.99 and c.max_phi <= 1e-6
+    many = res.states_visited_by(3)
+    _say(f"    distinct primitive C-surfaces visited: {len(res.surfaces)}")
+    _say(f"    contact states visited by >= 3 demonstrations: {len(many)}")
+    return ok
+
+
+def cmd_simulate(args) -> int:
+    from pbd.io.demo import write_demo
+
+    cfg = _sim_config(args)
+    task = _task(args.task)
+    if args.demos < 1:
+        raise InputError(f"--demos must be at least 1, got {args.demos}")
+    jobs = args.jobs or min(args.demos, os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    demos = simulate_set(args.task, args.demos, args.seed, cfg, jobs)
+    out = Path(args.out)
+    for d in demos:
+        write_demo(d, out)
+    _say(f"simulated {len(demos)} demonstrations of '{task.name}' (seed {args.seed}) in "
+         f"{time.perf_counter() - t0:.1f} s -> {out}/")
+    for d in demos:
+        _say(f"  {d.name}: {d.meta['strategy']}, {len(d.t)} samples, {d.t[-1]:.1f} s")
+    if args.check:
+        return 0 if _print_checks(task, demos) else 1
+    return 0
+
+
+# --- validate ------------------------------------------------------------------------------------
+
+
+def validate_paths(paths, task) -> tuple[list, list[str]]:
+    """Read every demonstration under paths; returns (good demos, error lines)."""
+    from pbd.io.demo import find_demos, read_demo
+
+    good, bad = [], []
+    for p in find_demos(paths):
+        try:
+            good.append(read_demo(p, task))
+        except InputError as exc:
+            bad.append(str(exc))
+    return good, bad
+
+
+def cmd_validate(args) -> int:
+    task = _task(args.task)
+    good, bad = validate_paths(args.paths, task)
+    for d in good:
+        labelled = len({s for s in (d.label or []) if s})
+        _say(f"ok  {d.name}: {len(d.t)} samples, {d.t[-1] - d.t[0]:.2f} s at {d.rate_hz:g} Hz, "
+             f"{labelled} labelled states")
+    for line in bad:
+        print(line, file=sys.stderr)
+    if bad:
+        _say(f"{len(bad)} of {len(good) + len(bad)} files rejected")
+        return 2
+    return 0
+
+
+# --- run -------------------------------------------------------------------------------------------
+
+
+def default_demos_dir() -> Path:
+    return Path(__file__).resolve().parent / "data" / "demos"
+
+
+def cmd_run(args) -> int:
+    from pbd.io.demo import write_demo
+    from pbd.sim.simulator import SimulatorConfig
+
+    task = _task(None)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    _say(f"pbd run: task '{task.name}' (embedded default)")
+    embedded, bad = validate_paths([default_demos_dir()], task)
+    if bad:
+        for line in bad:
+            print(line, file=sys.stderr)
+        return 2
+    _say(f"1. validate: {len(embedded)} embedded demonstrations pass ({default_demos_dir()})")
+    seed = int(embedded[0].seed or 0)
+    demos = simulate_set(None, len(embedded), seed, SimulatorConfig(), min(len(embedded), os.cpu_count() or 1))
+    for d in demos:
+        write_demo(d, out / "demos")
+    again, bad = validate_paths([out / "demos"], task)
+    if bad:
+        for line in bad:
+            print(line, file=sys.stderr)
+        return 1
+    same = all(np.allclose(a.true_q, b.true_q, atol=1e-7) for a, b in zip(again, embedded))
+    _say(f"2. simulate: {len(demos)} demonstrations (seed {seed}) -> {out / 'demos'}/, "
+         f"{'identical to' if same else 'DIFFERENT from'} the embedded ones")
+    _say("3. check:")
+    ok = _print_checks(task, embedded)
+    _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/")
+    return 0 if ok and same else 1
+
+
+# --- entry point ------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pbd", description="Programming by demonstration for the spindle assembly.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+    fmt = argparse.RawDescriptionHelpFormatter
+
+    s = sub.add_parser("simulate", help="simulate demonstrations with ground truth", epilog=EXAMPLES["simulate"],
+                       formatter_class=fmt)
+    s.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    s.add_argument("--demos", type=int, default=6, help="number of demonstrations (default 6)")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--out", required=True, help="output directory")
+    s.add_argument("--rate", type=float, default=120.0, help="sample rate [Hz] (default 120)")
+    s.add_argument("--drift", type=float, default=0.0, help="tracker drift over a demonstration [m] (default 0)")
+    s.add_argument("--outliers", type=float, default=0.0, help="fraction of tracker outliers (default 0)")
+    s.add_argument("--jobs", type=int, default=0, help="parallel processes (default: one per core)")
+    s.add_argument("--check", action="store_true", help="also print the ground-truth checks")
+    s.set_defaults(func=cmd_simulate)
+
+    v = sub.add_parser("validate", help="check demonstration files against the format", epilog=EXAMPLES["validate"],
+                       formatter_class=fmt)
+    v.add_argument("paths", nargs="+", help="demonstration files (.csv/.json/stem) or directories")
+    v.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    v.set_defaults(func=cmd_validate)
+
+    r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
+                       formatter_class=fmt)
+    r.add_argument("--out", default="pbd-run", help="working directory (default ./pbd-run)")
+    r.set_defaults(func=cmd_run)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except PbdError as exc:
+        if args.debug:
+            raise
+        print(f"pbd {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("pbd: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # an unexpected failure: one line, not a traceback
+        if args.debug:
+            raise
+        print(f"pbd {args.command}: internal error: {type(exc).__name__}: {exc} (run with --debug for details)",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
