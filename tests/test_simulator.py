@@ -1,0 +1,208 @@
+"""The demonstration simulator: quasi-static contact model, strategies, sensors, acceptance.
+
+The acceptance checks run on both geometries in config/tasks/: the simulator must produce
+valid demonstrations from config alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pbd.cli import default_demos_dir, simulate_set
+from pbd.io.demo import read_demo
+from pbd.sim.checks import check_set
+from pbd.sim.features import task_features
+from pbd.sim.quasistatic import QuasiStaticContact
+from pbd.sim.sensors import SensorModel, operator_labels
+from pbd.sim.simulator import SimulatorConfig, simulate_demo
+from pbd.task.clearance import clearance
+from pbd.task.contacts import assembled_formation, formation_label, parse_formation
+
+from conftest import OFFSET_TASK_FILE, REFERENCE_TASK_FILE
+
+
+@pytest.fixture(scope="module", params=["reference", "offset"])
+def demo_set(request, task, offset_task):
+    """Six simulated demonstrations (seed 0) of each geometry, and the geometry."""
+    path, geo = (REFERENCE_TASK_FILE, task) if request.param == "reference" else (OFFSET_TASK_FILE, offset_task)
+    demos = simulate_set(str(path), 6, 0, SimulatorConfig(), jobs=2, progress=lambda *a: None)
+    return geo, demos
+
+
+# --- acceptance -------------------------------------------------------------------------------
+
+
+def test_truth_never_penetrates_and_ends_assembled(demo_set):
+    geo, demos = demo_set
+    res = check_set(geo, demos)
+    for c in res.demos:
+        assert c.max_penetration <= 2e-4, c
+        assert c.ends_assembled, (c.name, c.states[-3:])
+
+
+def test_truth_label_agrees_with_geometry(demo_set):
+    """Truth states are the contacts the physics holds; recomputed from the configuration
+    at 1 um they agree on >= 99 % of samples."""
+    geo, demos = demo_set
+    for c in check_set(geo, demos).demos:
+        assert c.agreement >= 0.99, (c.name, c.agreement)
+        # at the task's 0.1 mm tolerance, near-touching vertices count too: still mostly equal
+        assert c.agreement_task_tol >= 0.85, (c.name, c.agreement_task_tol)
+
+
+def test_truth_contacts_lie_on_their_surfaces(demo_set):
+    geo, demos = demo_set
+    for c in check_set(geo, demos).demos:
+        assert c.max_phi <= 1e-6, (c.name, c.max_phi)
+
+
+def test_strategies_cover_the_task(demo_set):
+    geo, demos = demo_set
+    res = check_set(geo, demos)
+    assert len({d.meta["strategy"] for d in demos}) == 6
+    assert len(res.surfaces) >= 12, res.surfaces
+    assert len(res.states_visited_by(3)) >= 3, res.state_visits
+    kinds = {p.type + "-" + p.part for s in res.surfaces for p in parse_formation(s, geo)}
+    assert kinds == {"VE-body", "VE-head", "EV-body", "EV-head"}
+    for d in demos:  # every demonstration carries deliberately injected suboptimal motion
+        assert 0.02 < d.true_noise.mean() < 0.5, d.name
+
+
+def test_operator_labels_are_late_or_early_but_right(demo_set):
+    geo, demos = demo_set
+    for d in demos:
+        truth_runs = [s for i, s in enumerate(d.true_state) if i == 0 or d.true_state[i - 1] != s]
+        label_runs = [s for i, s in enumerate(d.label) if i == 0 or d.label[i - 1] != s]
+        # the operator's states are the true ones, in order (brief ones may be missed)
+        it = iter(truth_runs)
+        assert all(any(s == t for t in it) for s in label_runs)
+        assert label_runs[-1] == truth_runs[-1]
+        # change times are off by at most the configured 0.25 s
+        change = [i for i in range(1, len(d.label)) if d.label[i] != d.label[i - 1]]
+        for i in change:
+            near = [j for j in range(len(d.true_state)) if d.true_state[j] == d.label[i]
+                    and abs(d.t[j] - d.t[i]) <= 0.25 + 1e-9]
+            assert near, (d.name, d.t[i], d.label[i])
+
+
+def test_tracker_noise_levels(demo_set):
+    geo, demos = demo_set
+    err = np.concatenate([d.q - d.true_q for d in demos])
+    std = err.std(axis=0)
+    assert std[0] == pytest.approx(0.0005, rel=0.1) and std[1] == pytest.approx(0.0005, rel=0.1)
+    assert std[2] == pytest.approx(np.deg2rad(0.1), rel=0.1)
+    assert std[3] == pytest.approx(0.0003, rel=0.1)
+
+
+def test_force_spikes_at_contact_changes(demo_set):
+    geo, demos = demo_set
+    d = demos[0]
+    # the first contact of the base with the seat: a spike in the seat's vertical force
+    first = next(i for i, s in enumerate(d.true_state) if s != "free" and "body" in s.split("/")[0])
+    seat = geo.body.seat
+    fz = d.wrench[f"f_{seat}_z"]
+    before = np.abs(fz[max(0, first - 30):first - 2]).max()
+    after = np.abs(fz[first:first + 6]).max()
+    assert after > before + 1.0
+
+
+def test_embedded_default_is_seed_0(task):
+    """The committed default set is exactly what `pbd simulate --seed 0` makes now."""
+    files = sorted(default_demos_dir().glob("*.csv"))
+    assert len(files) == 6
+    for i, f in enumerate(files):
+        stored = read_demo(f, task)
+        fresh = simulate_demo(task, i, 0)
+        np.testing.assert_allclose(stored.true_q, fresh.true_q, atol=1e-9)
+        np.testing.assert_allclose(stored.q, fresh.q, atol=1e-9)
+        assert stored.true_state == fresh.true_state and stored.label == fresh.label
+
+
+def test_deterministic_per_seed(task):
+    a = simulate_demo(task, 2, 7)
+    b = simulate_demo(task, 2, 7)
+    c = simulate_demo(task, 2, 8)
+    assert np.array_equal(a.q, b.q) and a.label == b.label
+    assert not np.array_equal(a.q, c.q)
+
+
+def test_other_rate_and_realistic_imperfections(task):
+    cfg = SimulatorConfig(rate_hz=97.0, sensors=SensorModel(drift=0.002, outlier_rate=0.002))
+    d = simulate_demo(task, 0, 3, cfg)
+    assert np.allclose(np.diff(d.t), 1 / 97.0)
+    assert d.true_state[-1] == formation_label(assembled_formation(task))
+    err = np.linalg.norm(d.q[:, :2] - d.true_q[:, :2], axis=1)
+    assert err.max() > 0.005  # outliers are there
+
+
+# --- the quasi-static contact model ----------------------------------------------------------
+
+
+def test_press_flat_on_floor_force_balance(task):
+    """Pressing the upright, extended spindle down onto the seat floor by 3 mm: both base
+    vertices touch and carry the grip force k * 3 mm between them."""
+    qs = QuasiStaticContact(task)
+    feat = task_features(task)
+    y = feat.seat.centre
+    z_floor = feat.seat.z_floor
+    q0 = np.array([y, z_floor + 0.002, 0.0, 0.0])
+    # keep the head clear of the top: use a configuration below the cap, only the base touches
+    st_ = qs.project(q0, [y, z_floor - 0.003, 0.0, 0.0])
+    labels = sorted(c.label for c in st_.contacts)
+    assert labels == sorted(f"body.v{v}/{task.body.seat}.e{task.support(task.body.seat).rebate_floor}" for v in (0, 1))
+    assert st_.q[1] == pytest.approx(z_floor, abs=1e-12)
+    assert st_.forces.sum() == pytest.approx(qs.grip.translation * 0.003, rel=1e-9)
+
+
+def test_equilibrium_kkt(task):
+    """At the returned configuration the grip and spring forces balance the contact
+    forces: K (q - q_cmd) = sum_i lambda_i grad phi_i, with lambda >= 0."""
+    qs = QuasiStaticContact(task)
+    feat = task_features(task)
+    q_cmd = feat.q_assembled + np.array([0.001, -0.003, 0.02, 0.0])
+    st_ = qs.project(feat.q_assembled, q_cmd)
+    cmd = q_cmd.copy()
+    cmd[3] = -qs.grip.preload
+    grads = np.array([c.gradient(task, st_.q) for c in st_.contacts])
+    lhs = qs.grip.stiffness * (st_.q - cmd)
+    rhs = st_.forces @ grads
+    assert np.all(st_.forces >= 0)
+    np.testing.assert_allclose(lhs[:3], rhs[:3], atol=1e-6)
+
+
+def test_rank_deficient_assembled_state(task):
+    """Assembled, the four contacts constrain only three directions (theta twice)."""
+    qs = QuasiStaticContact(task)
+    feat = task_features(task)
+    st_ = qs.project(feat.q_assembled, feat.q_assembled - np.array([0, 0.003, 0, 0]))
+    grads = np.array([c.gradient(task, st_.q) for c in st_.contacts])
+    assert np.linalg.matrix_rank(grads, tol=1e-9) == 3
+    assert frozenset(st_.contacts) == assembled_formation(task)
+    assert st_.q[3] == pytest.approx(feat.q_assembled[3], abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(moves=st.lists(st.tuples(st.floats(-0.004, 0.004), st.floats(-0.006, 0.002), st.floats(-0.05, 0.05)),
+                      min_size=1, max_size=6))
+def test_projection_never_penetrates(task, moves):
+    """Random pushes from a base-in-seat configuration never end inside a support."""
+    qs = QuasiStaticContact(task)
+    feat = task_features(task)
+    q = feat.q_assembled.copy()
+    for dy, dz, dth in moves:
+        cmd = q + np.array([dy, dz, dth, 0.0])
+        st_ = qs.project(q, cmd)
+        q = st_.q
+        assert clearance(task, q).max_depth.max() <= 1e-9
+        for c in st_.contacts:
+            assert abs(c.phi(task, q)) <= 1e-9
+
+
+def test_operator_labels_drop_brief_states():
+    t = np.arange(100) / 100.0
+    states = ["free"] * 40 + ["a"] * 2 + ["b"] * 58
+    lab = operator_labels(t, states, SensorModel(label_shift=0.0), np.random.default_rng(0))
+    assert "a" not in lab and lab[0] == "free" and lab[-1] == "b"
