@@ -1,0 +1,138 @@
+"""The command line as a user meets it: one line per bad input, exit code 2, no traceback."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pbd.cli import default_demos_dir
+
+
+def pbd(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pbd.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+@pytest.fixture()
+def demo_copy(tmp_path):
+    """A copy of the first embedded demonstration: (csv path, lines of the csv)."""
+    src = default_demos_dir() / "demo1.csv"
+    shutil.copy(src, tmp_path / "demo1.csv")
+    shutil.copy(src.with_suffix(".json"), tmp_path / "demo1.json")
+    return tmp_path / "demo1.csv", src.read_text().splitlines()
+
+
+def _write(path: Path, lines: list[str]) -> None:
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _cell(lines, row, col, value):
+    header = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[header.index(col)] = value
+    lines[row] = ",".join(cells)
+
+
+def _truncate(lines):
+    return lines[:-40]
+
+
+def _nan(lines):
+    _cell(lines, 120, "z", "nan")
+    return lines
+
+
+def _backwards(lines):
+    _cell(lines, 300, "t", lines[298].split(",")[0])
+    return lines
+
+
+def _missing_column(lines):
+    header = lines[0].split(",")
+    k = header.index("delta")
+    return [",".join(c for i, c in enumerate(line.split(",")) if i != k) for line in lines]
+
+
+def _degrees(lines):
+    header = lines[0].split(",")
+    k = header.index("theta")
+    out = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        cells[k] = repr(float(cells[k]) * 180 / 3.141592653589793)
+        out.append(",".join(cells))
+    return out
+
+
+def _bad_label(lines):
+    _cell(lines, 500, "label", "body.v7/bottom.e4")
+    return lines
+
+
+@pytest.mark.parametrize("corrupt, expect", [
+    (_truncate, "samples"),
+    (_nan, ":121: column 'z'"),
+    (_backwards, ":301: column 't'"),
+    (_missing_column, "delta"),
+    (_degrees, "degrees"),
+    (_bad_label, ":501: column 'label'"),
+])
+def test_validate_rejects_bad_files_with_one_line(demo_copy, corrupt, expect):
+    path, lines = demo_copy
+    _write(path, corrupt(list(lines)))
+    res = pbd("validate", str(path))
+    assert res.returncode == 2
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1, res.stderr
+    assert "demo1.csv" in err[0] and expect in err[0], err[0]
+    assert "Traceback" not in res.stderr + res.stdout
+
+
+def test_validate_accepts_the_embedded_set():
+    res = pbd("validate", str(default_demos_dir()))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("ok  ") == 6
+
+
+def test_validate_missing_file(tmp_path):
+    res = pbd("validate", str(tmp_path / "nope.csv"))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_bad_task_config_is_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[supports]]\nname = 'bottom'\npolygon = [[0, 0], [0, 1], [1, 1]]\n")  # clockwise
+    res = pbd("simulate", "--task", str(bad), "--out", str(tmp_path / "o"))
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "bad.toml" in res.stderr
+
+
+def test_sidecar_sample_count_checked(demo_copy):
+    path, lines = demo_copy
+    side = json.loads(path.with_suffix(".json").read_text())
+    side["samples"] += 1
+    path.with_suffix(".json").write_text(json.dumps(side))
+    res = pbd("validate", str(path))
+    assert res.returncode == 2 and "samples" in res.stderr
+
+
+def test_run_on_the_embedded_default(tmp_path):
+    res = pbd("run", "--out", str(tmp_path / "work"))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "identical to the embedded ones" in res.stdout
+    assert len(list((tmp_path / "work" / "demos").glob("*.csv"))) == 6
+
+
+def test_simulate_second_geometry_writes_valid_files(tmp_path):
+    task = Path(__file__).resolve().parent.parent / "config" / "tasks" / "spindle_offset.toml"
+    out = tmp_path / "offset"
+    res = pbd("simulate", "--task", str(task), "--demos", "2", "--seed", "1", "--out", str(out), "--check")
+    assert res.returncode == 0, res.stdout + res.stderr
+    res = pbd("validate", str(out), "--task", str(task))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("ok  ") == 2
