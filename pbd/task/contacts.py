@@ -32,7 +32,7 @@ from pbd.task.planar import segment_projection
 
 FREE = "free"
 TYPES = ("VE", "EV")
-_FEATURE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\.([ve])(\d+)$")
+_FEATURE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\.([ve])(0|[1-9][0-9]*)$", re.ASCII)
 
 
 @dataclass(frozen=True, order=True)
@@ -133,7 +133,7 @@ def surface_gradient(ctype: str, part: str, params: dict[str, float], q: np.ndar
 def _feature(text: str, label: str) -> tuple[str, str, int]:
     m = _FEATURE.match(text)
     if not m:
-        raise LabelError(label, f"'{text}' is not '<part>.v<i>' or '<part>.e<k>'")
+        raise LabelError(label, f"'{text}' is not '<part>.v<i>' or '<part>.e<k>' (i, k without leading zeros)")
     return m.group(1), m.group(2), int(m.group(3))
 
 

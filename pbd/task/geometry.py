@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pbd.errors import ConfigError
+from pbd.task.planar import segments_cross
 
 PARTS = ("body", "head")
 
@@ -55,6 +56,10 @@ class Polygon:
             raise ConfigError("polygon is not counter-clockwise (or has zero area)")
         if np.any(self.edge_lengths <= 1e-9):
             raise ConfigError("polygon has a zero-length edge")
+        cross = segments_cross(self.edge_starts, self.edge_ends, self.edge_starts, self.edge_ends)
+        if cross.any():
+            i, k = np.argwhere(cross)[0]
+            raise ConfigError(f"polygon is not simple: edges e{i} and e{k} cross")
 
     @property
     def n(self) -> int:
@@ -270,7 +275,7 @@ def _polygon(value, where: str) -> Polygon:
 
 
 def _edge_index(value, polygon: Polygon, where: str) -> int:
-    if not isinstance(value, int) or not 0 <= value < polygon.n:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < polygon.n:
         raise ConfigError(f"{where}: edge index must be an integer in [0, {polygon.n - 1}], got {value!r}")
     return value
 
