@@ -147,6 +147,22 @@ class _Ctx:
         return np.array([0.0008, 0.0008, 0.012, 0.0]) * float(self.rng.uniform(0.6, 1.3))
 
 
+def _begin(name: str, feat: Features, rng: np.random.Generator, side: int) -> tuple[_Ctx, float, Plan]:
+    """A person about to try: their habits, the tilt (the head leaning towards the side
+    they come from) and a plan starting just outside the holder on that side."""
+    c = _Ctx(feat, rng)
+    theta = -side * c.tilt
+    plan = Plan(f"{name}-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    return c, theta, plan
+
+
+def _base_into_seat(plan: Plan, c: _Ctx, theta: float, side: int) -> None:
+    """Come in over the seat and put the lower base corner on its floor."""
+    y_in = c.f.q_assembled[0] - side * 0.004
+    _approach(plan, c, theta, y_in)
+    plan.move(c.base_on(c.f.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+
+
 def _approach(plan: Plan, c: _Ctx, theta: float, y_target: float) -> None:
     z = c.entry_z(theta)
     plan.move([y_target, z, theta, 0.0], c.dur(1.6), "approach")
@@ -174,12 +190,8 @@ def base_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan
     Injected: a hesitation with micro-motions before the swing; a corrected action that
     forms a loop (lift the base off the floor and put it back).
     """
-    c = _Ctx(feat, rng)
-    theta = -side * c.tilt  # the head leans towards the side we came from
-    plan = Plan(f"base-first-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
-    y_in = feat.q_assembled[0] - side * 0.004
-    _approach(plan, c, theta, y_in)
-    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    c, theta, plan = _begin("base-first", feat, rng, side)
+    _base_into_seat(plan, c, theta, side)
     lifted = plan.end + np.array([0.0, 0.006 + c.press, 0.0, 0.0])
     down = plan.end
     plan.move(lifted, c.dur(0.6), "lift off (loop)", noise=True)
@@ -193,12 +205,8 @@ def base_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan
 def base_first_floor_detour(feat: Features, rng: np.random.Generator, side: int = 1) -> Plan:
     """Base first from the other side, with a detour along the seat floor: the base pushed
     to the back of the rebate and brought back (an overly long path on one C-surface)."""
-    c = _Ctx(feat, rng)
-    theta = -side * c.tilt
-    plan = Plan(f"base-first-detour-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
-    y_in = feat.q_assembled[0] - side * 0.004
-    _approach(plan, c, theta, y_in)
-    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    c, theta, plan = _begin("base-first-detour", feat, rng, side)
+    _base_into_seat(plan, c, theta, side)
     here = plan.end
     room = 0.35 * (feat.seat.width - np.ptp(feat.task.body.polygon.vertices[:, 0]))
     plan.move(here + np.array([side * room, 0.0, 0.0, 0.0]), c.dur(0.8), "detour along floor", noise=True)
@@ -210,9 +218,7 @@ def base_first_floor_detour(feat: Features, rng: np.random.Generator, side: int 
 
 def head_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
     """Head into the cap first, then swing the base across the seat's face into the seat."""
-    c = _Ctx(feat, rng)
-    theta = -side * c.tilt
-    plan = Plan(f"head-first-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    c, theta, plan = _begin("head-first", feat, rng, side)
     y_head = feat.q_assembled[0]
     z_head = feat.cap.z_floor + c.press
     rho0 = feat.extended
@@ -238,9 +244,7 @@ def slide_along_faces(feat: Features, rng: np.random.Generator, side: int = -1) 
 
     Injected: a detour, sliding back along the faces and forward again.
     """
-    c = _Ctx(feat, rng)
-    theta = -side * c.tilt
-    plan = Plan(f"slide-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    c, theta, plan = _begin("slide", feat, rng, side)
     bv = feat.task.body.polygon.vertices[:, 0]
     y_face = (feat.seat.y_lo - bv.max() - 0.03) if side < 0 else (feat.seat.y_hi - bv.min() + 0.03)
     _approach(plan, c, theta, y_face)
@@ -261,9 +265,7 @@ def slide_along_faces(feat: Features, rng: np.random.Generator, side: int = -1) 
 def overshoot_and_correct(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
     """Aim for the seat but land the base on the face beyond it; slide back into the seat
     (a corrected action without a loop), then swing upright."""
-    c = _Ctx(feat, rng)
-    theta = -side * c.tilt
-    plan = Plan(f"overshoot-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
+    c, theta, plan = _begin("overshoot", feat, rng, side)
     bv = feat.task.body.polygon.vertices[:, 0]
     y_over = (feat.seat.y_hi - bv.min() + 0.012) if side < 0 else (feat.seat.y_lo - bv.max() - 0.012)
     _approach(plan, c, theta, y_over)
@@ -279,12 +281,8 @@ def overshoot_and_correct(feat: Features, rng: np.random.Generator, side: int = 
 def corner_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
     """Base first, but the base corner is jammed into the seat's inner corner (an
     unnecessary extra contact state) before the swing; a hesitation on the way up."""
-    c = _Ctx(feat, rng)
-    theta = -side * c.tilt
-    plan = Plan(f"corner-{'left' if side < 0 else 'right'}", [c.outside(side), c.entry_z(theta), theta, 0.0])
-    y_in = feat.q_assembled[0] - side * 0.004
-    _approach(plan, c, theta, y_in)
-    plan.move(c.base_on(feat.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    c, theta, plan = _begin("corner", feat, rng, side)
+    _base_into_seat(plan, c, theta, side)
     here = plan.end
     plan.move(here + np.array([-side * 0.015, 0.0, 0.0, 0.0]), c.dur(0.8), "into the corner", noise=True)
     plan.move(here, c.dur(0.8), "out of the corner", noise=True)
