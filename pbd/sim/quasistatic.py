@@ -93,13 +93,13 @@ class QuasiStaticContact:
 
     activation: distance [m] below which a vertex-edge pair enters the linearisation
     max_step: largest change of (y, z) [m] (and theta*0.1 m/rad) per iteration, a trust region
-    touch: |phi| [m] under which a zero-force contact still counts as touching
+    touch: gap |phi| [m] up to which a contact bearing no force still counts as touching
     vertex_touch: distance [m] from an edge's end within which a foot point counts as the
     vertex itself (a vertex-vertex touch)
     """
 
     def __init__(self, task: TaskGeometry, grip: GripModel | None = None, activation: float = 3e-3,
-                 max_step: float = 2e-3, touch: float = 1e-8, max_iterations: int = 60,
+                 max_step: float = 2e-3, touch: float = 1e-6, max_iterations: int = 60,
                  vertex_touch: float = 1e-7):
         self.task = task
         self.vertex_touch = vertex_touch
