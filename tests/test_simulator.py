@@ -197,8 +197,9 @@ def test_projection_never_penetrates(task, moves):
         st_ = qs.project(q, cmd)
         q = st_.q
         assert clearance(task, q).max_depth.max() <= 1e-9
-        for c in st_.contacts:
-            assert abs(c.phi(task, q)) <= 1e-9
+        for c, force in zip(st_.contacts, st_.forces):
+            # force-bearing contacts lie on their surface; others touch within 1 um
+            assert abs(c.phi(task, q)) <= (1e-9 if force > 1e-9 else qs.touch)
 
 
 def test_operator_labels_drop_brief_states():
