@@ -1,0 +1,1 @@
+"""Learning the task's C-space from demonstrations: segmentation, data sets, regression."""

@@ -1,0 +1,32 @@
+"""Evaluation against ground truth (synthetic data only; never an input to a decision)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from pbd.io.demo import Demonstration
+from pbd.task.geometry import Body, Head, Polygon, Support, TaskGeometry
+
+
+def truth_task(task: TaskGeometry, demo: Demonstration) -> TaskGeometry | None:
+    """The task with the polygons of the demonstration's sidecar ``truth.geometry`` (None if absent)."""
+    geo = demo.truth_geometry
+    if not geo:
+        return None
+    polys = {s["name"]: np.asarray(s["polygon"], dtype=float) for s in geo["supports"]}
+    supports = tuple(replace(s, polygon=Polygon(polys[s.name])) if s.name in polys else s for s in task.supports)
+    body = Body(Polygon(np.asarray(geo["body"]["polygon"], dtype=float)), task.body.base_edge, task.body.seat)
+    h = geo["head"]
+    head = Head(Polygon(np.asarray(h["polygon"], dtype=float)), np.asarray(h["origin"], dtype=float),
+                np.asarray(h["axis"], dtype=float), float(h["delta_max"]), task.head.top_edge, task.head.seat)
+    return replace(task, supports=supports, body=body, head=head)
+
+
+def parameter_errors(x: np.ndarray, truth: dict[str, float]) -> tuple[float, float, float]:
+    """Vertex error [m], normal error [rad] and offset error [m] of a fit (c, d, alpha, b)."""
+    vertex = float(np.hypot(x[0] - truth["c"], x[1] - truth["d"]))
+    n = np.array([np.cos(x[2]), np.sin(x[2])])
+    angle = float(np.arccos(np.clip(n @ np.array([truth["e"], truth["f"]]), -1.0, 1.0)))
+    return vertex, angle, float(abs(x[3] - truth["b"]))

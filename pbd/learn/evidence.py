@@ -1,0 +1,131 @@
+"""How well a contact formation explains one sample of a demonstration.
+
+Two kinds of evidence, both from what was recorded (never ``true_*``):
+
+- **force**: each support's measured wrench must be a non-negative combination of the
+  wrenches its contacts in the formation can exert: forces inside a friction cone about the
+  contact normal, applied at the contact point (a polyhedral cone, two edges per contact,
+  fitted by non-negative least squares). A support with no contact must carry no load.
+- **geometry**: every contact in the formation should touch under the nominal geometry,
+  ``phi ~ 0`` (tolerant: the nominal model may be off by millimetres).
+
+The cost is a sum of squared residuals in noise units; lower is better.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.optimize import nnls
+
+from pbd.io.demo import Demonstration
+from pbd.task.contacts import parse_formation
+from pbd.task.geometry import TaskGeometry
+
+
+@dataclass(frozen=True)
+class EvidenceSettings:
+    """friction: friction coefficient bounding tangential forces; min_force [N]: least normal
+    force of a contact that is part of a formation; geometry_sigma [m]: how far
+    a touching contact's nominal phi may be from zero; moment_arm [m]: length that turns a
+    moment into a force when comparing channels; geometry_cap: largest geometric cost per
+    contact (so a wrong nominal geometry cannot outvote the force signal)."""
+
+    friction: float = 0.1
+    min_force: float = 0.12
+    geometry_sigma: float = 1e-3
+    moment_arm: float = 0.05
+    geometry_cap: float = 25.0
+
+
+def _noise_scale(w: np.ndarray) -> np.ndarray:
+    """Robust per-channel noise level from first differences (MAD)."""
+    d = np.diff(w, axis=0)
+    mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0) * 1.4826 / np.sqrt(2)
+    return np.where(mad > 1e-9, mad, 1.0)
+
+
+class Evidence:
+    """Costs of formations for the samples of one demonstration under a nominal task."""
+
+    def __init__(self, task: TaskGeometry, demo: Demonstration, settings: EvidenceSettings | None = None):
+        self.task, self.demo = task, demo
+        self.cfg = settings or EvidenceSettings()
+        self.q = demo.q
+        self.wrench = {}
+        self.scale = {}
+        for s in task.supports:
+            cols = [f"f_{s.name}_y", f"f_{s.name}_z", f"m_{s.name}_x"]
+            if all(c in demo.wrench for c in cols):
+                w = np.column_stack([demo.wrench[c] for c in cols])
+                self.wrench[s.name] = w
+                self.scale[s.name] = _noise_scale(w)
+        self._cost = lru_cache(maxsize=4096)(self._cost_of)
+
+    @property
+    def has_force(self) -> bool:
+        return bool(self.wrench)
+
+    def _unit_wrenches(self, contact, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Friction-cone edge wrenches on the support, (len(k), 2, 3): [f_y, f_z, m_x]."""
+        task = self.task
+        sup = task.support(contact.support)
+        q = self.q[k]
+        if contact.type == "VE":
+            n = -sup.polygon.normals[contact.edge]  # force on the support
+            n = np.broadcast_to(n, (len(k), 2))
+            x = task.to_task(q, contact.part, task.part_polygon(contact.part).vertices[[contact.vertex]])[:, 0]
+        else:
+            m = task.part_polygon(contact.part).normals[contact.edge]
+            c, s_ = np.cos(q[:, 2]), np.sin(q[:, 2])
+            n = np.column_stack([c * m[0] - s_ * m[1], s_ * m[0] + c * m[1]])
+            x = np.broadcast_to(sup.polygon.vertices[contact.vertex], (len(k), 2))
+        t = np.column_stack([-n[:, 1], n[:, 0]])
+        arm = x - sup.sensor_origin
+        edges = []
+        for sign in (1.0, -1.0):
+            f = n + sign * self.cfg.friction * t
+            mx = arm[:, 0] * f[:, 1] - arm[:, 1] * f[:, 0]
+            edges.append(np.column_stack([f, mx]))
+        return np.stack(edges, 1), x
+
+    def _cost_of(self, state: str, start: int, stop: int) -> np.ndarray:
+        k = np.arange(start, stop)
+        contacts = parse_formation(state, self.task)
+        cost = np.zeros(len(k))
+        # geometry: contacts of the formation should touch
+        for c in contacts:
+            phi = c.phi(self.task, self.q[k])
+            cost += np.minimum((phi / self.cfg.geometry_sigma) ** 2, self.cfg.geometry_cap)
+        # force: each support's wrench from its contacts' friction cones
+        for s, w in self.wrench.items():
+            scale = self.scale[s]
+            mine = [c for c in contacts if c.support == s]
+            meas = w[k] / scale
+            if not mine:
+                cost += np.sum(meas * meas, axis=1)
+                continue
+            cols = np.concatenate([self._unit_wrenches(c, k)[0] for c in mine], axis=1) / scale  # (K, 2m, 3)
+            # every contact of the formation bears at least min_force along its normal (the
+            # mean of its two cone edges): a contact carrying nothing is no contact, and
+            # without this a formation with more contacts would fit noise better
+            base = self.cfg.min_force * 0.5 * (cols[:, 0::2] + cols[:, 1::2]).sum(axis=1)
+            rest = meas - base
+            for i in range(len(k)):
+                _, res = nnls(cols[i].T, rest[i])
+                cost[i] += res * res
+        return cost
+
+    def jump(self, support: str) -> np.ndarray:
+        """(N,) size of the wrench step into each sample at a support, in noise units (0 at
+        sample 0; 0 where the support has no sensor)."""
+        out = np.zeros(len(self.q))
+        if support in self.wrench:
+            out[1:] = np.linalg.norm(np.diff(self.wrench[support], axis=0) / self.scale[support], axis=1)
+        return out
+
+    def cost(self, state: str, start: int, stop: int) -> np.ndarray:
+        """Cost of ``state`` for samples [start, stop) (cached by block)."""
+        return self._cost(state, int(start), int(stop))

@@ -1,0 +1,351 @@
+"""Regression of primitive C-surfaces: one model per contact type, fitted by nonlinear least
+squares with a unit-normal parameterisation.
+
+Parameters of a surface, as in the paper: vertex ``(c, d)``, unit normal ``(e, f)`` written as
+an angle ``alpha`` (``(e, f) = (cos alpha, sin alpha)``, so the normal stays a unit vector and
+the residual stays a signed distance in metres), and offset ``b``:
+
+- VE: ``phi = n . ((y, z) + R(theta) (p0 + (c, d))) - b`` (vertex in the part's frame, normal in
+  the task frame);
+- EV: ``phi = n . (R(theta)^T ((c, d) - (y, z)) - p0) - b`` (vertex in the task frame, normal in
+  the part's frame);
+
+``p0 = 0`` for the body and ``origin - delta * axis`` for the head, so the head types depend on
+``delta``.
+
+Initial guess: for a fixed ``alpha`` the residual is linear in ``(c, d, b)``, so a grid over
+``alpha`` with a linear least-squares solve at each gives the global picture; the best few local
+minima are refined (multi-start) with ``scipy.optimize.least_squares``, optionally with a robust
+loss. Standard errors come from the Jacobian at the solution; a surface whose data leave a
+parameter uncertain (too little range of motion, too few points) is flagged as not identified.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from pbd.learn.datasets import SurfaceData
+from pbd.task.contacts import PrimitiveContact
+from pbd.task.geometry import TaskGeometry
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """How surfaces are fitted and judged.
+
+    noise: expected measurement noise, a distance [m] (scale of the robust loss)
+    robust: use a soft-L1 loss (outliers) instead of plain least squares
+    min_points: fewer points than this and the surface is not fitted
+    max_vertex_se [m], max_angle_se [rad], max_offset_se [m]: a surface is identified when
+    three standard errors stay within 2 mm, 1 degree and 2 mm
+    grid: number of normal angles in the initial-guess grid; starts: local minima refined
+    """
+
+    noise: float = 5e-4
+    robust: bool = True
+    min_points: int = 20
+    max_vertex_se: float = 2e-3 / 3
+    max_angle_se: float = np.deg2rad(1.0) / 3
+    max_offset_se: float = 2e-3 / 3
+    grid: int = 180
+    starts: int = 3
+
+
+@dataclass
+class SurfaceFit:
+    """A fitted primitive C-surface.
+
+    x: (c, d, alpha, b); se: standard errors of (c, d, alpha, b) [m, m, rad, m];
+    rmse: geometric RMS residual [m]; condition: condition number of the column-scaled
+    Jacobian; identified: whether the data determine the surface (see FitSettings).
+    """
+
+    contact: PrimitiveContact
+    x: np.ndarray
+    se: np.ndarray
+    rmse: float
+    n_points: int
+    states: list[str]
+    demos: list[str]
+    identified: bool
+    reason: str
+    condition: float
+    method: str = "independent"
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def params(self) -> dict[str, float]:
+        c, d, a, b = self.x
+        return {"b": float(b), "c": float(c), "d": float(d), "e": float(np.cos(a)), "f": float(np.sin(a))}
+
+    @property
+    def vertex(self) -> np.ndarray:
+        return self.x[:2]
+
+    @property
+    def normal(self) -> np.ndarray:
+        return np.array([np.cos(self.x[2]), np.sin(self.x[2])])
+
+
+# --- the surface models ---------------------------------------------------------------------------
+
+
+class SurfaceModel:
+    """Residual phi(q; x) and its Jacobian for one contact type and moving part."""
+
+    def __init__(self, ctype: str, part: str, task: TaskGeometry):
+        self.ctype, self.part = ctype, part
+        self.origin, self.axis = task.head.origin, task.head.axis
+
+    def _p0(self, q: np.ndarray) -> np.ndarray:
+        if self.part == "head":
+            return self.origin[None, :] - q[:, 3:4] * self.axis[None, :]
+        return np.zeros((len(q), 2))
+
+    def residual(self, x: np.ndarray, q: np.ndarray) -> np.ndarray:
+        c, d, a, b = x
+        n = np.array([np.cos(a), np.sin(a)])
+        th = q[:, 2]
+        cos, sin = np.cos(th), np.sin(th)
+        p0 = self._p0(q)
+        if self.ctype == "VE":
+            pu, pv = p0[:, 0] + c, p0[:, 1] + d
+            xy = np.stack([q[:, 0] + cos * pu - sin * pv, q[:, 1] + sin * pu + cos * pv], 1)
+            return xy @ n - b
+        dy, dz = c - q[:, 0], d - q[:, 1]
+        local = np.stack([cos * dy + sin * dz, -sin * dy + cos * dz], 1) - p0
+        return local @ n - b
+
+    def jacobian(self, x: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """d residual / d (c, d, alpha, b), (N, 4)."""
+        c, d, a, b = x
+        n = np.array([np.cos(a), np.sin(a)])
+        nperp = np.array([-np.sin(a), np.cos(a)])
+        th = q[:, 2]
+        cos, sin = np.cos(th), np.sin(th)
+        p0 = self._p0(q)
+        jac = np.empty((len(q), 4))
+        jac[:, 3] = -1.0
+        if self.ctype == "VE":
+            pu, pv = p0[:, 0] + c, p0[:, 1] + d
+            xy = np.stack([q[:, 0] + cos * pu - sin * pv, q[:, 1] + sin * pu + cos * pv], 1)
+            jac[:, 0] = n[0] * cos + n[1] * sin  # n . R e_u
+            jac[:, 1] = -n[0] * sin + n[1] * cos  # n . R e_v
+            jac[:, 2] = xy @ nperp
+            return jac
+        dy, dz = c - q[:, 0], d - q[:, 1]
+        local = np.stack([cos * dy + sin * dz, -sin * dy + cos * dz], 1) - p0
+        jac[:, 0] = cos * n[0] - sin * n[1]  # (R n)_y
+        jac[:, 1] = sin * n[0] + cos * n[1]  # (R n)_z
+        jac[:, 2] = local @ nperp
+        return jac
+
+    def grid_guess(self, q: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For each normal angle, the linear least-squares (c, d, b) and its cost.
+
+        Returns (x (G, 4), cost (G,)).
+        """
+        th = q[:, 2]
+        p0 = self._p0(q)
+        a = alphas[:, None]
+        if self.ctype == "VE":
+            # phi = n.t + n.R p0 + c cos(alpha - th) + d sin(alpha - th) - b
+            cu, cv = np.cos(a - th), np.sin(a - th)
+            known = np.cos(a) * q[:, 0] + np.sin(a) * q[:, 1] + cu * p0[:, 0] + cv * p0[:, 1]
+        else:
+            # phi = c cos(th + alpha) + d sin(th + alpha) - (R n).t - n.p0 - b
+            cu, cv = np.cos(th + a), np.sin(th + a)
+            known = -(cu * q[:, 0] + cv * q[:, 1]) - (np.cos(a) * p0[:, 0] + np.sin(a) * p0[:, 1])
+        design = np.stack([cu, cv, -np.ones_like(cu)], -1)  # (G, N, 3)
+        ata = np.einsum("gni,gnj->gij", design, design)
+        aty = np.einsum("gni,gn->gi", design, -known)
+        sol = np.einsum("gij,gj->gi", np.linalg.pinv(ata, rcond=1e-10), aty)
+        res = np.einsum("gni,gi->gn", design, sol) + known
+        cost = np.einsum("gn,gn->g", res, res)
+        x = np.column_stack([sol[:, 0], sol[:, 1], alphas, sol[:, 2]])
+        return x, cost
+
+
+def nominal_normal(contact: PrimitiveContact, task: TaskGeometry) -> np.ndarray:
+    """The nominal (CAD) edge normal, only used to orient a fitted normal (phi > 0 is free)."""
+    par = contact.truth_params(task)
+    return np.array([par["e"], par["f"]])
+
+
+def _orient(x: np.ndarray, nominal: np.ndarray) -> np.ndarray:
+    x = x.copy()
+    x[2] = np.mod(x[2], 2 * np.pi)
+    if np.array([np.cos(x[2]), np.sin(x[2])]) @ nominal < 0:
+        x[2] = np.mod(x[2] + np.pi, 2 * np.pi)
+        x[3] = -x[3]
+    if x[2] > np.pi:
+        x[2] -= 2 * np.pi
+    return x
+
+
+def statistics(model: SurfaceModel, x: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """RMSE [m], standard errors of x, and the condition number of the column-scaled Jacobian."""
+    r = model.residual(x, q)
+    jac = model.jacobian(x, q)
+    n, p = jac.shape
+    dof = max(n - p, 1)
+    s2 = float(r @ r) / dof
+    cov = s2 * np.linalg.pinv(jac.T @ jac, rcond=1e-15)
+    se = np.sqrt(np.clip(np.diag(cov), 0, None))
+    scale = np.linalg.norm(jac, axis=0)
+    sv = np.linalg.svd(jac / np.where(scale > 0, scale, 1.0), compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
+    return float(np.sqrt(np.mean(r * r))), se, cond
+
+
+def judge(se: np.ndarray, n_points: int, settings: FitSettings) -> tuple[bool, str]:
+    """Whether a surface is identified, and why not."""
+    if n_points < settings.min_points:
+        return False, f"only {n_points} points (< {settings.min_points})"
+    reasons = []
+    if max(se[0], se[1]) > settings.max_vertex_se:
+        reasons.append(f"vertex uncertain (3 SE = {3e3 * max(se[0], se[1]):.1f} mm)")
+    if se[2] > settings.max_angle_se:
+        reasons.append(f"normal uncertain (3 SE = {3 * np.rad2deg(se[2]):.2f} deg)")
+    if se[3] > settings.max_offset_se:
+        reasons.append(f"offset uncertain (3 SE = {3e3 * se[3]:.1f} mm)")
+    return (not reasons), "; ".join(reasons) if reasons else "ok"
+
+
+def fit_surface(data: SurfaceData, task: TaskGeometry, settings: FitSettings | None = None) -> SurfaceFit:
+    """Fit one primitive C-surface to its points (independent fit)."""
+    cfg = settings or FitSettings()
+    c = data.contact
+    model = SurfaceModel(c.type, c.part, task)
+    nominal = nominal_normal(c, task)
+    q = data.q
+    if len(q) < max(cfg.min_points, 5):
+        par = c.truth_params(task)  # the nominal (config) geometry, marked as not identified
+        x = np.array([par["c"], par["d"], np.arctan2(par["f"], par["e"]), par["b"]])
+        log.warning("surface %s: only %d points, not fitted (nominal kept, marked unidentified)", c.label, len(q))
+        return SurfaceFit(c, x, np.full(4, np.inf), float("nan"), len(q), data.states, data.demos, False,
+                          f"only {len(q)} points (< {cfg.min_points})", float("inf"))
+    alphas = np.linspace(0.0, np.pi, cfg.grid, endpoint=False)
+    xs, cost = model.grid_guess(q, alphas)
+    # local minima on the circular grid (period pi: alpha and alpha + pi are the same line)
+    left, right = np.roll(cost, 1), np.roll(cost, -1)
+    minima = np.flatnonzero((cost <= left) & (cost <= right))
+    starts = minima[np.argsort(cost[minima])][: cfg.starts] if len(minima) else [int(np.argmin(cost))]
+    loss = "soft_l1" if cfg.robust else "linear"
+    best = None
+    for i in starts:
+        sol = least_squares(model.residual, xs[i], jac=model.jacobian, args=(q,), loss=loss,
+                            f_scale=2 * cfg.noise, method="trf", x_scale=np.array([0.01, 0.01, 0.1, 0.01]))
+        if best is None or sol.cost < best.cost:
+            best = sol
+    x = _orient(best.x, nominal)
+    rmse, se, cond = statistics(model, x, q)
+    ok, reason = judge(se, len(q), cfg)
+    if not ok:
+        log.warning("surface %s: not identified: %s", c.label, reason)
+    return SurfaceFit(c, x, se, rmse, len(q), data.states, data.demos, ok, reason, cond)
+
+
+def fit_independent(datasets: dict[str, SurfaceData], task: TaskGeometry,
+                    settings: FitSettings | None = None) -> dict[str, SurfaceFit]:
+    return {label: fit_surface(sd, task, settings) for label, sd in datasets.items()}
+
+
+# --- joint fit: shared physical features --------------------------------------------------------
+
+
+def surface_features(contact: PrimitiveContact) -> tuple[tuple, tuple]:
+    """The two physical features a primitive surface is made of: its vertex and its edge line.
+
+    VE: the part's vertex (part frame) and the support's edge line (task frame);
+    EV: the support's vertex (task frame) and the part's edge line (part frame).
+    Surfaces naming the same feature share its parameters in the joint fit.
+    """
+    if contact.type == "VE":
+        return ("vertex", contact.part, contact.vertex), ("line", contact.support, contact.edge)
+    return ("vertex", contact.support, contact.vertex), ("line", contact.part, contact.edge)
+
+
+def fit_joint(datasets: dict[str, SurfaceData], task: TaskGeometry, independent: dict[str, SurfaceFit],
+              settings: FitSettings | None = None) -> dict[str, SurfaceFit]:
+    """Fit all surfaces together, each physical vertex and edge line being one set of
+    parameters across every surface that involves it.
+
+    Starts from the independent fits (each feature from the surface that determines it
+    best); surfaces with too few points stay as they were.
+    """
+    cfg = settings or FitSettings()
+    usable = [k for k, f in independent.items() if f.n_points >= max(cfg.min_points, 5)]
+    if not usable:
+        return {k: f for k, f in independent.items()}
+    # feature layout and start values
+    slots: dict[tuple, int] = {}
+    start: list[float] = []
+    best_se: dict[tuple, float] = {}
+    for k in usable:
+        f = independent[k]
+        fv, fl = surface_features(f.contact)
+        for feat, vals, se in ((fv, f.x[:2], max(f.se[0], f.se[1])), (fl, f.x[2:], f.se[2])):
+            se = se if np.isfinite(se) else np.inf
+            if feat not in slots:
+                slots[feat] = len(start)
+                start += list(vals)
+                best_se[feat] = se
+            elif se < best_se[feat]:
+                start[slots[feat]:slots[feat] + 2] = list(vals)
+                best_se[feat] = se
+    x0 = np.array(start)
+    models = {k: SurfaceModel(independent[k].contact.type, independent[k].contact.part, task) for k in usable}
+    cols = {}
+    for k in usable:
+        fv, fl = surface_features(independent[k].contact)
+        cols[k] = np.r_[slots[fv], slots[fv] + 1, slots[fl], slots[fl] + 1]
+    rows, r0 = {}, 0
+    for k in usable:
+        rows[k] = slice(r0, r0 + datasets[k].n_points)
+        r0 += datasets[k].n_points
+
+    def residual(x):
+        return np.concatenate([models[k].residual(x[cols[k]], datasets[k].q) for k in usable])
+
+    def jacobian(x):
+        jac = np.zeros((r0, len(x)))
+        for k in usable:
+            jac[rows[k], cols[k]] = models[k].jacobian(x[cols[k]], datasets[k].q)
+        return jac
+
+    x_scale = np.tile([0.01, 0.01], len(x0) // 2)
+    for feat, i in slots.items():
+        if feat[0] == "line":
+            x_scale[i:i + 2] = [0.1, 0.01]
+    sol = least_squares(residual, x0, jac=jacobian, loss="soft_l1" if cfg.robust else "linear",
+                        f_scale=2 * cfg.noise, method="trf", x_scale=x_scale)
+    x = sol.x
+    jac = jacobian(x)
+    r = residual(x)
+    dof = max(len(r) - len(x), 1)
+    cov = float(r @ r) / dof * np.linalg.pinv(jac.T @ jac, rcond=1e-15)
+    se_all = np.sqrt(np.clip(np.diag(cov), 0, None))
+    out = dict(independent)
+    for k in usable:
+        f = independent[k]
+        xi = _orient(x[cols[k]], nominal_normal(f.contact, task))
+        ri = models[k].residual(xi, datasets[k].q)
+        se = se_all[cols[k]]
+        ok, reason = judge(se, f.n_points, cfg)
+        sub = jac[rows[k]][:, cols[k]]
+        scale = np.linalg.norm(sub, axis=0)
+        sv = np.linalg.svd(sub / np.where(scale > 0, scale, 1.0), compute_uv=False)
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
+        out[k] = SurfaceFit(f.contact, xi, se, float(np.sqrt(np.mean(ri * ri))), f.n_points, f.states, f.demos, ok,
+                            reason, cond, method="joint",
+                            extra={"shared_with": sorted(j for j in usable if j != k and
+                                                         set(surface_features(independent[j].contact))
+                                                         & set(surface_features(f.contact)))})
+    return out
