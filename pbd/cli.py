@@ -23,6 +23,8 @@ log = logging.getLogger("pbd")
 EXAMPLES = {
     "simulate": "example:\n  pbd simulate --task config/tasks/spindle.toml --demos 6 --seed 0 --out demos/",
     "validate": "examples:\n  pbd validate demos/\n  pbd validate demos/demo1.csv --task config/tasks/spindle.toml",
+    "fit": "examples:\n  pbd fit demos/ --out model.json --report model.md\n"
+           "  pbd fit demos/demo1.csv demos/demo2.csv --out model.json --segmentation auto",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -155,6 +157,49 @@ def cmd_validate(args) -> int:
     return 0
 
 
+# --- fit -------------------------------------------------------------------------------------------
+
+
+def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Path | None):
+    from pbd.learn.model import write_model
+    from pbd.learn.pipeline import learn
+    from pbd.learn.report import markdown, terminal_table
+
+    n = len(demos)
+    done = []
+
+    def progress(msg):
+        if msg.startswith("segmented"):
+            done.append(msg)
+            _progress(len(done), n, msg)
+
+    res = learn(task, demos, segmentation, joint, progress=progress)
+    write_model(res, out)
+    if report is not None:
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text(markdown(res))
+    return res, terminal_table(res)
+
+
+def cmd_fit(args) -> int:
+    task = _task(args.task)
+    demos, bad = validate_paths(args.demos, task)
+    if bad:
+        for line in bad:
+            print(line, file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
+    res, table = fit_demos(task, demos, args.segmentation, not args.independent, Path(args.out), report)
+    _say(table)
+    unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
+    _say(f"fitted {len(res.fits)} primitive C-surfaces from {len(demos)} demonstrations in "
+         f"{time.perf_counter() - t0:.1f} s; {len(unidentified)} not identified (later stages fall back to "
+         f"the demonstrated path there)")
+    _say(f"model -> {args.out}; report -> {report}")
+    return 0
+
+
 # --- run -------------------------------------------------------------------------------------------
 
 
@@ -221,6 +266,18 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("paths", nargs="+", help="demonstration files (.csv/.json/stem) or directories")
     v.add_argument("--task", help="task TOML (default: the embedded reference task)")
     v.set_defaults(func=cmd_validate)
+
+    f = sub.add_parser("fit", help="learn the C-surfaces from demonstrations", epilog=EXAMPLES["fit"],
+                       formatter_class=fmt)
+    f.add_argument("demos", nargs="+", help="demonstration files or directories")
+    f.add_argument("--out", required=True, help="model file to write (pbd-model/1 JSON)")
+    f.add_argument("--task", help="task TOML: the nominal geometry (default: the embedded reference task)")
+    f.add_argument("--segmentation", choices=["refined", "labels", "auto"], default="refined",
+                   help="refined: operator labels moved to the force signal (default); labels: as given; "
+                        "auto: no labels, nominal geometry and force")
+    f.add_argument("--independent", action="store_true", help="report independent per-surface fits, not the joint fit")
+    f.add_argument("--report", help="Markdown report (default: next to --out, .md)")
+    f.set_defaults(func=cmd_fit)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

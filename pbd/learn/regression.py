@@ -45,6 +45,9 @@ class FitSettings:
     max_vertex_se [m], max_angle_se [rad], max_offset_se [m]: a surface is identified when
     three standard errors stay within 2 mm, 1 degree and 2 mm
     grid: number of normal angles in the initial-guess grid; starts: local minima refined
+    outlier: residuals beyond this many noise levels (or robust sigmas, if larger) are
+    points that do not belong to the surface (a mislabelled sample, a tracker glitch): they
+    are dropped before the final least-squares fit and counted
     """
 
     noise: float = 5e-4
@@ -55,6 +58,7 @@ class FitSettings:
     max_offset_se: float = 2e-3 / 3
     grid: int = 180
     starts: int = 3
+    outlier: float = 4.0
 
 
 @dataclass
@@ -77,7 +81,13 @@ class SurfaceFit:
     reason: str
     condition: float
     method: str = "independent"
+    inliers: np.ndarray | None = None
+    position_se: float = float("inf")
     extra: dict = field(default_factory=dict)
+
+    @property
+    def n_outliers(self) -> int:
+        return 0 if self.inliers is None else int(self.n_points - np.count_nonzero(self.inliers))
 
     @property
     def params(self) -> dict[str, float]:
@@ -189,8 +199,21 @@ def _orient(x: np.ndarray, nominal: np.ndarray) -> np.ndarray:
     return x
 
 
-def statistics(model: SurfaceModel, x: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray, float]:
-    """RMSE [m], standard errors of x, and the condition number of the column-scaled Jacobian."""
+def _condition(jac: np.ndarray) -> float:
+    scale = np.linalg.norm(jac, axis=0)
+    sv = np.linalg.svd(jac / np.where(scale > 0, scale, 1.0), compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
+
+
+def position_uncertainty(jac: np.ndarray, cov: np.ndarray) -> float:
+    """Largest standard error [m] of the surface's position (phi) over the data points: how
+    well the surface is known where it was demonstrated."""
+    return float(np.sqrt(np.max(np.einsum("ni,ij,nj->n", jac, cov, jac), initial=0.0)))
+
+
+def statistics(model: SurfaceModel, x: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray, float, float]:
+    """RMSE [m], standard errors of x, condition number of the column-scaled Jacobian, and
+    the position uncertainty [m]."""
     r = model.residual(x, q)
     jac = model.jacobian(x, q)
     n, p = jac.shape
@@ -198,10 +221,13 @@ def statistics(model: SurfaceModel, x: np.ndarray, q: np.ndarray) -> tuple[float
     s2 = float(r @ r) / dof
     cov = s2 * np.linalg.pinv(jac.T @ jac, rcond=1e-15)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
-    scale = np.linalg.norm(jac, axis=0)
-    sv = np.linalg.svd(jac / np.where(scale > 0, scale, 1.0), compute_uv=False)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
-    return float(np.sqrt(np.mean(r * r))), se, cond
+    return float(np.sqrt(np.mean(r * r))), se, _condition(jac), position_uncertainty(jac, cov)
+
+
+def inlier_mask(r: np.ndarray, settings: FitSettings) -> np.ndarray:
+    """Points whose residual is within the outlier threshold."""
+    mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    return np.abs(r) <= settings.outlier * max(settings.noise, mad)
 
 
 def judge(se: np.ndarray, n_points: int, settings: FitSettings) -> tuple[bool, str]:
@@ -244,12 +270,17 @@ def fit_surface(data: SurfaceData, task: TaskGeometry, settings: FitSettings | N
                             f_scale=2 * cfg.noise, method="trf", x_scale=np.array([0.01, 0.01, 0.1, 0.01]))
         if best is None or sol.cost < best.cost:
             best = sol
+    keep = inlier_mask(model.residual(best.x, q), cfg)
+    if keep.sum() >= max(cfg.min_points, 5) and not keep.all():
+        best = least_squares(model.residual, best.x, jac=model.jacobian, args=(q[keep],), method="lm",
+                             x_scale=np.array([0.01, 0.01, 0.1, 0.01]))
     x = _orient(best.x, nominal)
-    rmse, se, cond = statistics(model, x, q)
-    ok, reason = judge(se, len(q), cfg)
+    rmse, se, cond, pos = statistics(model, x, q[keep])
+    ok, reason = judge(se, int(keep.sum()), cfg)
     if not ok:
-        log.warning("surface %s: not identified: %s", c.label, reason)
-    return SurfaceFit(c, x, se, rmse, len(q), data.states, data.demos, ok, reason, cond)
+        log.info("surface %s (independent fit): not identified: %s", c.label, reason)
+    return SurfaceFit(c, x, se, rmse, len(q), data.states, data.demos, ok, reason, cond, inliers=keep,
+                      position_se=pos)
 
 
 def fit_independent(datasets: dict[str, SurfaceData], task: TaskGeometry,
@@ -306,27 +337,39 @@ def fit_joint(datasets: dict[str, SurfaceData], task: TaskGeometry, independent:
     for k in usable:
         fv, fl = surface_features(independent[k].contact)
         cols[k] = np.r_[slots[fv], slots[fv] + 1, slots[fl], slots[fl] + 1]
-    rows, r0 = {}, 0
-    for k in usable:
-        rows[k] = slice(r0, r0 + datasets[k].n_points)
-        r0 += datasets[k].n_points
-
-    def residual(x):
-        return np.concatenate([models[k].residual(x[cols[k]], datasets[k].q) for k in usable])
-
-    def jacobian(x):
-        jac = np.zeros((r0, len(x)))
-        for k in usable:
-            jac[rows[k], cols[k]] = models[k].jacobian(x[cols[k]], datasets[k].q)
-        return jac
-
+    keep = {k: independent[k].inliers if independent[k].inliers is not None
+            else np.ones(datasets[k].n_points, dtype=bool) for k in usable}
     x_scale = np.tile([0.01, 0.01], len(x0) // 2)
     for feat, i in slots.items():
         if feat[0] == "line":
             x_scale[i:i + 2] = [0.1, 0.01]
-    sol = least_squares(residual, x0, jac=jacobian, loss="soft_l1" if cfg.robust else "linear",
-                        f_scale=2 * cfg.noise, method="trf", x_scale=x_scale)
-    x = sol.x
+    x = x0
+    for attempt in range(3):
+        # outliers were removed by the independent fits: plain least squares (Levenberg-
+        # Marquardt); then again without the outliers the joint surfaces show
+        pts = {k: datasets[k].q[keep[k]] for k in usable}
+        rows, r0 = {}, 0
+        for k in usable:
+            rows[k] = slice(r0, r0 + len(pts[k]))
+            r0 += len(pts[k])
+
+        def residual(x, pts=pts):
+            return np.concatenate([models[k].residual(x[cols[k]], pts[k]) for k in usable])
+
+        def jacobian(x, pts=pts, rows=rows, r0=r0):
+            jac = np.zeros((r0, len(x)))
+            for k in usable:
+                jac[rows[k], cols[k]] = models[k].jacobian(x[cols[k]], pts[k])
+            return jac
+
+        x = least_squares(residual, x, jac=jacobian, method="lm", x_scale=x_scale).x
+        if attempt == 2:
+            break
+        new_keep = {k: inlier_mask(models[k].residual(x[cols[k]], datasets[k].q), cfg) for k in usable}
+        new_keep = {k: v if v.sum() >= max(cfg.min_points, 5) else keep[k] for k, v in new_keep.items()}
+        if all(np.array_equal(new_keep[k], keep[k]) for k in usable):
+            break
+        keep = new_keep
     jac = jacobian(x)
     r = residual(x)
     dof = max(len(r) - len(x), 1)
@@ -336,15 +379,13 @@ def fit_joint(datasets: dict[str, SurfaceData], task: TaskGeometry, independent:
     for k in usable:
         f = independent[k]
         xi = _orient(x[cols[k]], nominal_normal(f.contact, task))
-        ri = models[k].residual(xi, datasets[k].q)
+        ri = models[k].residual(xi, pts[k])
         se = se_all[cols[k]]
-        ok, reason = judge(se, f.n_points, cfg)
+        ok, reason = judge(se, len(pts[k]), cfg)
         sub = jac[rows[k]][:, cols[k]]
-        scale = np.linalg.norm(sub, axis=0)
-        sv = np.linalg.svd(sub / np.where(scale > 0, scale, 1.0), compute_uv=False)
-        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
+        pos = position_uncertainty(sub, cov[np.ix_(cols[k], cols[k])])
         out[k] = SurfaceFit(f.contact, xi, se, float(np.sqrt(np.mean(ri * ri))), f.n_points, f.states, f.demos, ok,
-                            reason, cond, method="joint",
+                            reason, _condition(sub), method="joint", inliers=keep[k], position_se=pos,
                             extra={"shared_with": sorted(j for j in usable if j != k and
                                                          set(surface_features(independent[j].contact))
                                                          & set(surface_features(f.contact)))})

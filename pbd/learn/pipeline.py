@@ -1,0 +1,121 @@
+"""Learning a C-space model from demonstrations: segmentation, data sets, regression.
+
+:func:`learn` is what ``pbd fit`` runs. Ground truth, where the demonstrations carry it, is
+used only by :func:`evaluate` to report errors, never by :func:`learn`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from pbd.errors import InputError
+from pbd.io.demo import Demonstration
+from pbd.learn.datasets import DataSets, build_datasets
+from pbd.learn.evaluation import parameter_errors, truth_task
+from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent, fit_joint
+from pbd.learn.segmentation import boundary_errors, labelling_accuracy, refine_labels
+from pbd.task.geometry import TaskGeometry
+
+log = logging.getLogger(__name__)
+
+SEGMENTATIONS = ("refined", "labels", "auto")
+
+
+@dataclass
+class LearnResult:
+    """labels: demo -> per-sample formation labels used; fits: the reported fits (joint by
+    default); independent: the per-surface fits, for comparison."""
+
+    task: TaskGeometry
+    segmentation: str
+    labels: dict[str, list[str]]
+    datasets: DataSets
+    independent: dict[str, SurfaceFit]
+    fits: dict[str, SurfaceFit]
+    method: str
+    evaluation: dict = field(default_factory=dict)
+
+
+def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
+            progress: Callable[[str], None] | None = None) -> dict[str, list[str]]:
+    """Per-sample formation labels of each demonstration.
+
+    mode: "refined" (operator labels, changes moved to the force signal), "labels" (operator
+    labels as they are) or "auto" (no labels: nominal geometry and force).
+    """
+    if mode not in SEGMENTATIONS:
+        raise InputError(f"segmentation must be one of {', '.join(SEGMENTATIONS)}, got {mode!r}")
+    out = {}
+    for d in demos:
+        if mode in ("refined", "labels") and (d.label is None or not any(d.label)):
+            raise InputError(f"{d.name}: no 'label' column: use --segmentation auto")
+        if mode == "labels":
+            out[d.name] = list(d.label)
+        elif mode == "refined":
+            out[d.name] = refine_labels(d, task)
+        else:
+            from pbd.learn.autolabel import auto_labels
+
+            out[d.name] = auto_labels(d, task)
+        if progress:
+            progress(f"segmented {d.name}")
+    return out
+
+
+def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "refined", joint: bool = True,
+          settings: FitSettings | None = None, progress: Callable[[str], None] | None = None) -> LearnResult:
+    """Segment, collect data sets and fit every primitive C-surface the demonstrations touch."""
+    if not demos:
+        raise InputError("no demonstrations to learn from")
+    names = [d.name for d in demos]
+    if len(set(names)) != len(names):
+        raise InputError(f"two demonstrations share a name: {sorted(n for n in names if names.count(n) > 1)[0]}")
+    labels = segment(task, demos, segmentation, progress)
+    ds = build_datasets(task, demos, labels)
+    indep = fit_independent(ds.surfaces, task, settings)
+    if progress:
+        progress(f"fitted {len(indep)} surfaces independently")
+    fits = fit_joint(ds.surfaces, task, indep, settings) if joint else indep
+    if progress and joint:
+        progress("joint fit done")
+    for f in fits.values():
+        if not f.identified:
+            log.warning("surface %s is not identified (%s): later stages use the demonstrated path there",
+                        f.contact.label, f.reason)
+    res = LearnResult(task, segmentation, labels, ds, indep, fits, "joint" if joint else "independent")
+    res.evaluation = evaluate(res, demos)
+    return res
+
+
+def evaluate(res: LearnResult, demos: list[Demonstration]) -> dict:
+    """Errors against ground truth, where the demonstrations carry it (else empty)."""
+    truth_demos = [d for d in demos if d.true_state is not None]
+    out: dict = {}
+    if truth_demos:
+        errs = np.concatenate([boundary_errors(res.labels[d.name], d.true_state) for d in truth_demos])
+        raw = [d for d in truth_demos if d.label is not None and any(d.label)]
+        out["segmentation"] = {
+            "mode": res.segmentation,
+            "boundaries": int(len(errs)),
+            "within_2_samples": float(np.mean(errs <= 2)) if len(errs) else float("nan"),
+            "median_error_samples": float(np.median(errs)) if len(errs) else float("nan"),
+            "sample_accuracy": float(np.mean(np.concatenate(
+                [np.array(res.labels[d.name]) == np.array(d.true_state) for d in truth_demos]))),
+            "operator_sample_accuracy": float(np.mean([labelling_accuracy(d.label, d.true_state) for d in raw]))
+            if raw else float("nan"),
+        }
+    geo = next((truth_task(res.task, d) for d in demos if d.truth_geometry), None)
+    if geo is not None:
+        surf = {}
+        for label, f in res.fits.items():
+            truth = f.contact.truth_params(geo)
+            v, a, b = parameter_errors(f.x, truth)
+            vi, ai, bi = parameter_errors(res.independent[label].x, truth)
+            surf[label] = {"truth": truth, "vertex_error": v, "normal_error": a, "offset_error": b,
+                           "independent": {"vertex_error": vi, "normal_error": ai, "offset_error": bi}}
+        out["surfaces"] = surf
+    return out

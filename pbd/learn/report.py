@@ -1,0 +1,89 @@
+"""The regression report, in the spirit of the paper's Table 1: per primitive C-surface its
+contact, estimated (b, c, d, e, f), truth where known, errors, RMSE, data count, the
+formations that contributed and whether the data identify it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pbd.learn.pipeline import LearnResult
+
+
+def _rows(res: LearnResult) -> list[dict]:
+    ev = res.evaluation.get("surfaces", {})
+    rows = []
+    for i, (label, f) in enumerate(res.fits.items(), 1):
+        p = f.params
+        e = ev.get(label)
+        rows.append({
+            "id": f"c{i}", "contact": label, "type": f"{f.contact.type} {f.contact.part}",
+            "est": p, "truth": e["truth"] if e else None,
+            "dv": e["vertex_error"] * 1e3 if e else None, "dn": np.rad2deg(e["normal_error"]) if e else None,
+            "db": e["offset_error"] * 1e3 if e else None,
+            "dv_ind": e["independent"]["vertex_error"] * 1e3 if e else None,
+            "rmse": f.rmse * 1e3, "n": f.n_points, "out": f.n_outliers, "demos": len(f.demos),
+            "states": len(f.states), "ok": f.identified, "reason": f.reason, "pos": f.position_se * 1e3,
+        })
+    return rows
+
+
+def _f(x, fmt):
+    return "-" if x is None or not np.isfinite(x) else format(x, fmt)
+
+
+def summary_lines(res: LearnResult) -> list[str]:
+    out = []
+    seg = res.evaluation.get("segmentation")
+    if seg:
+        out.append(f"segmentation ({seg['mode']}): {seg['boundaries']} boundaries, "
+                   f"{100 * seg['within_2_samples']:.1f} % within 2 samples of truth, "
+                   f"median error {seg['median_error_samples']:.0f} samples; per-sample accuracy "
+                   f"{100 * seg['sample_accuracy']:.1f} % (operator labels as given: "
+                   f"{100 * seg['operator_sample_accuracy']:.1f} %)")
+    ev = res.evaluation.get("surfaces")
+    if ev:
+        jv = np.array([e["vertex_error"] for e in ev.values()]) * 1e3
+        iv = np.array([e["independent"]["vertex_error"] for e in ev.values()]) * 1e3
+        bad = [k for k in ev if not res.independent[k].identified]
+        out.append(f"vertex error median: joint {np.median(jv):.2f} mm, independent {np.median(iv):.2f} mm "
+                   f"({len(ev)} surfaces); on the {len(bad)} the independent fits leave unidentified: joint "
+                   f"{np.median([ev[k]['vertex_error'] for k in bad]) * 1e3 if bad else float('nan'):.2f} mm, "
+                   f"independent {np.median([ev[k]['independent']['vertex_error'] for k in bad]) * 1e3 if bad else float('nan'):.2f} mm")
+        confident = [k for k, f in res.fits.items() if f.identified]
+        worst = max((ev[k]["vertex_error"] for k in confident), default=float("nan")) * 1e3
+        out.append(f"identified surfaces: {len(confident)} of {len(res.fits)}; largest vertex error among them "
+                   f"{worst:.2f} mm")
+    return out
+
+
+def terminal_table(res: LearnResult) -> str:
+    head = (f"{'id':>4} {'contact':22s} {'type':8s} {'b':>8s} {'c':>8s} {'d':>8s} {'e':>7s} {'f':>7s} "
+            f"{'dv[mm]':>7s} {'dn[deg]':>7s} {'db[mm]':>7s} {'rmse':>6s} {'N':>5s} {'demos':>5s} {'id?':>4s}")
+    lines = [head, "-" * len(head)]
+    for r in _rows(res):
+        p = r["est"]
+        lines.append(f"{r['id']:>4} {r['contact']:22s} {r['type']:8s} {p['b']:8.4f} {p['c']:8.4f} {p['d']:8.4f} "
+                     f"{p['e']:7.4f} {p['f']:7.4f} {_f(r['dv'], '7.2f')} {_f(r['dn'], '7.2f')} {_f(r['db'], '7.2f')} "
+                     f"{_f(r['rmse'], '6.3f')} {r['n']:5d} {r['demos']:5d} {'yes' if r['ok'] else 'no':>4s}")
+    return "\n".join(lines + [""] + summary_lines(res))
+
+
+def markdown(res: LearnResult) -> str:
+    out = [f"# C-space model of '{res.task.name}'", "",
+           f"Segmentation: {res.segmentation}; fit: {res.method}. Errors against the demonstrations' ground "
+           "truth (synthetic data only). `dv`: vertex error, `dn`: normal error, `db`: offset error, "
+           "`dv ind.`: vertex error of the independent per-surface fit, `pos. SE`: how well the surface is "
+           "known where it was touched.", "",
+           "| id | contact | type | b | c | d | e | f | truth (b, c, d, e, f) | dv [mm] | dn [deg] | db [mm] | "
+           "dv ind. [mm] | RMSE [mm] | N (outliers) | demos | formations | pos. SE [mm] | identified |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in _rows(res):
+        p, t = r["est"], r["truth"]
+        truth = "-" if t is None else ", ".join(f"{t[k]:.4f}" for k in "bcdef")
+        ident = "yes" if r["ok"] else f"no: {r['reason']}"
+        out.append(f"| {r['id']} | `{r['contact']}` | {r['type']} | {p['b']:.4f} | {p['c']:.4f} | {p['d']:.4f} | "
+                   f"{p['e']:.4f} | {p['f']:.4f} | {truth} | {_f(r['dv'], '.2f')} | {_f(r['dn'], '.2f')} | "
+                   f"{_f(r['db'], '.2f')} | {_f(r['dv_ind'], '.2f')} | {_f(r['rmse'], '.3f')} | {r['n']} ({r['out']}) | "
+                   f"{r['demos']} | {r['states']} | {_f(r['pos'], '.2f')} | {ident} |")
+    out += ["", "## Summary", ""] + [f"- {line}" for line in summary_lines(res)] + [""]
+    return "\n".join(out)
