@@ -118,6 +118,12 @@ class Evidence:
                 cost[i] += res * res
         return cost
 
+    def scaled_wrench(self, support: str) -> np.ndarray:
+        """(N, 3) wrench of a support in noise units (zeros where it has no sensor)."""
+        if support not in self.wrench:
+            return np.zeros((len(self.q), 3))
+        return self.wrench[support] / self.scale[support]
+
     def jump(self, support: str) -> np.ndarray:
         """(N,) size of the wrench step into each sample at a support, in noise units (0 at
         sample 0; 0 where the support has no sensor)."""

@@ -49,6 +49,10 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
     """
     if mode not in SEGMENTATIONS:
         raise InputError(f"segmentation must be one of {', '.join(SEGMENTATIONS)}, got {mode!r}")
+    if mode == "auto":
+        from pbd.learn.autolabel import auto_labels, calibrate
+
+        calibrated = calibrate(task, demos)  # the holder's placement, from all demonstrations at once
     out = {}
     for d in demos:
         if mode in ("refined", "labels") and (d.label is None or not any(d.label)):
@@ -58,9 +62,7 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
         elif mode == "refined":
             out[d.name] = refine_labels(d, task)
         else:
-            from pbd.learn.autolabel import auto_labels
-
-            out[d.name] = auto_labels(d, task)
+            out[d.name] = auto_labels(d, task, calibrated=calibrated)
         if progress:
             progress(f"segmented {d.name}")
     return out

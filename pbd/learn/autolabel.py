@@ -1,0 +1,203 @@
+"""Automatic labelling of contact formations, without the operator's labels.
+
+Input: the demonstration's tracked configurations and support wrenches, and a nominal
+geometry that may be off by millimetres and degrees (a CAD model of a holder mounted
+slightly wrong). Never reads ``true_*``.
+
+1. **Calibrate** each support's placement: while a support carries load, the spindle touches
+   it, so its signed clearance to the (moved) support polygon is zero. A rigid correction
+   (shift and turn about the support's centroid) is fitted to make it so, over all
+   demonstrations (scipy.optimize.least_squares).
+2. **Label** each sample: a support without load has no contact; a loaded one has the subset
+   of its near contacts (under the calibrated geometry) that best explains its wrench
+   (:mod:`pbd.learn.evidence`: friction cones, a least force per contact) with a small
+   penalty per contact.
+   A flat edge resting on a face has both its vertices touching however the load is shared
+   (the force cannot tell): the second vertex is added when it is within ``flat`` of the face.
+3. **Smooth**: states shorter than a few samples are merged into their neighbour (flicker).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.optimize import least_squares, nnls
+
+from pbd.io.demo import Demonstration
+from pbd.learn.evidence import Evidence, EvidenceSettings
+from pbd.task.clearance import polygon_pair
+from pbd.task.contacts import ContactCatalogue, formation_label
+from pbd.task.geometry import PARTS, Polygon, TaskGeometry, rotation
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AutoLabelSettings:
+    """load: wrench size (noise units) above which a support is loaded; near [m]: how far a
+    vertex may be from an edge to be a candidate contact; penalty: cost per contact in a
+    formation; flat [m]: distance within which the second vertex of an edge lying on a face
+    counts as touching too; options: candidate subsets kept per loaded support and sample;
+    min_run: shortest state kept [samples]; calibration_samples: loaded samples
+    used per support for calibration."""
+
+    load: float = 8.0
+    near: float = 2.0e-3
+    penalty: float = 4.0
+    flat: float = 0.9e-3
+    options: int = 1
+    min_run: int = 6
+    calibration_samples: int = 400
+    evidence: EvidenceSettings = EvidenceSettings(friction=0.0)
+
+
+def move_support(task: TaskGeometry, name: str, shift: np.ndarray, angle: float) -> TaskGeometry:
+    """The task with one support turned by angle [rad] about its centroid and shifted [m]."""
+    sup = task.support(name)
+    c = sup.polygon.centroid
+    verts = (sup.polygon.vertices - c) @ rotation(angle).T + c + np.asarray(shift)
+    moved = replace(sup, polygon=Polygon(verts))
+    return replace(task, supports=tuple(moved if s.name == name else s for s in task.supports))
+
+
+def mounted_wrong(task: TaskGeometry, rng: np.random.Generator, shift: float = 0.005,
+                  angle: float = np.deg2rad(2.0)) -> TaskGeometry:
+    """A nominal geometry as a slightly wrong CAD placement: each support shifted by up to
+    ``shift`` [m] and turned by up to ``angle`` [rad] (for tests and evaluation)."""
+    out = task
+    for s in task.supports:
+        d = rng.normal(size=2)
+        d *= rng.uniform(0.5, 1.0) * shift / np.linalg.norm(d)
+        out = move_support(out, s.name, d, rng.uniform(-1.0, 1.0) * angle)
+    return out
+
+
+def _spindle(task: TaskGeometry, q: np.ndarray) -> list[np.ndarray]:
+    return [task.part_vertices(q, p) for p in PARTS]
+
+
+def calibrate(task: TaskGeometry, demos: list[Demonstration], settings: AutoLabelSettings | None = None,
+              rng: np.random.Generator | None = None) -> TaskGeometry:
+    """Correct each support's placement so that the spindle touches it whenever it is loaded."""
+    cfg = settings or AutoLabelSettings()
+    rng = rng or np.random.default_rng(0)
+    out = task
+    for sup in task.supports:
+        qs = []
+        for d in demos:
+            ev = Evidence(task, d, cfg.evidence)
+            w = ev.scaled_wrench(sup.name)
+            loaded = np.linalg.norm(w, axis=1) > cfg.load
+            qs.append(d.q[loaded])
+        q = np.concatenate(qs) if qs else np.zeros((0, 4))
+        if len(q) < 10:
+            log.warning("support %s: too few loaded samples (%d) to calibrate its placement", sup.name, len(q))
+            continue
+        if len(q) > cfg.calibration_samples:
+            q = q[np.sort(rng.choice(len(q), cfg.calibration_samples, replace=False))]
+        parts = _spindle(task, q)
+        base = sup.polygon.vertices
+        c = sup.polygon.centroid
+
+        def residual(p):
+            verts = (base - c) @ rotation(p[2]).T + c + p[:2]
+            gaps = []
+            for pv in parts:
+                ov, dist, depth = polygon_pair(pv, verts)
+                gaps.append(np.where(ov, -depth, dist))
+            # the nearer part touches; a weak prior keeps unobserved directions at the nominal
+            return np.r_[np.min(gaps, axis=0), 0.02 * p[:2] / 0.005, 0.02 * p[2] / np.deg2rad(2.0) * 0.005]
+
+        sol = least_squares(residual, np.zeros(3), loss="soft_l1", f_scale=1e-3, diff_step=1e-4,
+                            x_scale=np.array([1e-3, 1e-3, 1e-2]))
+        log.info("support %s: placement corrected by (%.2f, %.2f) mm, %.2f deg", sup.name, 1e3 * sol.x[0],
+                 1e3 * sol.x[1], np.rad2deg(sol.x[2]))
+        out = move_support(out, sup.name, sol.x[:2], sol.x[2])
+    return out
+
+
+def _smooth(labels: list[str], min_run: int) -> list[str]:
+    out = list(labels)
+    changed = True
+    while changed:
+        changed = False
+        runs = []
+        start = 0
+        for k in range(1, len(out) + 1):
+            if k == len(out) or out[k] != out[start]:
+                runs.append((start, k))
+                start = k
+        for i, (a, b) in enumerate(runs):
+            if b - a < min_run and len(runs) > 1:
+                fill = out[runs[i - 1][0]] if i > 0 else out[runs[i + 1][0]]
+                out[a:b] = [fill] * (b - a)
+                changed = True
+                break
+    return out
+
+
+def _support_options(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, cols_s: np.ndarray, w_k: np.ndarray,
+                     k: int, scale: np.ndarray, cfg: AutoLabelSettings) -> list[tuple[float, tuple]]:
+    """The best few contact subsets of one loaded support at sample k, with their costs."""
+    near = cols_s[dist_k[cols_s] <= cfg.near]
+    if len(near) == 0:
+        near = cols_s[np.argsort(dist_k[cols_s])[:1]]
+    near = near[np.argsort(dist_k[near])[:5]]
+    options = []
+    for r in range(1, len(near) + 1):
+        for subset in itertools.combinations(near, r):
+            contacts = [cat.contacts[i] for i in subset]
+            cols = np.concatenate([ev._unit_wrenches(c, np.array([k]))[0][0] for c in contacts]) / scale
+            base = ev.cfg.min_force * 0.5 * (cols[0::2] + cols[1::2]).sum(axis=0)
+            _, res = nnls(cols.T, w_k - base)
+            geom = sum(min((dist_k[i] / ev.cfg.geometry_sigma) ** 2, ev.cfg.geometry_cap) for i in subset)
+            picked = list(contacts)
+            # a flat edge resting on a face touches with both its vertices, however the load
+            # is shared between them (the force cannot tell): complete such pairs by geometry
+            for i in near:
+                c = cat.contacts[i]
+                if c not in picked and dist_k[i] <= cfg.flat and any(
+                        o.type == c.type and o.part == c.part and o.edge == c.edge and o.support == c.support
+                        for o in picked):
+                    picked.append(c)
+            options.append((res * res + geom + cfg.penalty * r, tuple(sorted(picked))))
+    options.sort(key=lambda o: o[0])
+    out, seen = [], set()
+    for cost, picked in options:
+        if picked not in seen:
+            seen.add(picked)
+            out.append((cost, picked))
+        if len(out) == cfg.options:
+            break
+    return out
+
+
+def auto_labels(demo: Demonstration, task: TaskGeometry, settings: AutoLabelSettings | None = None,
+                calibrated: TaskGeometry | None = None) -> list[str]:
+    """Per-sample formation labels from the nominal geometry and the force signal."""
+    cfg = settings or AutoLabelSettings()
+    geo = calibrated if calibrated is not None else calibrate(task, [demo], cfg)
+    ev = Evidence(geo, demo, cfg.evidence)
+    cat = ContactCatalogue(geo)
+    dist = cat.segment_distances(demo.q)  # (N, n_contacts)
+    sup_of = np.array([c.support for c in cat.contacts])
+    chosen: list[list] = [[] for _ in range(len(demo.q))]
+    for s in geo.supports:
+        w = ev.scaled_wrench(s.name)
+        loaded = np.linalg.norm(w, axis=1) > cfg.load
+        cols_s = np.flatnonzero(sup_of == s.name)
+        scale = ev.scale.get(s.name, np.ones(3))
+        for k in np.flatnonzero(loaded):
+            chosen[k] += _support_options(ev, cat, dist[k], cols_s, w[k], k, scale, cfg)[0][1]
+    return _smooth([formation_label(c) for c in chosen], cfg.min_run)
+
+
+def auto_label_set(demos: list[Demonstration], task: TaskGeometry,
+                   settings: AutoLabelSettings | None = None) -> tuple[dict[str, list[str]], TaskGeometry]:
+    """Calibrate once on all demonstrations, then label each; returns (labels, calibrated task)."""
+    cfg = settings or AutoLabelSettings()
+    geo = calibrate(task, demos, cfg)
+    return {d.name: auto_labels(d, task, cfg, calibrated=geo) for d in demos}, geo
