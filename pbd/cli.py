@@ -174,6 +174,9 @@ def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Pa
             _progress(len(done), n, msg)
 
     res = learn(task, demos, segmentation, joint, progress=progress)
+    unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
+    if unidentified:
+        log.warning("%d surfaces not identified (the report says why): %s", len(unidentified), ", ".join(unidentified))
     write_model(res, out)
     if report is not None:
         report.parent.mkdir(parents=True, exist_ok=True)
@@ -209,6 +212,7 @@ def default_demos_dir() -> Path:
 
 def cmd_run(args) -> int:
     from pbd.io.demo import write_demo
+    from pbd.learn.report import summary_lines
     from pbd.sim.simulator import SimulatorConfig
 
     task = _task(None)
@@ -235,7 +239,13 @@ def cmd_run(args) -> int:
          f"{'identical to' if same else 'DIFFERENT from'} the embedded ones")
     _say("3. check:")
     ok = _print_checks(task, embedded)
-    _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/")
+    res, _ = fit_demos(task, embedded, "refined", True, out / "model.json", out / "model.md")
+    ident = sum(f.identified for f in res.fits.values())
+    _say(f"4. fit: {len(res.fits)} primitive C-surfaces ({ident} identified) -> {out / 'model.json'}, "
+         f"report {out / 'model.md'}")
+    for line in summary_lines(res):
+        _say(f"     {line}")
+    _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model in {out / 'model.json'}")
     return 0 if ok and same else 1
 
 

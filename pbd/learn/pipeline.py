@@ -86,8 +86,8 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
         progress("joint fit done")
     for f in fits.values():
         if not f.identified:
-            log.warning("surface %s is not identified (%s): later stages use the demonstrated path there",
-                        f.contact.label, f.reason)
+            log.info("surface %s is not identified (%s): later stages use the demonstrated path there",
+                     f.contact.label, f.reason)
     res = LearnResult(task, segmentation, labels, ds, indep, fits, "joint" if joint else "independent")
     res.evaluation = evaluate(res, demos)
     return res
