@@ -1,0 +1,70 @@
+"""Acceptance figures of the learning stage (issue 3), against ground truth.
+
+    python tools/eval_learning.py            # the embedded default (seed 0)
+    python tools/eval_learning.py --seed 1   # a fresh set simulated with another seed
+
+Prints: boundary timing of the refined labels, per-sample accuracy of automatic labelling
+from a nominal geometry mounted wrong (up to 5 mm, 2 degrees), the regression errors of
+identified surfaces, joint vs independent vertex errors, and RMSE against the noise level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+import numpy as np
+
+from pbd.cli import default_demos_dir, simulate_set
+from pbd.io.demo import read_demo
+from pbd.learn.autolabel import auto_label_set, mounted_wrong
+from pbd.learn.pipeline import learn
+from pbd.learn.segmentation import boundary_errors
+from pbd.sim.simulator import SimulatorConfig
+from pbd.task.geometry import load_default_task
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    logging.disable(logging.WARNING)
+    task = load_default_task()
+    if a.seed == 0:
+        demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
+    else:
+        demos = simulate_set(None, 6, a.seed, SimulatorConfig(), 2, progress=lambda *x: None)
+    res = learn(task, demos, "refined")
+    seg = res.evaluation["segmentation"]
+    raw = np.concatenate([boundary_errors(d.label, d.true_state) for d in demos])
+    print(f"seed {a.seed}: label refinement: {100 * seg['within_2_samples']:.1f} % of {seg['boundaries']} "
+          f"boundaries within 2 samples (operator labels: {100 * np.mean(raw <= 2):.1f} %); per-sample "
+          f"accuracy {100 * seg['sample_accuracy']:.1f} % (operator {100 * seg['operator_sample_accuracy']:.1f} %)")
+    nominal = mounted_wrong(task, np.random.default_rng(1000 + a.seed))
+    labels, _ = auto_label_set(demos, nominal)
+    acc = np.mean(np.concatenate([np.array(labels[d.name]) == np.array(d.true_state) for d in demos]))
+    print(f"seed {a.seed}: automatic labelling from a holder mounted wrong: {100 * acc:.1f} % of samples right")
+    ev = res.evaluation["surfaces"]
+    ident = [k for k, f in res.fits.items() if f.identified]
+    multi = [k for k in ident if len(res.fits[k].demos) >= 2]
+    for k in ident:
+        e = ev[k]
+        print(f"  identified {k:22s} demos {len(res.fits[k].demos)}: vertex {1e3 * e['vertex_error']:.2f} mm, "
+              f"normal {np.rad2deg(e['normal_error']):.2f} deg, offset {1e3 * e['offset_error']:.2f} mm")
+    worst = max((ev[k]["vertex_error"] for k in ident), default=float("nan"))
+    print(f"seed {a.seed}: {len(ident)} of {len(res.fits)} surfaces identified ({len(multi)} visited by >= 2 "
+          f"demonstrations); largest vertex error among identified {1e3 * worst:.2f} mm")
+    jv = np.array([e["vertex_error"] for e in ev.values()])
+    iv = np.array([e["independent"]["vertex_error"] for e in ev.values()])
+    poor = [k for k in ev if not res.independent[k].identified and res.fits[k].n_points >= 20]
+    print(f"seed {a.seed}: median vertex error joint {1e3 * np.median(jv):.2f} mm vs independent "
+          f"{1e3 * np.median(iv):.2f} mm; on {len(poor)} poorly identified (independently): joint "
+          f"{1e3 * np.median([ev[k]['vertex_error'] for k in poor]):.2f} mm vs independent "
+          f"{1e3 * np.median([ev[k]['independent']['vertex_error'] for k in poor]):.2f} mm")
+    rmse = [f.rmse for f in res.fits.values() if f.n_points >= 20]
+    print(f"seed {a.seed}: RMSE of fitted surfaces {1e3 * min(rmse):.3f} .. {1e3 * max(rmse):.3f} mm "
+          f"(1.5 x 0.5 mm tracker noise = 0.75 mm)")
+
+
+if __name__ == "__main__":
+    main()
