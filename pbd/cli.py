@@ -142,6 +142,10 @@ def validate_paths(paths, task) -> tuple[list, list[str]]:
     return good, bad
 
 
+def _print_rejections(bad: list[str]) -> None:
+    _print_rejections(bad)
+
+
 def cmd_validate(args) -> int:
     task = _task(args.task)
     good, bad = validate_paths(args.paths, task)
@@ -149,8 +153,7 @@ def cmd_validate(args) -> int:
         labelled = len({s for s in (d.label or []) if s})
         _say(f"ok  {d.name}: {len(d.t)} samples, {d.t[-1] - d.t[0]:.2f} s at {d.rate_hz:g} Hz, "
              f"{labelled} labelled states")
-    for line in bad:
-        print(line, file=sys.stderr)
+    _print_rejections(bad)
     if bad:
         _say(f"{len(bad)} of {len(good) + len(bad)} files rejected")
         return 2
@@ -188,8 +191,7 @@ def cmd_fit(args) -> int:
     task = _task(args.task)
     demos, bad = validate_paths(args.demos, task)
     if bad:
-        for line in bad:
-            print(line, file=sys.stderr)
+        _print_rejections(bad)
         return 2
     t0 = time.perf_counter()
     report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
@@ -221,8 +223,7 @@ def cmd_run(args) -> int:
     _say(f"pbd run: task '{task.name}' (embedded default)")
     embedded, bad = validate_paths([default_demos_dir()], task)
     if bad:
-        for line in bad:
-            print(line, file=sys.stderr)
+        _print_rejections(bad)
         return 2
     _say(f"1. validate: {len(embedded)} embedded demonstrations pass ({default_demos_dir()})")
     seed = int(embedded[0].seed or 0)
@@ -231,8 +232,7 @@ def cmd_run(args) -> int:
         write_demo(d, out / "demos")
     again, bad = validate_paths([out / "demos"], task)
     if bad:
-        for line in bad:
-            print(line, file=sys.stderr)
+        _print_rejections(bad)
         return 1
     same = all(np.allclose(a.true_q, b.true_q, atol=1e-7) for a, b in zip(again, embedded))
     _say(f"2. simulate: {len(demos)} demonstrations (seed {seed}) -> {out / 'demos'}/, "
