@@ -143,7 +143,8 @@ def validate_paths(paths, task) -> tuple[list, list[str]]:
 
 
 def _print_rejections(bad: list[str]) -> None:
-    _print_rejections(bad)
+    for line in bad:
+        print(line, file=sys.stderr)
 
 
 def cmd_validate(args) -> int:
