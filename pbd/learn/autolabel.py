@@ -102,7 +102,7 @@ def calibrate(task: TaskGeometry, demos: list[Demonstration], settings: AutoLabe
         base = sup.polygon.vertices
         c = sup.polygon.centroid
 
-        def residual(p):
+        def residual(p, base=base, c=c, parts=parts):
             verts = (base - c) @ rotation(p[2]).T + c + p[:2]
             gaps = []
             for pv in parts:

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 
 from pbd.io.demo import Demonstration
-from pbd.task.geometry import Body, Head, Polygon, Support, TaskGeometry
+from pbd.task.geometry import Body, Head, Polygon, TaskGeometry
 
 
 def truth_task(task: TaskGeometry, demo: Demonstration) -> TaskGeometry | None:

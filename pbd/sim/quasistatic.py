@@ -375,8 +375,3 @@ class QuasiStaticContact:
         touching = (lam > 1e-9) | (np.abs(phi) <= self.touch)
         contacts = [self.catalogue.contacts[i] for i in use[touching]]
         return ContactState(q, contacts, lam[touching], phi[touching])
-
-
-def spindle_points(task: TaskGeometry) -> dict[str, np.ndarray]:
-    """Vertices of each moving part in its own frame (for drawing and checks)."""
-    return {p: task.part_polygon(p).vertices for p in PARTS}

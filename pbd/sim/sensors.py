@@ -139,7 +139,7 @@ def operator_labels(t: np.ndarray, states: list[str], s: SensorModel, rng: np.ra
         return [FREE] * len(t)
     starts = [t[st] for st, _ in merged]
     shifted = [starts[0]]
-    for i, ts in enumerate(starts[1:], start=1):
+    for ts in starts[1:]:
         moved = ts + rng.uniform(-s.label_shift, s.label_shift)
         shifted.append(max(moved, shifted[-1] + 1.0 / 120.0))
     idx = np.searchsorted(np.array(shifted), t, side="right") - 1

@@ -23,7 +23,7 @@ from pbd.io.demo import Demonstration, truth_geometry
 from pbd.sim.features import task_features
 from pbd.sim.quasistatic import GripModel, QuasiStaticContact
 from pbd.sim.sensors import SensorModel, operator_labels, support_wrenches, tracker_readings
-from pbd.sim.strategies import STRATEGIES, strategy_plan
+from pbd.sim.strategies import strategy_plan
 from pbd.task.contacts import formation_label
 from pbd.task.geometry import TaskGeometry
 
@@ -104,7 +104,3 @@ def simulate_demo(task: TaskGeometry, index: int, seed: int, config: SimulatorCo
     )
     log.info("simulated %s (%s): %d samples, %.1f s", demo.name, plan.name, n, t[-1])
     return demo
-
-
-def strategy_names() -> list[str]:
-    return [s[0] for s in STRATEGIES]
