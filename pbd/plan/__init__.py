@@ -1,0 +1,1 @@
+"""Removing the teacher's noise: task-level state sequence and path-level denoising."""

@@ -1,0 +1,66 @@
+"""A C-surface of a contact formation: the intersection of its primitive C-surfaces, each
+given by fitted parameters (b, c, d, e, f), with closest-point projection in the task's
+C-space metric.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbd.task.contacts import PrimitiveContact, surface_gradient, surface_phi
+from pbd.task.geometry import TaskGeometry
+
+
+@dataclass(frozen=True)
+class CSurface:
+    """contacts and their parameters (dicts b, c, d, e, f); the empty set is free space."""
+
+    task: TaskGeometry
+    contacts: tuple[PrimitiveContact, ...]
+    params: tuple[dict, ...]
+
+    def phi(self, q: np.ndarray) -> np.ndarray:
+        """(N, m) signed distances [m] of configurations q (N, 4) from each primitive surface."""
+        q = np.atleast_2d(q)
+        if not self.contacts:
+            return np.zeros((len(q), 0))
+        return np.stack([surface_phi(c.type, c.part, p, q, self.task) for c, p in zip(self.contacts, self.params)],
+                        axis=1)
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """(N, m, 4) gradients of phi with respect to q."""
+        q = np.atleast_2d(q)
+        if not self.contacts:
+            return np.zeros((len(q), 0, 4))
+        return np.stack([surface_gradient(c.type, c.part, p, q, self.task)
+                         for c, p in zip(self.contacts, self.params)], axis=1)
+
+    def project(self, q: np.ndarray, iterations: int = 60, tol: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
+        """Closest points on the surface in the C-space metric, and whether each converged.
+
+        Minimises |W (x - q)| subject to phi(x) = 0 by Gauss-Newton on the linearised
+        constraints (minimum-norm steps, so redundant contacts are fine), until the points
+        stop moving. q: (N, 4).
+        """
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        x = q.copy()
+        if not self.contacts:
+            return x, np.ones(len(q), dtype=bool)
+        winv2 = 1.0 / self.task.metric_weights ** 2
+        for _ in range(iterations):
+            phi = self.phi(x)
+            jac = self.jacobian(x)
+            e = x - q
+            jw = jac * winv2[None, None, :]
+            a = np.einsum("nij,nkj->nik", jw, jac)
+            rhs = np.einsum("nij,nj->ni", jac, e) - phi
+            lam = np.einsum("nij,nj->ni", np.linalg.pinv(a, rcond=1e-10), rhs)
+            x_new = q + np.einsum("nij,ni->nj", jw, lam)
+            step = np.max(np.abs(x_new - x), initial=0.0)
+            x = x_new
+            if step < tol:  # feasible and stationary: the offset is normal to the surface
+                break
+        x[:, 3] = np.clip(x[:, 3], 0.0, self.task.head.delta_max)
+        return x, np.max(np.abs(self.phi(x)), axis=1, initial=0.0) < 1e-7
