@@ -25,6 +25,7 @@ EXAMPLES = {
     "validate": "examples:\n  pbd validate demos/\n  pbd validate demos/demo1.csv --task config/tasks/spindle.toml",
     "fit": "examples:\n  pbd fit demos/ --out model.json --report model.md\n"
            "  pbd fit demos/demo1.csv demos/demo2.csv --out model.json --segmentation auto",
+    "denoise": "example:\n  pbd denoise demos/ --model model.json --out plan.json",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -206,6 +207,45 @@ def cmd_fit(args) -> int:
     return 0
 
 
+# --- denoise ---------------------------------------------------------------------------------------
+
+
+def denoise_demos(task, demos, model_path: Path, out: Path):
+    from pbd.learn.model import read_model
+    from pbd.learn.pipeline import segment
+    from pbd.plan.planner import denoise, write_plan
+
+    model = read_model(model_path, task)
+    labels = segment(task, demos, model.segmentation)
+    plan = denoise(task, model, demos, labels)
+    write_plan(plan, out)
+    return plan
+
+
+def cmd_denoise(args) -> int:
+    from pbd.task.clearance import clearance
+
+    task = _task(args.task)
+    demos, bad = validate_paths(args.demos, task)
+    if bad:
+        _print_rejections(bad)
+        return 2
+    t0 = time.perf_counter()
+    plan = denoise_demos(task, demos, Path(args.model), Path(args.out))
+    _say(f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}")
+    for s in plan.segments:
+        ld, lv = task.path_length(s.demonstrated), task.path_length(s.derived)
+        _say(f"{s.demo:6s} {s.index:2d} {s.state[:60]:60s} {s.method:12s} {1e3 * ld:8.1f} {1e3 * lv:11.1f} "
+             f"{lv / ld if ld > 0 else float('nan'):5.2f}")
+    pen = float(clearance(task, plan.command).max_depth.max())
+    _say(f"sequence: {' -> '.join(plan.sequence)}")
+    _say(f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space metric), "
+         f"methods {', '.join(plan.command_methods)}; deepest penetration of the nominal geometry "
+         f"{1e3 * pen:.2f} mm")
+    _say(f"denoised {len(plan.segments)} segments in {time.perf_counter() - t0:.1f} s -> {args.out}")
+    return 0
+
+
 # --- run -------------------------------------------------------------------------------------------
 
 
@@ -289,6 +329,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--independent", action="store_true", help="report independent per-surface fits, not the joint fit")
     f.add_argument("--report", help="Markdown report (default: next to --out, .md)")
     f.set_defaults(func=cmd_fit)
+
+    d = sub.add_parser("denoise", help="remove the teacher's noise: a plan in C-space", epilog=EXAMPLES["denoise"],
+                       formatter_class=fmt)
+    d.add_argument("demos", nargs="+", help="demonstration files or directories")
+    d.add_argument("--model", required=True, help="C-space model from pbd fit (pbd-model/1)")
+    d.add_argument("--out", required=True, help="plan file to write (pbd-plan/1 JSON)")
+    d.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    d.set_defaults(func=cmd_denoise)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

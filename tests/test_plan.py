@@ -90,3 +90,66 @@ def test_baselines(task):
     r = resample(loop, task, 30)
     assert len(r) == 30 and np.allclose(r[0], loop[0]) and np.allclose(r[-1], loop[-1])
     assert most_consistent([line, line + 0.001, loop], task) in (0, 1)
+
+
+# --- path level and the whole plan -------------------------------------------------------------
+
+
+def _detour_demo(task):
+    """Points on the seat-floor C-surface (body vertex 0 on the floor, tilted): out towards
+    the rebate wall and back past the start, a detour of about 11 mm for 3 mm of progress."""
+    from pbd.sim.features import task_features
+
+    y0 = task_features(task).q_assembled[0]
+    (contact,) = tuple(parse_formation("body.v0/bottom.e4", task))
+    ys = np.r_[np.linspace(y0, y0 - 0.004, 40), np.linspace(y0 - 0.004, y0 + 0.003, 70)]
+    q = np.column_stack([ys, np.full_like(ys, 0.25), np.full_like(ys, 0.3), np.zeros_like(ys)])
+    surf = CSurface(task, (contact,), (contact.truth_params(task),))
+    q, ok = surf.project(q)
+    assert ok.all()
+    return surf, q
+
+
+def test_roadmap_shortens_a_detour(task):
+    from pbd.plan.roadmap import Boundary, build_roadmap
+
+    surf, q = _detour_demo(task)
+    # boundary: v0 in the corner against the wall (its own C-surface), demonstrated at the detour's end
+    corner = tuple(sorted(parse_formation("body.v0/bottom.e4+body.v0/bottom.e5", task)))
+    bsurf = CSurface(task, corner, tuple(c.truth_params(task) for c in corner))
+    near_wall = q[38] + np.column_stack([np.full(20, -0.003), np.zeros(20), np.linspace(-0.05, 0.05, 20),
+                                         np.zeros(20)])
+    bpts, ok = bsurf.project(near_wall)
+    assert ok.all()
+    rm = build_roadmap(task, surf, [q], [Boundary("corner", bsurf, [bpts])], {"body.v0/bottom.e5": 1e-4},
+                       rng=np.random.default_rng(0))
+    assert rm.info["n_free"] > 0
+    path = rm.shortest(q[0], q[-1])
+    assert path is not None
+    assert task.path_length(path) < 0.8 * task.path_length(q)
+    assert np.abs(surf.phi(path)).max() < 1e-9  # on the C-surface
+    np.testing.assert_allclose(path[0], q[0]) and np.testing.assert_allclose(path[-1], q[-1])
+
+
+def test_denoise_default_demonstrations(tmp_path, task):
+    from pbd.cli import main
+    from pbd.learn.model import read_model
+
+    model = tmp_path / "model.json"
+    assert main(["fit", str(default_demos_dir()), "--out", str(model)]) == 0
+    assert main(["denoise", str(default_demos_dir()), "--model", str(model), "--out", str(tmp_path / "plan.json")]) == 0
+    import json
+
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert plan["format"] == "pbd-plan/1"
+    goal = formation_label(assembled_formation(task))
+    assert plan["sequence"][0] == "free" and plan["sequence"][-1] == goal
+    m = read_model(model, task)
+    for s in plan["segments"]:
+        assert s["method"] in ("roadmap", "demonstrated")
+        if s["method"] == "roadmap" and s["state"] != "free":
+            cs = tuple(sorted(parse_formation(s["state"], task)))
+            surf = CSurface(task, cs, tuple(m.surfaces[c.label].params for c in cs))
+            assert np.abs(surf.phi(np.array(s["derived"]))).max() < 1e-4
+    cmd = np.array(plan["command"])
+    assert np.all(np.isfinite(cmd)) and cmd.shape[1] == 4

@@ -68,6 +68,8 @@ class ModelSurface:
     identified: bool
     rmse: float | None
     states: list[str] = field(default_factory=list)
+    n_points: int = 0
+    position_se: float | None = None
 
 
 @dataclass
@@ -75,6 +77,7 @@ class CSpaceModel:
     task: str
     surfaces: dict[str, ModelSurface]
     states: list[dict]
+    segmentation: str = "refined"
 
     def surface(self, contact: str) -> ModelSurface:
         return self.surfaces[contact]
@@ -97,7 +100,8 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
         try:
             params = {k: float(s["params"][k]) for k in "bcdef"}
             ms = ModelSurface(str(s["id"]), str(s["contact"]), str(s["type"]), str(s["part"]), params,
-                              bool(s.get("identified", True)), s.get("rmse"), list(s.get("states", [])))
+                              bool(s.get("identified", True)), s.get("rmse"), list(s.get("states", [])),
+                              int(s.get("n_points", 0)), s.get("position_se"))
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{where}: missing or bad field ({exc})") from None
         if not all(np.isfinite(list(params.values()))):
@@ -110,4 +114,5 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
             except InputError as exc:
                 raise InputError(f"{where}: {exc}") from None
         surfaces[ms.contact] = ms
-    return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])))
+    return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
+                       str(data.get("segmentation", "refined")))

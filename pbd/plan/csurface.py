@@ -37,12 +37,15 @@ class CSurface:
         return np.stack([surface_gradient(c.type, c.part, p, q, self.task)
                          for c, p in zip(self.contacts, self.params)], axis=1)
 
-    def project(self, q: np.ndarray, iterations: int = 60, tol: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
+    def project(self, q: np.ndarray, iterations: int = 60, tol: float = 1e-13,
+                feasible: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
         """Closest points on the surface in the C-space metric, and whether each converged.
 
         Minimises |W (x - q)| subject to phi(x) = 0 by Gauss-Newton on the linearised
         constraints (minimum-norm steps, so redundant contacts are fine), until the points
-        stop moving. q: (N, 4).
+        stop moving. q: (N, 4). Fitted surfaces of a redundant formation (e.g. base flat on
+        the floor and head flat on the ceiling) need not meet exactly: a point counts as
+        converged when every |phi| is within ``feasible`` [m].
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         x = q.copy()
@@ -63,4 +66,4 @@ class CSurface:
             if step < tol:  # feasible and stationary: the offset is normal to the surface
                 break
         x[:, 3] = np.clip(x[:, 3], 0.0, self.task.head.delta_max)
-        return x, np.max(np.abs(self.phi(x)), axis=1, initial=0.0) < 1e-7
+        return x, np.max(np.abs(self.phi(x)), axis=1, initial=0.0) < feasible

@@ -1,0 +1,241 @@
+"""Denoising the demonstrations into one robot command (``pbd denoise``).
+
+Every demonstrated segment is denoised on its C-surface (:mod:`pbd.plan.roadmap`), falling
+back to the demonstrated path projected onto the surface where the surface is not usable or
+the roadmap cannot connect its ends (``method`` says which). At the task level the best
+sequence of states is chosen (:mod:`pbd.plan.taskgraph`), and the command chains one path per
+state of it, planned on each state's roadmap from the arrival point to the departure point,
+even where consecutive states were demonstrated in different demonstrations.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pbd.io.demo import Demonstration
+from pbd.learn.datasets import Segment, segments_of
+from pbd.learn.model import CSpaceModel
+from pbd.plan.csurface import CSurface
+from pbd.plan.roadmap import Boundary, Roadmap, RoadmapSettings, build_roadmap
+from pbd.plan.taskgraph import best_sequence, transition_graph
+from pbd.task.contacts import FREE, assembled_formation, formation_label, parse_formation
+from pbd.task.geometry import TaskGeometry
+
+log = logging.getLogger(__name__)
+
+FORMAT = "pbd-plan/1"
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """usable_position [m]: a surface serves planning when three standard errors of its
+    position where it was touched stay within this; min_points: and it has this many points."""
+
+    usable_position: float = 1e-3
+    min_points: int = 20
+    roadmap: RoadmapSettings = RoadmapSettings()
+    seed: int = 0
+
+
+@dataclass
+class PlanSegment:
+    state: str
+    demo: str
+    index: int
+    demonstrated: np.ndarray
+    derived: np.ndarray
+    method: str
+    reason: str = ""
+
+
+@dataclass
+class Plan:
+    sequence: list[str]
+    segments: list[PlanSegment]
+    command: np.ndarray
+    command_methods: list[str]
+    info: dict = field(default_factory=dict)
+
+
+def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:
+    s = model.surfaces.get(label)
+    if s is None or s.n_points < cfg.min_points or s.position_se is None:
+        return False
+    return 3 * float(s.position_se) <= cfg.usable_position
+
+
+def _surface(task: TaskGeometry, model: CSpaceModel, state: str) -> CSurface:
+    contacts = tuple(sorted(parse_formation(state, task)))
+    return CSurface(task, contacts, tuple(model.surfaces[c.label].params for c in contacts))
+
+
+class Planner:
+    """Roadmaps of every visited state, built once, and planning on them."""
+
+    def __init__(self, task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration],
+                 labels: dict[str, list[str]], settings: PlannerSettings | None = None):
+        self.task, self.model = task, model
+        self.cfg = settings or PlannerSettings()
+        self.demos = {d.name: d for d in demos}
+        self.segments: list[Segment] = [s for d in demos for s in segments_of(d.name, labels[d.name])]
+        self.graph = transition_graph(self.segments)
+        self.rmse = {k: float(s.rmse) for k, s in model.surfaces.items() if s.rmse is not None}
+        self.roadmaps: dict[str, Roadmap | None] = {}
+        self.reasons: dict[str, str] = {}
+        self.rng = np.random.default_rng(self.cfg.seed)
+
+    def points(self, seg: Segment) -> np.ndarray:
+        return self.demos[seg.demo].q[seg.start:seg.stop]
+
+    def usable_state(self, state: str) -> tuple[bool, str]:
+        bad = [c.label for c in parse_formation(state, self.task) if not _usable(self.model, c.label, self.cfg)]
+        if bad:
+            return False, f"surface not usable for planning: {', '.join(bad)}"
+        return True, ""
+
+    def roadmap(self, state: str) -> Roadmap | None:
+        if state in self.roadmaps:
+            return self.roadmaps[state]
+        rm = None
+        ok, why = self.usable_state(state)
+        if ok:
+            prims = parse_formation(state, self.task)
+            boundaries = []
+            for other in self.graph.nodes:
+                if other == state:
+                    continue
+                oprims = parse_formation(other, self.task)
+                if prims < oprims and self.usable_state(other)[0]:
+                    surf = _surface(self.task, self.model, other)
+                    clean = []
+                    for seg in self.graph.nodes[other]["segments"]:
+                        x, conv = surf.project(self.points(seg))
+                        if conv.sum() >= 2:
+                            clean.append(x[conv])
+                    if clean:
+                        boundaries.append(Boundary(other, surf, clean))
+            interior = [self.points(s) for s in self.graph.nodes[state]["segments"]]
+            try:
+                rm = build_roadmap(self.task, _surface(self.task, self.model, state), interior, boundaries,
+                                   self.rmse, self.cfg.roadmap, self.rng)
+                if not boundaries:
+                    why = "no boundary C-surface demonstrated: no likely-free region"
+                elif rm.info["n_free"] == 0:
+                    why = "no likely-free point inside the bounded region"
+            except ValueError as exc:
+                rm, why = None, str(exc)
+        self.roadmaps[state] = rm
+        self.reasons[state] = why
+        return rm
+
+    def fallback(self, state: str, pts: np.ndarray) -> np.ndarray:
+        """The demonstrated path projected onto its C-surface (as it is where unusable)."""
+        if not self.usable_state(state)[0]:
+            return pts.copy()
+        x, ok = _surface(self.task, self.model, state).project(pts)
+        return np.where(ok[:, None], x, pts)
+
+    def plan_on(self, state: str, start: np.ndarray, goal: np.ndarray, demonstrated: np.ndarray) -> tuple[np.ndarray, str, str]:
+        """Path on a state's C-surface from start to goal: (path, method, reason)."""
+        rm = self.roadmap(state)
+        if rm is not None and rm.info["n_free"] > 0:
+            surf = rm.surface
+            (s, g), ok = surf.project(np.vstack([start, goal]))
+            path = rm.shortest(s, g) if ok.all() else None
+            if path is not None:
+                return path, "roadmap", ""
+            reason = "the roadmap does not connect the arrival and departure points"
+        else:
+            reason = self.reasons.get(state, "")
+        return self.fallback(state, demonstrated), "demonstrated", reason
+
+    def via_point(self, p: np.ndarray, state: str, neighbour: str | None) -> np.ndarray:
+        """A segment's end, projected onto its surface and, where the neighbouring state is
+        one of its boundaries, onto that boundary as well (where the contact changes)."""
+        target = state
+        if neighbour is not None and parse_formation(state, self.task) < parse_formation(neighbour, self.task):
+            target = neighbour
+        if target == FREE or not self.usable_state(target)[0]:
+            return p
+        x, ok = _surface(self.task, self.model, target).project(p)
+        return x[0] if ok[0] else p
+
+    def denoise_all(self) -> list[PlanSegment]:
+        out = []
+        by_demo: dict[str, list[Segment]] = {}
+        for seg in self.segments:
+            by_demo.setdefault(seg.demo, []).append(seg)
+        for demo, segs in by_demo.items():
+            for i, seg in enumerate(segs):
+                pts = self.points(seg)
+                prev = segs[i - 1].state if i > 0 else None
+                nxt = segs[i + 1].state if i + 1 < len(segs) else None
+                start = self.via_point(pts[0], seg.state, prev)
+                goal = self.via_point(pts[-1], seg.state, nxt)
+                path, method, reason = self.plan_on(seg.state, start, goal, pts)
+                if method != "roadmap":
+                    path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
+                out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason))
+        return out
+
+
+def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], labels: dict[str, list[str]],
+            settings: PlannerSettings | None = None) -> Plan:
+    """Denoise every segment, choose the best state sequence and chain the robot command."""
+    pl = Planner(task, model, demos, labels, settings)
+    segs = pl.denoise_all()
+    lengths: dict[str, list[float]] = {}
+    for s in segs:
+        lengths.setdefault(s.state, []).append(task.path_length(s.derived))
+    goal = formation_label(assembled_formation(task))
+    seq = best_sequence(pl.graph, goal, lambda st: min(lengths.get(st, [np.inf])))
+    # transition points: for each consecutive pair, the demonstrated change that was closest
+    # to the two states' derived paths' lengths' best example (the first demonstrated one)
+    trans = []
+    for a, b in zip(seq[:-1], seq[1:]):
+        demo, i, j = pl.graph.edges[a, b]["examples"][0]
+        d_segs = [s for s in pl.segments if s.demo == demo]
+        p = pl.demos[demo].q[d_segs[j].start]
+        bigger = a if len(parse_formation(a, task)) > len(parse_formation(b, task)) else b
+        if pl.usable_state(bigger)[0] and bigger != FREE:
+            x, ok = _surface(task, model, bigger).project(p)
+            p = x[0] if ok[0] else p
+        trans.append(p)
+    first = next(s for s in pl.segments if s.state == seq[0])
+    last = [s for s in pl.segments if s.state == seq[-1]][-1]
+    ends = [pl.points(first)[0]] + trans + [pl.via_point(pl.points(last)[-1], seq[-1], None)]
+    parts, methods = [], []
+    for k, state in enumerate(seq):
+        demo_seg = min((s for s in segs if s.state == state), key=lambda s: task.path_length(s.derived))
+        path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], demo_seg.demonstrated)
+        if method != "roadmap":
+            log.info("state %s: command uses the demonstrated path (%s)", state, reason)
+        parts.append(path)
+        methods.append(method)
+    command = np.vstack(parts)
+    info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
+            "reasons": pl.reasons}
+    return Plan(seq, segs, command, methods, info)
+
+
+def plan_dict(plan: Plan) -> dict:
+    return {
+        "format": FORMAT,
+        "sequence": plan.sequence,
+        "segments": [{"state": s.state, "demo": s.demo, "index": s.index, "demonstrated": s.demonstrated.tolist(),
+                      "derived": s.derived.tolist(), "method": s.method, "reason": s.reason} for s in plan.segments],
+        "command": plan.command.tolist(),
+        "command_methods": plan.command_methods,
+    }
+
+
+def write_plan(plan: Plan, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(plan_dict(plan), allow_nan=False))
+    return path

@@ -1,0 +1,260 @@
+"""Path level: denoising on one C-surface with a roadmap of likely-free regions (section 4
+of Chen & Zelinsky).
+
+On the C-surface S of a formation (the intersection of its primitive C-surfaces; all of
+C-space for ``free``):
+
+1. boundary C-surfaces are the visited formations whose primitive sets strictly contain S's;
+   their demonstrated points, projected onto them, are the clean boundary segments;
+2. the bounded region is where the boundary inequalities (each extra primitive's phi) show
+   a sign pattern that demonstrated points on S actually show, by at least eps;
+3. likely-free points: from a random clean boundary point R, a point Q on S at a random
+   distance dst in (0, md] (a random tangent direction, then projected onto S), kept only
+   inside the bounded region;
+4. interior chains: the demonstrated points of S's segments projected onto S, joined where
+   two chains come within mcd_d;
+5. graph K: likely-free pairs closer than mcd_l whose straight line stays in the bounded
+   region (L), the interior chains (D), and interior-to-likely-free links within mcd_l;
+   the derived path is the least-cost path in K (C-space metric).
+
+Neighbour searches use k-d trees and the line checks are vectorised; the shortest path is
+scipy's Dijkstra on a sparse graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from pbd.plan.csurface import CSurface
+from pbd.task.geometry import TaskGeometry
+
+
+@dataclass(frozen=True)
+class RoadmapSettings:
+    """The paper's rules, each overridable.
+
+    samples: likely-free candidates drawn per boundary formation
+    md_factor: md = md_factor x the clean boundary segment's length
+    eps_factor: eps = eps_factor x the boundary surface's RMSE
+    mcd_l_factor: mcd_l = mcd_l_factor x the mean md
+    mcd_d: interior join distance [m] (None: the largest step between successive interior points)
+    line_checks: points checked along each straight edge
+    """
+
+    samples: int = 600
+    md_factor: float = 3.0
+    eps_factor: float = 3.0
+    mcd_l_factor: float = 0.05
+    mcd_d: float | None = None
+    line_checks: int = 4
+
+
+@dataclass
+class Boundary:
+    """A boundary formation of S: its C-surface, its clean points (in demonstration order,
+    one array per visit) and the RMSE of each of its extra primitives."""
+
+    label: str
+    surface: CSurface
+    clean: list[np.ndarray]
+
+
+@dataclass
+class Roadmap:
+    """The roadmap of one C-surface, reusable for several start/goal pairs."""
+
+    task: TaskGeometry
+    surface: CSurface
+    nodes: np.ndarray  # (N, 4)
+    kind: np.ndarray  # 0 interior, 1 likely-free
+    graph: object  # scipy sparse matrix of edge lengths
+    extra: list  # boundary primitives (contact, params, eps)
+    patterns: set
+    mcd_l: float
+    info: dict = field(default_factory=dict)
+
+    def valid(self, q: np.ndarray) -> np.ndarray:
+        """Inside a valid bounded subregion by at least eps (vectorised over q (N, 4))."""
+        return _valid(self.task, self.extra, self.patterns, q)
+
+    def _connect(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nodes a free point q can be joined to (straight line inside the region), and costs."""
+        scaled = self.nodes * self.task.metric_weights
+        tree = cKDTree(scaled)
+        radius = max(self.mcd_l, 1e-9)
+        idx = np.array(tree.query_ball_point(q * self.task.metric_weights, radius * 3), dtype=int)
+        if len(idx) == 0:
+            d, i = tree.query(q * self.task.metric_weights, k=min(3, len(self.nodes)))
+            idx = np.atleast_1d(i)
+        ok = _lines_valid(self, np.repeat(q[None], len(idx), 0), self.nodes[idx])
+        idx = idx[ok]
+        return idx, self.task.distance(self.nodes[idx], q)
+
+    def shortest(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+        """Least-cost path from start to goal through the roadmap (None if not connected)."""
+        n = len(self.nodes)
+        si, sc = self._connect(start)
+        gi, gc = self._connect(goal)
+        if len(si) == 0 or len(gi) == 0:
+            return None
+        g = self.graph.tocsr()
+        rows = np.r_[np.full(len(si), n), si, np.full(len(gi), n + 1), gi]
+        cols = np.r_[si, np.full(len(si), n), gi, np.full(len(gi), n + 1)]
+        vals = np.r_[sc, sc, gc, gc]
+        gg = g.tocoo()
+        full = coo_matrix((np.r_[gg.data, np.maximum(vals, 1e-12)], (np.r_[gg.row, rows], np.r_[gg.col, cols])),
+                          shape=(n + 2, n + 2)).tocsr()
+        dist, pred = dijkstra(full, directed=False, indices=n, return_predecessors=True)
+        if not np.isfinite(dist[n + 1]):
+            return None
+        path = [n + 1]
+        while path[-1] != n:
+            path.append(int(pred[path[-1]]))
+        pts = np.vstack([start if i == n else goal if i == n + 1 else self.nodes[i] for i in reversed(path)])
+        return pts
+
+
+def _pattern(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
+    """(N, k) signs of the boundary inequalities: +1 / -1 beyond eps, 0 within."""
+    q = np.atleast_2d(q)
+    if not extra:
+        return np.zeros((len(q), 0), dtype=int)
+    from pbd.task.contacts import surface_phi
+
+    out = np.zeros((len(q), len(extra)), dtype=int)
+    for j, (c, p, eps) in enumerate(extra):
+        phi = surface_phi(c.type, c.part, p, q, task)
+        out[:, j] = np.where(phi > eps, 1, np.where(phi < -eps, -1, 0))
+    return out
+
+
+def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray) -> np.ndarray:
+    pat = _pattern(task, extra, q)
+    if pat.shape[1] == 0:
+        return np.ones(len(pat), dtype=bool)
+    strict = np.all(pat != 0, axis=1)
+    member = np.array([tuple(r) in patterns for r in pat])
+    return strict & member
+
+
+def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether the straight lines a -> b (each (M, 4)) stay in the bounded region (checked
+    at a few points along each, projected onto S)."""
+    if len(a) == 0:
+        return np.zeros(0, dtype=bool)
+    ok = np.ones(len(a), dtype=bool)
+    for t in np.linspace(0, 1, rm.info.get("line_checks", 4) + 2)[1:-1]:
+        mid, conv = rm.surface.project(a + t * (b - a))
+        ok &= conv & rm.valid(mid)
+    return ok
+
+
+def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarray], boundaries: list[Boundary],
+                  rmse: dict[str, float], settings: RoadmapSettings | None = None,
+                  rng: np.random.Generator | None = None) -> Roadmap:
+    """Build the roadmap of one C-surface from its interior chains and boundary segments.
+
+    interior: the demonstrated points of each visit of the formation (measured); rmse: the
+    RMSE [m] of each primitive surface (label -> m), for eps.
+    """
+    cfg = settings or RoadmapSettings()
+    rng = rng or np.random.default_rng(0)
+    w = task.metric_weights
+    own = {c.label for c in surface.contacts}
+    # boundary inequalities: the extra primitives of every boundary formation
+    extra, seen = [], set()
+    for b in boundaries:
+        for c, p in zip(b.surface.contacts, b.surface.params):
+            if c.label not in own and c.label not in seen:
+                seen.add(c.label)
+                extra.append((c, p, cfg.eps_factor * rmse.get(c.label, 5e-4)))
+    # interior chains on S
+    chains = []
+    for pts in interior:
+        x, ok = surface.project(pts)
+        if ok.any():
+            chains.append(x[ok])
+    if not chains:
+        raise ValueError("no interior points project onto the surface")
+    inner = np.vstack(chains)
+    pat = _pattern(task, extra, inner)
+    patterns = {tuple(r) for r in pat if np.all(r != 0)} if pat.shape[1] else {()}
+    # likely-free points next to the clean boundary segments
+    free_pts, mds = [], []
+    for b in boundaries:
+        for clean in b.clean:
+            if len(clean) < 2:
+                continue
+            length = task.path_length(clean)
+            md = cfg.md_factor * max(length, 1e-4)
+            mds.append(md)
+            k = max(1, cfg.samples // max(1, len(b.clean)))
+            r = clean[rng.integers(0, len(clean), k)]
+            dst = rng.uniform(0, 1, k) * md
+            dst = np.where(dst <= 0, md, dst)
+            jac = surface.jacobian(r)
+            dirs = np.empty((k, 4))
+            for i in range(k):
+                # random unit tangent direction of S at R, in the metric's scaled coordinates
+                js = jac[i] / w if jac.shape[1] else np.zeros((0, 4))
+                if len(js):
+                    _, sv, vt = np.linalg.svd(js)
+                    rank = int(np.sum(sv > 1e-12))
+                    basis = vt[rank:]
+                else:
+                    basis = np.eye(4)
+                u = rng.normal(size=len(basis)) @ basis
+                dirs[i] = u / max(np.linalg.norm(u), 1e-12)
+            q0 = r + (dst[:, None] * dirs) / w
+            q, ok = surface.project(q0)
+            keep = ok & _valid(task, extra, patterns, q) & task.within_limits(q)
+            free_pts.append(q[keep])
+    free = np.vstack(free_pts) if free_pts else np.zeros((0, 4))
+    mcd_l = cfg.mcd_l_factor * (float(np.mean(mds)) if mds else 0.0)
+    steps = [task.distance(c[1:], c[:-1]).max() for c in chains if len(c) > 1]
+    # the paper's rule (largest step between successive interior points), but not beyond ten
+    # typical steps: one tracker glitch must not join every chain to every other
+    typical = float(np.median(np.concatenate([task.distance(c[1:], c[:-1]) for c in chains if len(c) > 1]))) \
+        if steps else 0.0
+    mcd_d = cfg.mcd_d if cfg.mcd_d is not None else (min(max(steps), 10 * typical) if steps else 0.0)
+    nodes = np.vstack([inner, free])
+    kind = np.r_[np.zeros(len(inner), dtype=int), np.ones(len(free), dtype=int)]
+    rm = Roadmap(task, surface, nodes, kind, None, extra, patterns, mcd_l,
+                 {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
+                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0})
+    # edges: D (chains and joins), L (free-free), K links (interior-free)
+    rows, cols = [], []
+    off = 0
+    for c in chains:
+        i = np.arange(off, off + len(c) - 1)
+        rows.append(i)
+        cols.append(i + 1)
+        off += len(c)
+    tree = cKDTree(nodes * w)
+    n_in = len(inner)
+    if mcd_d > 0 and len(chains) > 1:
+        owner = np.concatenate([np.full(len(c), j) for j, c in enumerate(chains)])
+        pairs = cKDTree(inner * w).query_pairs(mcd_d, output_type="ndarray")
+        pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]] if len(pairs) else pairs
+        if len(pairs):
+            rows.append(pairs[:, 0])
+            cols.append(pairs[:, 1])
+    if mcd_l > 0 and len(free):
+        pairs = tree.query_pairs(mcd_l, output_type="ndarray")
+        if len(pairs):
+            pairs = pairs[(pairs[:, 0] >= n_in) | (pairs[:, 1] >= n_in)]  # L and K links
+            ok = _lines_valid(rm, nodes[pairs[:, 0]], nodes[pairs[:, 1]])
+            pairs = pairs[ok]
+            rows.append(pairs[:, 0])
+            cols.append(pairs[:, 1])
+    r = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
+    c = np.concatenate(cols) if cols else np.zeros(0, dtype=int)
+    d = np.maximum(task.distance(nodes[r], nodes[c]), 1e-12)
+    rm.graph = coo_matrix((np.r_[d, d], (np.r_[r, c], np.r_[c, r])), shape=(len(nodes), len(nodes)))
+    rm.info["n_edges"] = int(len(r))
+    return rm
