@@ -286,7 +286,14 @@ def cmd_run(args) -> int:
          f"report {out / 'model.md'}")
     for line in summary_lines(res):
         _say(f"     {line}")
-    _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model in {out / 'model.json'}")
+    plan = denoise_demos(task, embedded, out / "model.json", out / "plan.json")
+    demo_len = float(np.median([task.path_length(d.q) for d in embedded]))
+    roadmap = sum(s.method == "roadmap" for s in plan.segments)
+    _say(f"5. denoise: {len(plan.segments)} segments ({roadmap} by the roadmap, the rest the projected "
+         f"demonstration); sequence of {len(plan.sequence)} states; command {1e3 * task.path_length(plan.command):.0f} mm "
+         f"vs median demonstration {1e3 * demo_len:.0f} mm -> {out / 'plan.json'}")
+    _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model {out / 'model.json'}, "
+         f"plan {out / 'plan.json'}")
     return 0 if ok and same else 1
 
 

@@ -37,6 +37,25 @@ class CSurface:
         return np.stack([surface_gradient(c.type, c.part, p, q, self.task)
                          for c, p in zip(self.contacts, self.params)], axis=1)
 
+    def along(self, q: np.ndarray) -> np.ndarray:
+        """(N, m) where along its edge line each contact touches [m]: the contact point's
+        coordinate in the line's direction (task frame for VE, the part's frame for EV)."""
+        q = np.atleast_2d(q)
+        out = np.zeros((len(q), len(self.contacts)))
+        c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
+        for j, (con, p) in enumerate(zip(self.contacts, self.params)):
+            tangent = np.array([-p["f"], p["e"]])
+            vert = np.array([p["c"], p["d"]])
+            p0 = self.task.head_offset(q[:, 3]) if con.part == "head" else np.zeros((len(q), 2))
+            if con.type == "VE":
+                pv = p0 + vert
+                x = q[:, :2] + np.column_stack([c * pv[:, 0] - s * pv[:, 1], s * pv[:, 0] + c * pv[:, 1]])
+            else:
+                d = vert - q[:, :2]
+                x = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]) - p0
+            out[:, j] = x @ tangent
+        return out
+
     def project(self, q: np.ndarray, iterations: int = 60, tol: float = 1e-13,
                 feasible: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
         """Closest points on the surface in the C-space metric, and whether each converged.

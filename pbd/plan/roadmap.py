@@ -44,9 +44,12 @@ class RoadmapSettings:
     mcd_l_factor: mcd_l = mcd_l_factor x the mean md
     mcd_d: interior join distance [m] (None: the largest step between successive interior points)
     line_checks: points checked along each straight edge
+    extent_margin [m]: how far beyond the touched stretch of an edge a contact may be assumed
+    to continue (a C-surface's equation holds on the whole line, the edge ends somewhere)
     """
 
     samples: int = 600
+    extent_margin: float = 1e-3
     md_factor: float = 3.0
     eps_factor: float = 3.0
     mcd_l_factor: float = 0.05
@@ -77,10 +80,18 @@ class Roadmap:
     patterns: set
     mcd_l: float
     info: dict = field(default_factory=dict)
+    extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
 
     def valid(self, q: np.ndarray) -> np.ndarray:
-        """Inside a valid bounded subregion by at least eps (vectorised over q (N, 4))."""
-        return _valid(self.task, self.extra, self.patterns, q)
+        """Inside a valid bounded subregion by at least eps, and each contact within the
+        stretch of its edge that was touched (vectorised over q (N, 4))."""
+        return _valid(self.task, self.extra, self.patterns, q) & self.within_extent(q)
+
+    def within_extent(self, q: np.ndarray) -> np.ndarray:
+        if self.extent is None or not len(self.surface.contacts):
+            return np.ones(len(np.atleast_2d(q)), dtype=bool)
+        u = self.surface.along(q)
+        return np.all((u >= self.extent[:, 0]) & (u <= self.extent[:, 1]), axis=1)
 
     def _connect(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nodes a free point q can be joined to (straight line inside the region), and costs."""
@@ -182,6 +193,12 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
     if not chains:
         raise ValueError("no interior points project onto the surface")
     inner = np.vstack(chains)
+    touched = [inner] + [c for b in boundaries for c in b.clean]
+    if surface.contacts:
+        u = np.vstack([surface.along(t) for t in touched])
+        extent = np.column_stack([u.min(axis=0) - cfg.extent_margin, u.max(axis=0) + cfg.extent_margin])
+    else:
+        extent = None
     pat = _pattern(task, extra, inner)
     patterns = {tuple(r) for r in pat if np.all(r != 0)} if pat.shape[1] else {()}
     # likely-free points next to the clean boundary segments
@@ -213,6 +230,9 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
             keep = ok & _valid(task, extra, patterns, q) & task.within_limits(q)
+            if extent is not None:
+                ue = surface.along(q)
+                keep &= np.all((ue >= extent[:, 0]) & (ue <= extent[:, 1]), axis=1)
             free_pts.append(q[keep])
     free = np.vstack(free_pts) if free_pts else np.zeros((0, 4))
     mcd_l = cfg.mcd_l_factor * (float(np.mean(mds)) if mds else 0.0)
@@ -226,7 +246,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
     kind = np.r_[np.zeros(len(inner), dtype=int), np.ones(len(free), dtype=int)]
     rm = Roadmap(task, surface, nodes, kind, None, extra, patterns, mcd_l,
                  {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
-                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0})
+                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0}, extent)
     # edges: D (chains and joins), L (free-free), K links (interior-free)
     rows, cols = [], []
     off = 0
