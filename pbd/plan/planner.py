@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +52,8 @@ class PlanSegment:
     derived: np.ndarray
     method: str
     reason: str = ""
+    start: int = 0  # samples [start, stop) of the demonstration
+    stop: int = 0
 
 
 @dataclass
@@ -87,7 +90,7 @@ class Planner:
         self.rmse = {k: float(s.rmse) for k, s in model.surfaces.items() if s.rmse is not None}
         self.roadmaps: dict[str, Roadmap | None] = {}
         self.reasons: dict[str, str] = {}
-        self.rng = np.random.default_rng(self.cfg.seed)
+
 
     def points(self, seg: Segment) -> np.ndarray:
         return self.demos[seg.demo].q[seg.start:seg.stop]
@@ -121,8 +124,10 @@ class Planner:
                         boundaries.append(Boundary(other, surf, clean))
             interior = [self.points(s) for s in self.graph.nodes[state]["segments"]]
             try:
+                # one random stream per state: the same plan whatever order states are visited in
+                rng = np.random.default_rng([self.cfg.seed, zlib.crc32(state.encode())])
                 rm = build_roadmap(self.task, _surface(self.task, self.model, state), interior, boundaries,
-                                   self.rmse, self.cfg.roadmap, self.rng)
+                                   self.rmse, self.cfg.roadmap, rng)
                 if not boundaries:
                     why = "no boundary C-surface demonstrated: no likely-free region"
                 elif rm.info["n_free"] == 0:
@@ -134,11 +139,24 @@ class Planner:
         return rm
 
     def fallback(self, state: str, pts: np.ndarray) -> np.ndarray:
-        """The demonstrated path projected onto its C-surface (as it is where unusable)."""
+        """The demonstrated path projected onto its C-surface (as it is where unusable), and
+        pushed back onto any demonstrated boundary it crosses: the teacher's noise must not
+        take the robot through a surface the teacher showed."""
         if not self.usable_state(state)[0]:
             return pts.copy()
-        x, ok = _surface(self.task, self.model, state).project(pts)
-        return np.where(ok[:, None], x, pts)
+        surf = _surface(self.task, self.model, state)
+        x, ok = surf.project(pts)
+        x = np.where(ok[:, None], x, pts)
+        rm = self.roadmap(state)
+        for c, params, stretch in (rm.boundary_stretch if rm is not None else []):
+            one = CSurface(self.task, (c,), (params,))
+            u = one.along(x)[:, 0]
+            inside = (one.phi(x)[:, 0] < 0) & (u >= stretch[0]) & (u <= stretch[1])
+            if inside.any():
+                bound = CSurface(self.task, surf.contacts + (c,), surf.params + (params,))
+                y, ok2 = bound.project(x[inside])
+                x[np.flatnonzero(inside)[ok2]] = y[ok2]
+        return x
 
     def plan_on(self, state: str, start: np.ndarray, goal: np.ndarray, demonstrated: np.ndarray) -> tuple[np.ndarray, str, str]:
         """Path on a state's C-surface from start to goal: (path, method, reason)."""
@@ -180,7 +198,7 @@ class Planner:
                 path, method, reason = self.plan_on(seg.state, start, goal, pts)
                 if method != "roadmap":
                     path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
-                out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason))
+                out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop))
         return out
 
 
@@ -194,32 +212,42 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         lengths.setdefault(s.state, []).append(task.path_length(s.derived))
     goal = formation_label(assembled_formation(task))
     seq = best_sequence(pl.graph, goal, lambda st: min(lengths.get(st, [np.inf])))
-    # transition points: for each consecutive pair, the demonstrated change that was closest
-    # to the two states' derived paths' lengths' best example (the first demonstrated one)
-    trans = []
-    for a, b in zip(seq[:-1], seq[1:]):
-        demo, i, j = pl.graph.edges[a, b]["examples"][0]
-        d_segs = [s for s in pl.segments if s.demo == demo]
-        p = pl.demos[demo].q[d_segs[j].start]
-        bigger = a if len(parse_formation(a, task)) > len(parse_formation(b, task)) else b
-        if pl.usable_state(bigger)[0] and bigger != FREE:
-            x, ok = _surface(task, model, bigger).project(p)
-            p = x[0] if ok[0] else p
-        trans.append(p)
-    first = next(s for s in pl.segments if s.state == seq[0])
-    last = [s for s in pl.segments if s.state == seq[-1]][-1]
-    ends = [pl.points(first)[0]] + trans + [pl.via_point(pl.points(last)[-1], seq[-1], None)]
+    # which demonstrated segment of each state the command follows: the transitions are taken
+    # from one demonstration for as long as it follows the sequence (so that a state the
+    # roadmap cannot cross is crossed as that demonstration did), from another where not
+    by_demo: dict[str, list[Segment]] = {}
+    for sg in pl.segments:
+        by_demo.setdefault(sg.demo, []).append(sg)
+    chosen: list[tuple[str, int]] = []
+    for k, (a, b) in enumerate(zip(seq[:-1], seq[1:])):
+        examples = pl.graph.edges[a, b]["examples"]
+        pick = examples[0]
+        if chosen:
+            same = [e for e in examples if (e[0], e[1]) == chosen[-1]]
+            pick = same[0] if same else pick
+        if not chosen:
+            chosen.append((pick[0], pick[1]))
+        elif (pick[0], pick[1]) != chosen[-1]:
+            log.info("command: %s is reached from a different demonstration (%s) than it was left", b, pick[0])
+        chosen.append((pick[0], pick[2]))
+    used = [by_demo[d][j] for d, j in chosen]
+    ends = [pl.via_point(pl.points(used[0])[0], seq[0], None)]
+    for k in range(len(seq) - 1):
+        nxt = used[k + 1]
+        ends.append(pl.via_point(pl.points(nxt)[0], seq[k + 1], seq[k]))
+    ends.append(pl.via_point(pl.points(used[-1])[-1], seq[-1], None))
     parts, methods = [], []
     for k, state in enumerate(seq):
-        demo_seg = min((s for s in segs if s.state == state), key=lambda s: task.path_length(s.derived))
-        path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], demo_seg.demonstrated)
+        pts = pl.points(used[k])
+        path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], pts)
         if method != "roadmap":
-            log.info("state %s: command uses the demonstrated path (%s)", state, reason)
+            log.info("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
+            path = np.vstack([ends[k], path[1:-1], ends[k + 1]])
         parts.append(path)
         methods.append(method)
     command = np.vstack(parts)
     info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
-            "reasons": pl.reasons}
+            "reasons": pl.reasons, "parts": parts}
     return Plan(seq, segs, command, methods, info)
 
 

@@ -81,6 +81,7 @@ class Roadmap:
     mcd_l: float
     info: dict = field(default_factory=dict)
     extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
+    boundary_stretch: list = field(default_factory=list)  # (contact, params, (lo, hi)) of boundary primitives
 
     def valid(self, q: np.ndarray) -> np.ndarray:
         """Inside a valid bounded subregion by at least eps, and each contact within the
@@ -104,6 +105,12 @@ class Roadmap:
             idx = np.atleast_1d(i)
         ok = _lines_valid(self, np.repeat(q[None], len(idx), 0), self.nodes[idx])
         idx = idx[ok]
+        # a via point is where a demonstrated chain arrives at or leaves the surface: it is
+        # joined to the nearest demonstrated (interior) point as the demonstration was
+        inner = np.flatnonzero(self.kind == 0)
+        if len(inner):
+            nearest = inner[np.argmin(self.task.distance(self.nodes[inner], q))]
+            idx = np.union1d(idx, [nearest]).astype(int)
         return idx, self.task.distance(self.nodes[idx], q)
 
     def shortest(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
@@ -199,6 +206,13 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
         extent = np.column_stack([u.min(axis=0) - cfg.extent_margin, u.max(axis=0) + cfg.extent_margin])
     else:
         extent = None
+    stretch = []
+    for c, p, _ in extra:
+        one = CSurface(task, (c,), (p,))
+        pts = [cl for b in boundaries if c in b.surface.contacts for cl in b.clean]
+        if pts:
+            u = np.concatenate([one.along(t)[:, 0] for t in pts])
+            stretch.append((c, p, (u.min() - cfg.extent_margin, u.max() + cfg.extent_margin)))
     pat = _pattern(task, extra, inner)
     patterns = {tuple(r) for r in pat if np.all(r != 0)} if pat.shape[1] else {()}
     # likely-free points next to the clean boundary segments
@@ -246,7 +260,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
     kind = np.r_[np.zeros(len(inner), dtype=int), np.ones(len(free), dtype=int)]
     rm = Roadmap(task, surface, nodes, kind, None, extra, patterns, mcd_l,
                  {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
-                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0}, extent)
+                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0}, extent, stretch)
     # edges: D (chains and joins), L (free-free), K links (interior-free)
     rows, cols = [], []
     off = 0

@@ -1,0 +1,92 @@
+"""Figures of the denoising stage (issue 4) against ground truth.
+
+    python tools/eval_denoise.py            # the embedded default
+    python tools/eval_denoise.py --seed 1   # a set simulated with another seed
+
+Prints: how many derived segments (and the command) stay out of the true supports (0.5 mm)
+and on their true C-surfaces (1.5 mm); the derived/demonstrated length ratio on segments with
+injected noise in states visited by >= 3 demonstrations; whether the straight-line baseline
+penetrates there; the command's length from first contact to assembled against the
+demonstrations' median over the same span.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+import numpy as np
+
+from pbd.cli import default_demos_dir, simulate_set
+from pbd.io.demo import read_demo
+from pbd.learn.evaluation import truth_task
+from pbd.learn.model import read_model, write_model
+from pbd.learn.pipeline import learn
+from pbd.plan.baselines import straight_line
+from pbd.plan.planner import denoise
+from pbd.sim.simulator import SimulatorConfig
+from pbd.task.clearance import clearance
+from pbd.task.contacts import FREE, parse_formation
+from pbd.task.geometry import load_default_task
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    logging.disable(logging.WARNING)
+    task = load_default_task()
+    demos = ([read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))] if a.seed == 0
+             else simulate_set(None, 6, a.seed, SimulatorConfig(), 2, progress=lambda *x: None))
+    res = learn(task, demos, "refined")
+    write_model(res, "/tmp/_eval_model.json")
+    model = read_model("/tmp/_eval_model.json", task)
+    t0 = time.perf_counter()
+    plan = denoise(task, model, demos, res.labels)
+    elapsed = time.perf_counter() - t0
+    truth = truth_task(task, demos[0])
+    by_name = {d.name: d for d in demos}
+    free_ok = on_ok = 0
+    visits = {}
+    for s in plan.segments:
+        visits.setdefault(s.state, set()).add(s.demo)
+    ratios, straight_pen = [], 0
+    for s in plan.segments:
+        pen = float(clearance(truth, s.derived).max_depth.max())
+        free_ok += pen <= 5e-4
+        dist = max((float(np.abs(c.phi(truth, s.derived)).max()) for c in parse_formation(s.state, truth)),
+                   default=0.0)
+        on_ok += dist <= 1.5e-3
+        d = by_name[s.demo]
+        noisy = d.true_noise is not None and bool(d.true_noise[s.start:s.stop].any())
+        if noisy and len(visits[s.state]) >= 3 and s.state != FREE:
+            ratios.append(task.path_length(s.derived) / max(task.path_length(s.demonstrated), 1e-12))
+            line = straight_line(s.derived[0], s.derived[-1], task)
+            straight_pen += float(clearance(truth, line).max_depth.max()) > 5e-4
+    n = len(plan.segments)
+    print(f"seed {a.seed}: denoise took {elapsed:.1f} s; {free_ok}/{n} derived segments obstacle-free "
+          f"(<= 0.5 mm in the true geometry), {on_ok}/{n} within 1.5 mm of their true C-surfaces; "
+          f"{sum(s.method == 'roadmap' for s in plan.segments)} by the roadmap")
+    if ratios:
+        print(f"seed {a.seed}: segments with injected noise in states visited by >= 3 demonstrations: "
+              f"{len(ratios)}, median derived/demonstrated length {np.median(ratios):.2f}; the straight line "
+              f"penetrates on {straight_pen} of them")
+    cmd = plan.command
+    pen = float(clearance(truth, cmd).max_depth.max())
+    first = next(k for k, st in enumerate(plan.sequence) if st != FREE)
+    spans = []
+    for d in demos:
+        lab = res.labels[d.name]
+        k0 = next(k for k, st in enumerate(lab) if st != FREE)
+        spans.append(task.path_length(d.q[k0:]))
+    # the command's first contact: where it first reaches the first contact state's surface
+    lengths = [task.path_length(x) for x in plan.info.get("parts", [])]
+    contact_len = sum(lengths[first:]) if lengths else float("nan")
+    print(f"seed {a.seed}: command {len(cmd)} points, deepest penetration {1e3 * pen:.2f} mm; first contact to "
+          f"assembled {1e3 * contact_len:.0f} mm vs median demonstration {1e3 * np.median(spans):.0f} mm "
+          f"(ratio {contact_len / np.median(spans):.2f})")
+
+
+if __name__ == "__main__":
+    main()
