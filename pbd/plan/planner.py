@@ -219,7 +219,7 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     for sg in pl.segments:
         by_demo.setdefault(sg.demo, []).append(sg)
     chosen: list[tuple[str, int]] = []
-    for k, (a, b) in enumerate(zip(seq[:-1], seq[1:])):
+    for a, b in zip(seq[:-1], seq[1:]):
         examples = pl.graph.edges[a, b]["examples"]
         pick = examples[0]
         if chosen:
