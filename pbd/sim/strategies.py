@@ -302,7 +302,7 @@ STRATEGIES: tuple[tuple[str, Callable[..., Plan], int], ...] = (
     ("head-first", head_first, -1),
     ("slide", slide_along_faces, -1),
     ("overshoot", overshoot_and_correct, -1),
-    ("corner", corner_first, +1),
+    ("corner", corner_first, -1),
 )
 
 
