@@ -210,15 +210,19 @@ def cmd_fit(args) -> int:
 # --- denoise ---------------------------------------------------------------------------------------
 
 
-def denoise_demos(task, demos, model_path: Path, out: Path):
+def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None = None):
     from pbd.learn.model import read_model
     from pbd.learn.pipeline import segment
     from pbd.plan.planner import denoise, write_plan
+    from pbd.plan.report import markdown
 
     model = read_model(model_path, task)
     labels = segment(task, demos, model.segmentation)
     plan = denoise(task, model, demos, labels)
     write_plan(plan, out)
+    if report is not None:
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text(markdown(task, plan, demos))
     return plan
 
 
@@ -231,7 +235,8 @@ def cmd_denoise(args) -> int:
         _print_rejections(bad)
         return 2
     t0 = time.perf_counter()
-    plan = denoise_demos(task, demos, Path(args.model), Path(args.out))
+    report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
+    plan = denoise_demos(task, demos, Path(args.model), Path(args.out), report)
     _say(f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}")
     for s in plan.segments:
         ld, lv = task.path_length(s.demonstrated), task.path_length(s.derived)
@@ -242,7 +247,8 @@ def cmd_denoise(args) -> int:
     _say(f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space metric), "
          f"methods {', '.join(plan.command_methods)}; deepest penetration of the nominal geometry "
          f"{1e3 * pen:.2f} mm")
-    _say(f"denoised {len(plan.segments)} segments in {time.perf_counter() - t0:.1f} s -> {args.out}")
+    _say(f"denoised {len(plan.segments)} segments in {time.perf_counter() - t0:.1f} s -> {args.out}; "
+         f"report (with baselines) -> {report}")
     return 0
 
 
@@ -286,7 +292,7 @@ def cmd_run(args) -> int:
          f"report {out / 'model.md'}")
     for line in summary_lines(res):
         _say(f"     {line}")
-    plan = denoise_demos(task, embedded, out / "model.json", out / "plan.json")
+    plan = denoise_demos(task, embedded, out / "model.json", out / "plan.json", out / "plan.md")
     demo_len = float(np.median([task.path_length(d.q) for d in embedded]))
     roadmap = sum(s.method == "roadmap" for s in plan.segments)
     _say(f"5. denoise: {len(plan.segments)} segments ({roadmap} by the roadmap, the rest the projected "
@@ -343,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--model", required=True, help="C-space model from pbd fit (pbd-model/1)")
     d.add_argument("--out", required=True, help="plan file to write (pbd-plan/1 JSON)")
     d.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    d.add_argument("--report", help="Markdown report with the baselines (default: next to --out, .md)")
     d.set_defaults(func=cmd_denoise)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],

@@ -153,3 +153,5 @@ def test_denoise_default_demonstrations(tmp_path, task):
             assert np.abs(surf.phi(np.array(s["derived"]))).max() < 1e-4
     cmd = np.array(plan["command"])
     assert np.all(np.isfinite(cmd)) and cmd.shape[1] == 4
+    report = (tmp_path / "plan.md").read_text()
+    assert "| demo | # | state | method | noise removed? |" in report and "Kaiser & Dillmann" in report

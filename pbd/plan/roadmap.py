@@ -172,6 +172,22 @@ def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ok
 
 
+def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random unit tangent direction of S at each of k points, in the metric's scaled
+    coordinates: jac (k, m, 4) are the constraint gradients there (batched SVD)."""
+    k = len(jac)
+    g = rng.normal(size=(k, 4))
+    if jac.shape[1] == 0:
+        return g / np.linalg.norm(g, axis=1, keepdims=True)
+    _, sv, vt = np.linalg.svd(jac / w, full_matrices=True)
+    rank = np.sum(sv > 1e-12 * np.maximum(sv[:, :1], 1e-300), axis=1)
+    # keep only the components along the null space (rows of vt beyond the rank)
+    mask = np.arange(4)[None, :] >= rank[:, None]
+    coef = np.einsum("kij,kj->ki", vt, g) * mask
+    u = np.einsum("ki,kij->kj", coef, vt)
+    return u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+
+
 def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarray], boundaries: list[Boundary],
                   rmse: dict[str, float], settings: RoadmapSettings | None = None,
                   rng: np.random.Generator | None = None) -> Roadmap:
@@ -228,19 +244,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             r = clean[rng.integers(0, len(clean), k)]
             dst = rng.uniform(0, 1, k) * md
             dst = np.where(dst <= 0, md, dst)
-            jac = surface.jacobian(r)
-            dirs = np.empty((k, 4))
-            for i in range(k):
-                # random unit tangent direction of S at R, in the metric's scaled coordinates
-                js = jac[i] / w if jac.shape[1] else np.zeros((0, 4))
-                if len(js):
-                    _, sv, vt = np.linalg.svd(js)
-                    rank = int(np.sum(sv > 1e-12))
-                    basis = vt[rank:]
-                else:
-                    basis = np.eye(4)
-                u = rng.normal(size=len(basis)) @ basis
-                dirs[i] = u / max(np.linalg.norm(u), 1e-12)
+            dirs = _tangent_directions(surface.jacobian(r), w, rng)
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
             keep = ok & _valid(task, extra, patterns, q) & task.within_limits(q)

@@ -1,0 +1,126 @@
+"""The noise-removal report, in the spirit of the paper's Table 2, with the baselines.
+
+Definitions (written into the report too):
+
+- **obstacle-free**: the path never penetrates a support by more than 0.5 mm, judged against
+  the true geometry where the demonstrations carry it, else against the nominal one;
+- **noise removed?** ``Yes``: the derived path is obstacle-free and at most 0.9 x the
+  demonstrated length; ``No noise``: the demonstration carries ground truth, none of the
+  segment was injected suboptimal motion, and the derived path is not that much shorter;
+  ``No``: otherwise (noise was there, or cannot be ruled out, and was not removed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbd.io.demo import Demonstration
+from pbd.learn.evaluation import truth_task
+from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
+from pbd.plan.planner import Plan
+from pbd.task.clearance import clearance
+from pbd.task.geometry import TaskGeometry
+
+PENETRATION = 5e-4  # [m]
+SHORTER = 0.9
+
+DEFINITIONS = (
+    f"*obstacle-free*: no penetration of a support beyond {PENETRATION * 1e3:.1f} mm ({{judge}} geometry). "
+    f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length; "
+    "No noise: ground truth says the segment had no injected suboptimal motion and the derived path is not "
+    "that much shorter; No: otherwise. Baselines: raw demonstration; Kaiser & Dillmann (ineffective actions "
+    "under 1 mm dropped, loops closing within 1 mm cut); straight line between the segment's via-points; the "
+    "most consistent demonstration of the same state between the same neighbours (Tso & Liu).")
+
+
+@dataclass
+class Row:
+    demo: str
+    index: int
+    state: str
+    method: str
+    demonstrated: float
+    derived: float
+    free: bool
+    removed: str
+    kd: float
+    kd_free: bool
+    line: float
+    line_free: bool
+    consistent: float
+    consistent_free: bool
+    raw_free: bool
+
+
+def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[list[Row], str]:
+    """The table's rows, and which geometry judged obstacle-freeness ('true' or 'nominal')."""
+    geo = next((truth_task(task, d) for d in demos if d.truth_geometry), None)
+    judge = "true" if geo is not None else "nominal"
+    geo = geo or task
+    by_name = {d.name: d for d in demos}
+
+    def free(path):
+        return bool(clearance(geo, path).max_depth.max() <= PENETRATION)
+
+    # neighbours of each segment, for the most consistent demonstration of the same state pair
+    seq: dict[str, list] = {}
+    for s in plan.segments:
+        seq.setdefault(s.demo, []).append(s)
+    key = {}
+    for demo, segs in seq.items():
+        for i, s in enumerate(segs):
+            key[(demo, s.index)] = (segs[i - 1].state if i else None, s.state,
+                                    segs[i + 1].state if i + 1 < len(segs) else None)
+    groups: dict[tuple, list] = {}
+    for s in plan.segments:
+        groups.setdefault(key[(s.demo, s.index)], []).append(s)
+    best = {k: g[most_consistent([x.demonstrated for x in g], task)] for k, g in groups.items()}
+    out = []
+    for s in plan.segments:
+        ld, lv = task.path_length(s.demonstrated), task.path_length(s.derived)
+        ok = free(s.derived)
+        d = by_name[s.demo]
+        noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())
+        if ok and lv <= SHORTER * ld:
+            removed = "Yes"
+        elif noisy is False:
+            removed = "No noise"
+        else:
+            removed = "No"
+        kd = kaiser_dillmann(s.demonstrated, task, 1e-3, 1e-3)
+        line = straight_line(s.derived[0], s.derived[-1], task)
+        mc = best[key[(s.demo, s.index)]].demonstrated
+        out.append(Row(s.demo, s.index, s.state, s.method, ld, lv, ok, removed, task.path_length(kd), free(kd),
+                       task.path_length(line), free(line), task.path_length(mc), free(mc), free(s.demonstrated)))
+    return out, judge
+
+
+def _yn(b: bool) -> str:
+    return "yes" if b else "NO"
+
+
+def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
+    rs, judge = rows(task, plan, demos)
+    lines = ["# Noise removal", "", DEFINITIONS.format(judge=judge), "",
+             f"Sequence: {' -> '.join(f'`{s}`' for s in plan.sequence)}; command "
+             f"{task.path_length(plan.command) * 1e3:.1f} mm (C-space metric).", "",
+             "| demo | # | state | method | noise removed? | obstacle-free | demonstrated [mm] | derived [mm] | "
+             "K&D [mm] (free) | straight [mm] (free) | most consistent [mm] (free) | raw free |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rs:
+        lines.append(f"| {r.demo} | {r.index} | `{r.state}` | {r.method} | {r.removed} | {_yn(r.free)} | "
+                     f"{r.demonstrated * 1e3:.1f} | {r.derived * 1e3:.1f} | {r.kd * 1e3:.1f} ({_yn(r.kd_free)}) | "
+                     f"{r.line * 1e3:.1f} ({_yn(r.line_free)}) | {r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}) | "
+                     f"{_yn(r.raw_free)} |")
+    n = len(rs)
+    lines += ["", "## Summary", "",
+              f"- {sum(r.free for r in rs)}/{n} derived segments obstacle-free; {sum(r.removed == 'Yes' for r in rs)} "
+              f"with noise removed, {sum(r.removed == 'No noise' for r in rs)} without noise, "
+              f"{sum(r.removed == 'No' for r in rs)} not removed",
+              f"- straight-line baseline obstacle-free on {sum(r.line_free for r in rs)}/{n}; Kaiser & Dillmann on "
+              f"{sum(r.kd_free for r in rs)}/{n}; raw demonstrations on {sum(r.raw_free for r in rs)}/{n}",
+              f"- median derived/demonstrated length {np.median([r.derived / max(r.demonstrated, 1e-12) for r in rs]):.2f}",
+              ""]
+    return "\n".join(lines)
