@@ -44,6 +44,7 @@ class RoadmapSettings:
     mcd_l_factor: mcd_l = mcd_l_factor x the mean md
     mcd_d: interior join distance [m] (None: the largest step between successive interior points)
     line_checks: points checked along each straight edge
+    neighbours: most roadmap neighbours of a node (nearest within mcd_l)
     extent_margin [m]: how far beyond the touched stretch of an edge a contact may be assumed
     to continue (a C-surface's equation holds on the whole line, the edge ends somewhere)
     """
@@ -55,6 +56,7 @@ class RoadmapSettings:
     mcd_l_factor: float = 0.05
     mcd_d: float | None = None
     line_checks: int = 4
+    neighbours: int = 16
 
 
 @dataclass
@@ -283,7 +285,14 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             rows.append(pairs[:, 0])
             cols.append(pairs[:, 1])
     if mcd_l > 0 and len(free):
-        pairs = tree.query_pairs(mcd_l, output_type="ndarray")
+        # each node to at most `neighbours` nearest within mcd_l: construction stays N log N
+        # however densely the likely-free points are drawn
+        k = min(cfg.neighbours + 1, len(nodes))
+        dd, ii = tree.query(nodes * w, k=k, distance_upper_bound=mcd_l)
+        src = np.repeat(np.arange(len(nodes)), k - 1)
+        dst = ii[:, 1:].ravel()
+        keep = np.isfinite(dd[:, 1:].ravel()) & (dst < len(nodes))
+        pairs = np.unique(np.sort(np.column_stack([src[keep], dst[keep]]), axis=1), axis=0)
         if len(pairs):
             pairs = pairs[(pairs[:, 0] >= n_in) | (pairs[:, 1] >= n_in)]  # L and K links
             ok = _lines_valid(rm, nodes[pairs[:, 0]], nodes[pairs[:, 1]])
