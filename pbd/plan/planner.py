@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import savgol_filter
 
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import Segment, segments_of
@@ -35,10 +36,13 @@ FORMAT = "pbd-plan/1"
 @dataclass(frozen=True)
 class PlannerSettings:
     """usable_position [m]: a surface serves planning when three standard errors of its
-    position where it was touched stay within this; min_points: and it has this many points."""
+    position where it was touched stay within this; min_points: and it has this many points;
+    smoothing: window [samples, odd] of the local fit that takes the tracker noise out of a
+    demonstrated path before it is used as it is."""
 
     usable_position: float = 1e-3
     min_points: int = 20
+    smoothing: int = 9
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -142,11 +146,19 @@ class Planner:
         """The demonstrated path projected onto its C-surface (as it is where unusable), and
         pushed back onto any demonstrated boundary it crosses: the teacher's noise must not
         take the robot through a surface the teacher showed."""
+        # the tracker's noise along the surface is not removed by projecting onto it, and can
+        # reach into a support the demonstration never touched: smooth it first (local
+        # quadratic fit over about 70 ms, Savitzky-Golay), keeping the ends
+        smooth = pts.copy()
+        win = min(self.cfg.smoothing, len(pts) - (1 - len(pts) % 2))
+        if win >= 5:
+            smooth = savgol_filter(pts, win, 2, axis=0)
+            smooth[0], smooth[-1] = pts[0], pts[-1]
         if not self.usable_state(state)[0]:
-            return pts.copy()
+            return smooth
         surf = _surface(self.task, self.model, state)
-        x, ok = surf.project(pts)
-        x = np.where(ok[:, None], x, pts)
+        x, ok = surf.project(smooth)
+        x = np.where(ok[:, None], x, smooth)
         rm = self.roadmap(state)
         for c, params, stretch in (rm.boundary_stretch if rm is not None else []):
             one = CSurface(self.task, (c,), (params,))
