@@ -24,6 +24,7 @@ from pbd.learn.evaluation import truth_task
 from pbd.learn.model import read_model, write_model
 from pbd.learn.pipeline import learn
 from pbd.plan.baselines import straight_line
+from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import denoise
 from pbd.sim.simulator import SimulatorConfig
 from pbd.task.clearance import clearance
@@ -51,7 +52,8 @@ def main() -> None:
     visits = {}
     for s in plan.segments:
         visits.setdefault(s.state, set()).add(s.demo)
-    ratios, straight_pen = [], 0
+    ratios, true_ratios, removed, straight_pen = [], [], [], 0
+    rng = np.random.default_rng(0)
     for s in plan.segments:
         pen = float(clearance(truth, s.derived).max_depth.max())
         free_ok += pen <= 5e-4
@@ -61,7 +63,13 @@ def main() -> None:
         d = by_name[s.demo]
         noisy = d.true_noise is not None and bool(d.true_noise[s.start:s.stop].any())
         if noisy and len(visits[s.state]) >= 3 and s.state != FREE:
-            ratios.append(task.path_length(s.derived) / max(task.path_length(s.demonstrated), 1e-12))
+            derived = task.path_length(s.derived)
+            ratios.append(derived / max(task.path_length(s.demonstrated), 1e-12))
+            shown = task.path_length(d.true_q[s.start:s.stop])  # what the teacher did, without sensor noise
+            true_ratios.append(derived / max(shown, 1e-12))
+            best = true_shortest(truth, s.state, s.derived[0], s.derived[-1], d.true_q[s.start:s.stop], rng)
+            if np.isfinite(best) and shown > best:
+                removed.append((shown - derived) / (shown - best))
             line = straight_line(s.derived[0], s.derived[-1], task)
             straight_pen += float(clearance(truth, line).max_depth.max()) > 5e-4
     n = len(plan.segments)
@@ -70,8 +78,12 @@ def main() -> None:
           f"{sum(s.method == 'roadmap' for s in plan.segments)} by the roadmap")
     if ratios:
         print(f"seed {a.seed}: segments with injected noise in states visited by >= 3 demonstrations: "
-              f"{len(ratios)}, median derived/demonstrated length {np.median(ratios):.2f}; the straight line "
-              f"penetrates on {straight_pen} of them")
+              f"{len(ratios)}, median derived/demonstrated length {np.median(ratios):.2f} (measured path), "
+              f"{np.median(true_ratios):.2f} (the teacher's true path); the straight line penetrates on "
+              f"{straight_pen} of them")
+        if removed:
+            print(f"seed {a.seed}: excess length over the true shortest path removed: median "
+                  f"{100 * np.median(removed):.0f} %, per segment {', '.join(f'{100 * r:.0f}' for r in removed)} %")
     cmd = plan.command
     pen = float(clearance(truth, cmd).max_depth.max())
     first = next(k for k, st in enumerate(plan.sequence) if st != FREE)
