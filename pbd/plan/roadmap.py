@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.signal import savgol_filter
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
@@ -174,11 +175,18 @@ def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ok
 
 
-def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator,
+                        hold_delta: bool = False) -> np.ndarray:
     """A random unit tangent direction of S at each of k points, in the metric's scaled
-    coordinates: jac (k, m, 4) are the constraint gradients there (batched SVD)."""
+    coordinates: jac (k, m, 4) are the constraint gradients there (batched SVD).
+
+    hold_delta: keep the head compression as it is (no head contact: the spring, not the
+    robot, sets it, and a roadmap wandering in delta is motion for nothing).
+    """
     k = len(jac)
     g = rng.normal(size=(k, 4))
+    if hold_delta:
+        jac = np.concatenate([jac, np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]) * w, (k, 1, 4))], axis=1)
     if jac.shape[1] == 0:
         return g / np.linalg.norm(g, axis=1, keepdims=True)
     _, sv, vt = np.linalg.svd(jac / w, full_matrices=True)
@@ -209,9 +217,14 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             if c.label not in own and c.label not in seen:
                 seen.add(c.label)
                 extra.append((c, p, cfg.eps_factor * rmse.get(c.label, 5e-4)))
-    # interior chains on S
+    head_contact = any(c.part == "head" for c in surface.contacts)
+    # interior chains on S, the tracker's noise smoothed out first (a local quadratic fit)
     chains = []
     for pts in interior:
+        if len(pts) >= 9:
+            sm = savgol_filter(pts, 9, 2, axis=0)
+            sm[0], sm[-1] = pts[0], pts[-1]
+            pts = sm
         x, ok = surface.project(pts)
         if ok.any():
             chains.append(x[ok])
@@ -246,7 +259,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             r = clean[rng.integers(0, len(clean), k)]
             dst = rng.uniform(0, 1, k) * md
             dst = np.where(dst <= 0, md, dst)
-            dirs = _tangent_directions(surface.jacobian(r), w, rng)
+            dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=not head_contact)
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
             keep = ok & _valid(task, extra, patterns, q) & task.within_limits(q)
