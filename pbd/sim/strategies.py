@@ -284,7 +284,7 @@ def corner_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Pl
     c, theta, plan = _begin("corner", feat, rng, side)
     _base_into_seat(plan, c, theta, side)
     here = plan.end
-    plan.move(here + np.array([-side * 0.015, 0.0, 0.0, 0.0]), c.dur(0.8), "into the corner", noise=True)
+    plan.move(here + np.array([side * 0.015, 0.0, 0.0, 0.0]), c.dur(0.8), "into the corner", noise=True)
     plan.move(here, c.dur(0.8), "out of the corner", noise=True)
     start = plan.end
     goal = c.assembled()
