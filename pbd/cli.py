@@ -210,15 +210,17 @@ def cmd_fit(args) -> int:
 # --- denoise ---------------------------------------------------------------------------------------
 
 
-def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None = None):
+def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None = None,
+                  config: Path | None = None):
     from pbd.learn.model import read_model
     from pbd.learn.pipeline import segment
-    from pbd.plan.planner import denoise, write_plan
+    from pbd.plan.planner import denoise, settings_from_toml, write_plan
     from pbd.plan.report import markdown
 
+    settings = settings_from_toml(config) if config is not None else None
     model = read_model(model_path, task)
     labels = segment(task, demos, model.segmentation)
-    plan = denoise(task, model, demos, labels)
+    plan = denoise(task, model, demos, labels, settings)
     write_plan(plan, out)
     if report is not None:
         report.parent.mkdir(parents=True, exist_ok=True)
@@ -236,7 +238,8 @@ def cmd_denoise(args) -> int:
         return 2
     t0 = time.perf_counter()
     report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
-    plan = denoise_demos(task, demos, Path(args.model), Path(args.out), report)
+    plan = denoise_demos(task, demos, Path(args.model), Path(args.out), report,
+                         Path(args.config) if args.config else None)
     _say(f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}")
     for s in plan.segments:
         ld, lv = task.path_length(s.demonstrated), task.path_length(s.derived)
@@ -350,6 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", required=True, help="plan file to write (pbd-plan/1 JSON)")
     d.add_argument("--task", help="task TOML (default: the embedded reference task)")
     d.add_argument("--report", help="Markdown report with the baselines (default: next to --out, .md)")
+    d.add_argument("--config", help="TOML with a [denoise] table overriding the paper's parameters "
+                                    "(see config/denoise/paper.toml)")
     d.set_defaults(func=cmd_denoise)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],

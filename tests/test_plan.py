@@ -155,3 +155,34 @@ def test_denoise_default_demonstrations(tmp_path, task):
     assert np.all(np.isfinite(cmd)) and cmd.shape[1] == 4
     report = (tmp_path / "plan.md").read_text()
     assert "| demo | # | state | method | noise removed? |" in report and "Kaiser & Dillmann" in report
+
+
+def test_denoise_config_and_determinism(tmp_path, task):
+    """The paper's parameters come from config; a bad key is refused; the same seed gives
+    the same plan, another seed another roadmap."""
+    from pathlib import Path
+
+    from pbd.errors import ConfigError
+    from pbd.learn.model import read_model, write_model
+    from pbd.learn.pipeline import learn
+    from pbd.plan.planner import denoise, settings_from_toml
+
+    paper = Path(__file__).resolve().parent.parent / "config" / "denoise" / "paper.toml"
+    cfg = settings_from_toml(paper)
+    assert cfg.roadmap.md_factor == 3.0 and cfg.roadmap.eps_factor == 3.0 and cfg.roadmap.mcd_l_factor == 0.05
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[denoise]\nmdfactor = 3\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        settings_from_toml(bad)
+    demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))[:2]]
+    res = learn(task, demos, "refined")
+    model = read_model(write_model(res, tmp_path / "m.json"), task)
+    a = denoise(task, model, demos, res.labels, cfg)
+    b = denoise(task, model, demos, res.labels, cfg)
+    np.testing.assert_array_equal(a.command, b.command)
+    other = settings_from_toml(paper)
+    from dataclasses import replace
+
+    c = denoise(task, model, demos, res.labels, replace(other, seed=5))
+    assert any(not np.array_equal(x.derived, y.derived) for x, y in zip(a.segments, c.segments)
+               if x.method == "roadmap")

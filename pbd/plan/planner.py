@@ -279,3 +279,40 @@ def write_plan(plan: Plan, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(plan_dict(plan), allow_nan=False))
     return path
+
+
+def settings_from_toml(path: str | Path) -> PlannerSettings:
+    """Planner settings from a TOML file's ``[denoise]`` table (the paper's rules by default).
+
+    Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``smoothing`` [samples] and, in
+    ``[denoise.roadmap]``, every field of RoadmapSettings (``samples``, ``md_factor``,
+    ``eps_factor``, ``mcd_l_factor``, ``mcd_d`` [m], ``extent_margin`` [m], ``line_checks``,
+    ``neighbours``). An unknown key is an error, not ignored.
+    """
+    import tomllib
+    from dataclasses import fields, replace
+
+    from pbd.errors import ConfigError
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text()).get("denoise", {})
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    road = data.pop("roadmap", {})
+    top = {f.name for f in fields(PlannerSettings)} - {"roadmap"}
+    rfields = {f.name for f in fields(RoadmapSettings)}
+    for table, allowed, where in ((data, top, "[denoise]"), (road, rfields, "[denoise.roadmap]")):
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            raise ConfigError(f"{path}: {where} has unknown key(s) {', '.join(unknown)} "
+                              f"(known: {', '.join(sorted(allowed))})")
+        for k, v in table.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise ConfigError(f"{path}: {where} {k} must be a non-negative number, got {v!r}")
+    try:
+        return replace(PlannerSettings(), roadmap=replace(RoadmapSettings(), **road), **data)
+    except TypeError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
