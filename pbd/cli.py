@@ -189,14 +189,21 @@ def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Pa
     return res, terminal_table(res)
 
 
-def cmd_fit(args) -> int:
+def _demos_and_report(args):
+    """The task, the demonstrations named on the command line (None if any is rejected: the
+    rejections are printed) and the report path (default: next to --out, .md)."""
     task = _task(args.task)
     demos, bad = validate_paths(args.demos, task)
-    if bad:
-        _print_rejections(bad)
+    _print_rejections(bad)
+    report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
+    return task, (None if bad else demos), report
+
+
+def cmd_fit(args) -> int:
+    task, demos, report = _demos_and_report(args)
+    if demos is None:
         return 2
     t0 = time.perf_counter()
-    report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
     res, table = fit_demos(task, demos, args.segmentation, not args.independent, Path(args.out), report)
     _say(table)
     unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
@@ -231,13 +238,10 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
 def cmd_denoise(args) -> int:
     from pbd.task.clearance import clearance
 
-    task = _task(args.task)
-    demos, bad = validate_paths(args.demos, task)
-    if bad:
-        _print_rejections(bad)
+    task, demos, report = _demos_and_report(args)
+    if demos is None:
         return 2
     t0 = time.perf_counter()
-    report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
     plan = denoise_demos(task, demos, Path(args.model), Path(args.out), report,
                          Path(args.config) if args.config else None)
     _say(f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}")
