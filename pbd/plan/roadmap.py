@@ -24,6 +24,7 @@ scipy's Dijkstra on a sparse graph.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -62,8 +63,8 @@ class RoadmapSettings:
 
 @dataclass
 class Boundary:
-    """A boundary formation of S: its C-surface, its clean points (in demonstration order,
-    one array per visit) and the RMSE of each of its extra primitives."""
+    """A boundary formation of S: its label, its C-surface and its clean points (the
+    demonstrated points projected onto it, in order, one array per visit)."""
 
     label: str
     surface: CSurface
@@ -78,7 +79,7 @@ class Roadmap:
     surface: CSurface
     nodes: np.ndarray  # (N, 4)
     kind: np.ndarray  # 0 interior, 1 likely-free
-    graph: object  # scipy sparse matrix of edge lengths
+    graph: coo_matrix | None  # symmetric sparse matrix of edge lengths [m]
     extra: list  # boundary primitives (contact, params, eps)
     patterns: set
     mcd_l: float
@@ -97,10 +98,14 @@ class Roadmap:
         u = self.surface.along(q)
         return np.all((u >= self.extent[:, 0]) & (u <= self.extent[:, 1]), axis=1)
 
+    @cached_property
+    def tree(self) -> cKDTree:
+        """k-d tree of the nodes in the metric's scaled coordinates."""
+        return cKDTree(self.nodes * self.task.metric_weights)
+
     def _connect(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nodes a free point q can be joined to (straight line inside the region), and costs."""
-        scaled = self.nodes * self.task.metric_weights
-        tree = cKDTree(scaled)
+        tree = self.tree
         radius = max(self.mcd_l, 1e-9)
         idx = np.array(tree.query_ball_point(q * self.task.metric_weights, radius * 3), dtype=int)
         if len(idx) == 0:
@@ -123,11 +128,10 @@ class Roadmap:
         gi, gc = self._connect(goal)
         if len(si) == 0 or len(gi) == 0:
             return None
-        g = self.graph.tocsr()
         rows = np.r_[np.full(len(si), n), si, np.full(len(gi), n + 1), gi]
         cols = np.r_[si, np.full(len(si), n), gi, np.full(len(gi), n + 1)]
         vals = np.r_[sc, sc, gc, gc]
-        gg = g.tocoo()
+        gg = self.graph
         full = coo_matrix((np.r_[gg.data, np.maximum(vals, 1e-12)], (np.r_[gg.row, rows], np.r_[gg.col, cols])),
                           shape=(n + 2, n + 2)).tocsr()
         dist, pred = dijkstra(full, directed=False, indices=n, return_predecessors=True)
