@@ -40,15 +40,13 @@ class AutoLabelSettings:
     """load: wrench size (noise units) above which a support is loaded; near [m]: how far a
     vertex may be from an edge to be a candidate contact; penalty: cost per contact in a
     formation; flat [m]: distance within which the second vertex of an edge lying on a face
-    counts as touching too; options: candidate subsets kept per loaded support and sample;
-    min_run: shortest state kept [samples]; calibration_samples: loaded samples
+    counts as touching too; min_run: shortest state kept [samples]; calibration_samples: loaded samples
     used per support for calibration."""
 
     load: float = 8.0
     near: float = 2.0e-3
     penalty: float = 4.0
     flat: float = 0.9e-3
-    options: int = 1
     min_run: int = 6
     calibration_samples: int = 400
     evidence: EvidenceSettings = EvidenceSettings(friction=0.0)
@@ -139,14 +137,15 @@ def _smooth(labels: list[str], min_run: int) -> list[str]:
     return out
 
 
-def _support_options(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, cols_s: np.ndarray, w_k: np.ndarray,
-                     k: int, scale: np.ndarray, cfg: AutoLabelSettings) -> list[tuple[float, tuple]]:
-    """The best few contact subsets of one loaded support at sample k, with their costs."""
+def _best_subset(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, cols_s: np.ndarray, w_k: np.ndarray,
+                 k: int, scale: np.ndarray, cfg: AutoLabelSettings) -> tuple:
+    """The contacts of one loaded support at sample k: the least-cost subset of its near
+    contacts (force fit, geometry, a price per contact), completed for flat edges."""
     near = cols_s[dist_k[cols_s] <= cfg.near]
     if len(near) == 0:
         near = cols_s[np.argsort(dist_k[cols_s])[:1]]
     near = near[np.argsort(dist_k[near])[:5]]
-    options = []
+    best_cost, best = np.inf, ()
     for r in range(1, len(near) + 1):
         for subset in itertools.combinations(near, r):
             contacts = [cat.contacts[i] for i in subset]
@@ -163,16 +162,10 @@ def _support_options(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, co
                         o.type == c.type and o.part == c.part and o.edge == c.edge and o.support == c.support
                         for o in picked):
                     picked.append(c)
-            options.append((res * res + geom + cfg.penalty * r, tuple(sorted(picked))))
-    options.sort(key=lambda o: o[0])
-    out, seen = [], set()
-    for cost, picked in options:
-        if picked not in seen:
-            seen.add(picked)
-            out.append((cost, picked))
-        if len(out) == cfg.options:
-            break
-    return out
+            cost = res * res + geom + cfg.penalty * r
+            if cost < best_cost:
+                best_cost, best = cost, tuple(sorted(picked))
+    return best
 
 
 def auto_labels(demo: Demonstration, task: TaskGeometry, settings: AutoLabelSettings | None = None,
@@ -191,7 +184,7 @@ def auto_labels(demo: Demonstration, task: TaskGeometry, settings: AutoLabelSett
         cols_s = np.flatnonzero(sup_of == s.name)
         scale = ev.scale.get(s.name, np.ones(3))
         for k in np.flatnonzero(loaded):
-            chosen[k] += _support_options(ev, cat, dist[k], cols_s, w[k], k, scale, cfg)[0][1]
+            chosen[k] += _best_subset(ev, cat, dist[k], cols_s, w[k], k, scale, cfg)
     return _smooth([formation_label(c) for c in chosen], cfg.min_run)
 
 
