@@ -73,6 +73,18 @@ def simulate_set(task_path: str | None, demos: int, seed: int, config, jobs: int
     return out
 
 
+def demo_set(task, seed: int = 0, demos: int = 6) -> list:
+    """The reference task's demonstration set for a seed: the embedded default for seed 0
+    (it is `pbd simulate --seed 0`), simulated afresh otherwise (for evaluation tools)."""
+    from pbd.io.demo import read_demo
+    from pbd.sim.simulator import SimulatorConfig
+
+    if seed == 0 and demos == 6:
+        return [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
+    return simulate_set(None, demos, seed, SimulatorConfig(), min(demos, os.cpu_count() or 1),
+                        progress=lambda *a: None)
+
+
 def _sim_config(args):
     from dataclasses import replace
 

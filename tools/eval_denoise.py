@@ -14,19 +14,19 @@ from __future__ import annotations
 
 import argparse
 import logging
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from pbd.cli import default_demos_dir, simulate_set
-from pbd.io.demo import read_demo
+from pbd.cli import demo_set
 from pbd.learn.evaluation import truth_task
 from pbd.learn.model import read_model, write_model
 from pbd.learn.pipeline import learn
 from pbd.plan.baselines import straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import denoise
-from pbd.sim.simulator import SimulatorConfig
 from pbd.task.clearance import clearance
 from pbd.task.contacts import FREE, parse_formation
 from pbd.task.geometry import load_default_task
@@ -38,11 +38,10 @@ def main() -> None:
     a = p.parse_args()
     logging.disable(logging.WARNING)
     task = load_default_task()
-    demos = ([read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))] if a.seed == 0
-             else simulate_set(None, 6, a.seed, SimulatorConfig(), 2, progress=lambda *x: None))
+    demos = demo_set(task, a.seed)
     res = learn(task, demos, "refined")
-    write_model(res, "/tmp/_eval_model.json")
-    model = read_model("/tmp/_eval_model.json", task)
+    with tempfile.TemporaryDirectory() as tmp:  # through the file, as pbd denoise reads it
+        model = read_model(write_model(res, Path(tmp) / "model.json"), task)
     t0 = time.perf_counter()
     plan = denoise(task, model, demos, res.labels)
     elapsed = time.perf_counter() - t0

@@ -15,12 +15,10 @@ import logging
 
 import numpy as np
 
-from pbd.cli import default_demos_dir, simulate_set
-from pbd.io.demo import read_demo
+from pbd.cli import demo_set
 from pbd.learn.autolabel import auto_label_set, mounted_wrong
 from pbd.learn.pipeline import learn
 from pbd.learn.segmentation import boundary_errors
-from pbd.sim.simulator import SimulatorConfig
 from pbd.task.geometry import load_default_task
 
 
@@ -30,10 +28,7 @@ def main() -> None:
     a = p.parse_args()
     logging.disable(logging.WARNING)
     task = load_default_task()
-    if a.seed == 0:
-        demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
-    else:
-        demos = simulate_set(None, 6, a.seed, SimulatorConfig(), 2, progress=lambda *x: None)
+    demos = demo_set(task, a.seed)
     res = learn(task, demos, "refined")
     seg = res.evaluation["segmentation"]
     raw = np.concatenate([boundary_errors(d.label, d.true_state) for d in demos])
