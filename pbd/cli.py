@@ -26,6 +26,8 @@ EXAMPLES = {
     "fit": "examples:\n  pbd fit demos/ --out model.json --report model.md\n"
            "  pbd fit demos/demo1.csv demos/demo2.csv --out model.json --segmentation auto",
     "denoise": "example:\n  pbd denoise demos/ --model model.json --out plan.json",
+    "retarget": "examples:\n  pbd retarget plan.json --robot config/robots/panda.toml --out traj.csv\n"
+                "  pbd retarget plan.json --out traj.csv --reduced-speed --rate 1000",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -271,6 +273,69 @@ def cmd_denoise(args) -> int:
     return 0
 
 
+# --- retarget --------------------------------------------------------------------------------------
+
+
+def _robot_config(path: str | None, rate: float | None = None, speed_factor: float | None = None):
+    from dataclasses import replace
+
+    from robot.config import load_default_robot, load_robot_config
+
+    cfg = load_robot_config(path) if path else load_default_robot()
+    if rate is not None:
+        if not (np.isfinite(rate) and rate > 0):
+            raise InputError(f"--rate must be a positive number of Hz, got {rate}")
+        cfg = replace(cfg, timing=replace(cfg.timing, rate_hz=float(rate)))
+    if speed_factor is not None:
+        if not (np.isfinite(speed_factor) and 0 < speed_factor <= 1):
+            raise InputError(f"--speed-factor must be in (0, 1], got {speed_factor}")
+        cfg = replace(cfg, limits=replace(cfg.limits, speed_factor=float(speed_factor)))
+    return cfg
+
+
+def retarget_plan(task, plan_path: Path, robot_cfg, out: Path, reduced_speed: bool = False,
+                  report: Path | None = None):
+    """Plan file -> trajectory files (written only if every waypoint passed); returns the result."""
+    from pbd.io.trajectory import JointTrajectory, write_trajectory
+    from pbd.plan.planner import read_plan
+    from robot.kinematics import RobotModel
+    from robot.retarget import retarget
+
+    plan = read_plan(plan_path)
+    robot = RobotModel(robot_cfg)
+    res = retarget(plan["command"], task, robot, reduced_speed=reduced_speed)
+    cfg = robot.config
+    meta = {
+        "robot": {"model": cfg.model.name, "urdf": robot.urdf, "tcp_frame": cfg.model.tcp_frame},
+        "limits": {"velocity": robot.velocity.tolist(), "acceleration": robot.acceleration.tolist(),
+                   "jerk": robot.jerk.tolist()},
+        "task_frame": cfg.placement.task_frame.tolist(), "grasp": cfg.placement.grasp.tolist(),
+        "gripper": {"joint": robot.gripper_joint, "offset": cfg.gripper.offset, "scale": cfg.gripper.scale,
+                    "mimic": list(cfg.gripper.mimic)},
+        "source_plan": str(plan_path), "robot_config": cfg.source, "report": res.report.to_dict(),
+    }
+    traj = JointTrajectory(res.joints, cfg.timing.rate_hz, res.timed.t, res.timed.positions, res.timed.velocities, meta)
+    write_trajectory(traj, out)
+    if report is not None:
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text("# Retargeting report\n\n" + f"plan `{plan_path}`, robot `{cfg.source}`\n\n"
+                          + "\n".join(f"- {line}" for line in res.report.lines()) + "\n")
+    return res
+
+
+def cmd_retarget(args) -> int:
+    task = _task(args.task)
+    cfg = _robot_config(args.robot, args.rate, args.speed_factor)
+    out = Path(args.out)
+    report = Path(args.report) if args.report else out.with_suffix(".md")
+    t0 = time.perf_counter()
+    res = retarget_plan(task, Path(args.plan), cfg, out, args.reduced_speed, report)
+    for line in res.report.lines():
+        _say(line)
+    _say(f"retargeted in {time.perf_counter() - t0:.1f} s -> {out.with_suffix('.csv')} (+ .json), report {report}")
+    return 0
+
+
 # --- run -------------------------------------------------------------------------------------------
 
 
@@ -317,8 +382,16 @@ def cmd_run(args) -> int:
     _say(f"5. denoise: {len(plan.segments)} segments ({roadmap} by the roadmap, the rest the projected "
          f"demonstration); sequence of {len(plan.sequence)} states; command {1e3 * task.path_length(plan.command):.0f} mm "
          f"vs median demonstration {1e3 * demo_len:.0f} mm -> {out / 'plan.json'}")
+    from robot.config import load_default_robot
+
+    res = retarget_plan(task, out / "plan.json", load_default_robot(), out / "trajectory.csv",
+                        report=out / "trajectory.md")
+    rep = res.report
+    _say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
+         f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
+         f"min clearance {1e3 * rep.min_clearance:.1f} mm -> {out / 'trajectory.csv'}")
     _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model {out / 'model.json'}, "
-         f"plan {out / 'plan.json'}")
+         f"plan {out / 'plan.json'}, trajectory {out / 'trajectory.csv'}")
     return 0 if ok and same else 1
 
 
@@ -372,6 +445,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--config", help="TOML with a [denoise] table overriding the paper's parameters "
                                     "(see config/denoise/paper.toml)")
     d.set_defaults(func=cmd_denoise)
+
+    rt = sub.add_parser("retarget", help="map a C-space plan onto the robot: IK, checks, timing",
+                        epilog=EXAMPLES["retarget"], formatter_class=fmt)
+    rt.add_argument("plan", help="plan from pbd denoise (pbd-plan/1)")
+    rt.add_argument("--robot", help="robot TOML (default: the embedded config/robots/panda.toml)")
+    rt.add_argument("--out", required=True, help="trajectory to write (pbd-trajectory/1: .csv + .json)")
+    rt.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    rt.add_argument("--rate", type=float, help="control rate [Hz] (default from the robot config, 500)")
+    rt.add_argument("--speed-factor", type=float, help="scale of the URDF velocity limits, (0, 1]")
+    rt.add_argument("--reduced-speed", action="store_true",
+                    help="limit the TCP to the reduced speed (0.25 m/s) everywhere, not only in contact")
+    rt.add_argument("--report", help="Markdown report (default: next to --out, .md)")
+    rt.set_defaults(func=cmd_retarget)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

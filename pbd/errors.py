@@ -23,8 +23,8 @@ class ConfigError(InputError):
     """A configuration file (task, robot, drives) is missing, malformed or inconsistent."""
 
 
-class DemoFormatError(InputError):
-    """A demonstration file breaks ../shared/spec/formats.md.
+class FileFormatError(InputError):
+    """A file at the project's edge breaks ../shared/spec/formats.md.
 
     path: the file; line: 1-based line in the file (None for the sidecar or the whole file);
     column: the CSV column concerned (None if not column-specific); reason: why it is rejected.
@@ -40,6 +40,18 @@ class DemoFormatError(InputError):
         super().__init__(f"{where}: {reason}")
 
 
+class DemoFormatError(FileFormatError):
+    """A demonstration file (pbd-demo/1) is malformed."""
+
+
+class TrajectoryFormatError(FileFormatError):
+    """A joint trajectory file (pbd-trajectory/1) is malformed."""
+
+
+class PlanFormatError(FileFormatError):
+    """A plan file (pbd-plan/1) is malformed."""
+
+
 class LabelError(InputError):
     """A contact label does not parse or names a feature the task does not have."""
 
@@ -50,3 +62,26 @@ class LabelError(InputError):
 
 class SimulationError(PbdError):
     """The demonstration simulator could not carry out a strategy (e.g. it jammed)."""
+
+
+class RetargetError(InputError):
+    """The plan cannot be carried out by the robot as configured (placement, grasp, limits).
+
+    index: the first bad C-space waypoint (0-based, of the resampled command path);
+    q: its C-space configuration (y [m], z [m], theta [rad], delta [m]); reason: why.
+    """
+
+    def __init__(self, index: int, q, reason: str):
+        self.index, self.q, self.reason = int(index), tuple(float(v) for v in q), reason
+        y, z, theta, delta = self.q
+        super().__init__(f"waypoint {self.index} (y={y:.4f} m, z={z:.4f} m, theta={theta:.4f} rad, "
+                         f"delta={delta:.4f} m): {reason}")
+
+
+class LimitViolation(PbdError):
+    """A value breaks a limit: joint, the value and the limit carry what and by how much."""
+
+    def __init__(self, what: str, joint: str, value: float, limit: float, where: str = ""):
+        self.what, self.joint, self.value, self.limit = what, joint, float(value), float(limit)
+        at = f" at {where}" if where else ""
+        super().__init__(f"{joint}: {what} {self.value:.6g} beyond the limit {self.limit:.6g}{at}")

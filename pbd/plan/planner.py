@@ -316,3 +316,31 @@ def settings_from_toml(path: str | Path) -> PlannerSettings:
         return replace(PlannerSettings(), roadmap=replace(RoadmapSettings(), **road), **data)
     except TypeError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+def read_plan(path: str | Path) -> dict:
+    """Read a pbd-plan/1 file for the robot side: the sidecar fields as written, with
+    ``command`` checked (a list of at least two finite [y, z, theta, delta]) and turned into an
+    (n, 4) array. A bad file raises PlanFormatError naming the file and what is wrong."""
+    from pbd.errors import PlanFormatError
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise PlanFormatError(path, "plan file not found (no such file)") from None
+    except json.JSONDecodeError as exc:
+        raise PlanFormatError(path, f"not valid JSON ({exc.msg})", exc.lineno) from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        found = data.get("format") if isinstance(data, dict) else None
+        raise PlanFormatError(path, f"format is {found!r}, expected {FORMAT!r}")
+    command = data.get("command")
+    if not isinstance(command, list) or len(command) < 2:
+        raise PlanFormatError(path, "'command' must list at least two C-space points")
+    for i, p in enumerate(command):
+        ok = isinstance(p, list) and len(p) == 4 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in p)
+        if not ok:
+            raise PlanFormatError(path, f"command[{i}] must be four finite numbers [y, z, theta, delta], got {p!r}")
+    data["command"] = np.asarray(command, dtype=float)
+    return data

@@ -1,0 +1,137 @@
+"""The joint trajectory format ``pbd-trajectory/1`` (../shared/spec/formats.md): writer and reader.
+
+CSV: ``t`` [s] in uniform steps of 1 / rate_hz from 0, one position column per joint in
+``joints`` order [rad or m], then one ``<joint>.v`` velocity column per joint. Sidecar JSON with
+the same stem: format, rate_hz, joints, robot, limits, task_frame, grasp, gripper, source_plan
+(and ``samples``, the number of data lines, as for demonstrations). Files are written to
+temporary names and renamed, so a failed run never leaves a half-written trajectory.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pbd.errors import TrajectoryFormatError
+
+FORMAT = "pbd-trajectory/1"
+
+
+@dataclass
+class JointTrajectory:
+    """t (n,) [s]; positions, velocities (n, n_joints) [rad or m, per s]; meta: the sidecar fields."""
+
+    joints: list
+    rate_hz: float
+    t: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+
+def stem_paths(path: str | Path) -> tuple[Path, Path]:
+    p = Path(path)
+    base = p.with_suffix("") if p.suffix.lower() in (".csv", ".json") else p
+    return base.with_suffix(".csv"), base.with_suffix(".json")
+
+
+def write_trajectory(traj: JointTrajectory, path: str | Path) -> tuple[Path, Path]:
+    """Write CSV + sidecar; returns their paths. Refuses non-finite values (nothing is written)."""
+    csv_path, json_path = stem_paths(path)
+    data = np.column_stack([traj.t, traj.positions, traj.velocities])
+    if not np.all(np.isfinite(data)):
+        raise ValueError("trajectory holds a non-finite value; not written")
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    header = ",".join(["t", *traj.joints, *(f"{j}.v" for j in traj.joints)])
+    meta = {"format": FORMAT, "rate_hz": float(traj.rate_hz), "joints": list(traj.joints), **traj.meta,
+            "samples": int(len(traj.t))}
+    tmp_csv, tmp_json = csv_path.with_name(csv_path.name + ".tmp"), json_path.with_name(json_path.name + ".tmp")
+    np.savetxt(tmp_csv, data, delimiter=",", header=header, comments="", fmt="%.12g")
+    tmp_json.write_text(json.dumps(meta, indent=1, allow_nan=False))
+    os.replace(tmp_csv, csv_path)
+    os.replace(tmp_json, json_path)
+    return csv_path, json_path
+
+
+def read_trajectory(path: str | Path) -> JointTrajectory:
+    """Read and check a trajectory; a bad file raises TrajectoryFormatError naming file, line,
+    column and reason."""
+    csv_path, json_path = stem_paths(path)
+    try:
+        meta = json.loads(json_path.read_text())
+    except FileNotFoundError:
+        raise TrajectoryFormatError(json_path, "sidecar JSON not found (no such file)") from None
+    except json.JSONDecodeError as exc:
+        raise TrajectoryFormatError(json_path, f"not valid JSON ({exc.msg})", exc.lineno) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise TrajectoryFormatError(json_path, f"format is {meta.get('format') if isinstance(meta, dict) else None!r}, "
+                                               f"expected {FORMAT!r}")
+    joints = meta.get("joints")
+    if not isinstance(joints, list) or not joints or not all(isinstance(j, str) and j for j in joints):
+        raise TrajectoryFormatError(json_path, "'joints' must be a non-empty list of joint names")
+    if len(set(joints)) != len(joints):
+        raise TrajectoryFormatError(json_path, "'joints' names a joint twice")
+    try:
+        rate = float(meta.get("rate_hz"))
+    except (TypeError, ValueError):
+        rate = math.nan
+    if not (math.isfinite(rate) and rate > 0):
+        raise TrajectoryFormatError(json_path, f"'rate_hz' must be a positive number, got {meta.get('rate_hz')!r}")
+    try:
+        lines = csv_path.read_text().splitlines()
+    except FileNotFoundError:
+        raise TrajectoryFormatError(csv_path, "trajectory CSV not found (no such file)") from None
+    expected = ["t", *joints, *(f"{j}.v" for j in joints)]
+    if not lines:
+        raise TrajectoryFormatError(csv_path, "empty file: no header", 1)
+    header = [h.strip() for h in lines[0].split(",")]
+    if header != expected:
+        missing = [h for h in expected if h not in header]
+        extra = [h for h in header if h not in expected]
+        why = (f"missing {missing}" if missing else "") + ("; " if missing and extra else "") + \
+              (f"unexpected {extra}" if extra else "")
+        raise TrajectoryFormatError(csv_path, f"header must be t, the joints, then <joint>.v in the sidecar's order "
+                                              f"({why or 'wrong order'})", 1)
+    rows = []
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        cells = line.split(",")
+        if len(cells) != len(expected):
+            raise TrajectoryFormatError(csv_path, f"{len(cells)} fields, expected {len(expected)}", n)
+        row = []
+        for col, cell in zip(expected, cells):
+            try:
+                value = float(cell)
+            except ValueError:
+                raise TrajectoryFormatError(csv_path, f"not a number: {cell.strip()!r}", n, col) from None
+            if not math.isfinite(value):
+                raise TrajectoryFormatError(csv_path, f"non-finite value {cell.strip()!r}", n, col)
+            row.append(value)
+        rows.append(row)
+    if not rows:
+        raise TrajectoryFormatError(csv_path, "no samples", 2)
+    samples = meta.get("samples")
+    if samples is not None and samples != len(rows):
+        raise TrajectoryFormatError(csv_path, f"{len(rows)} samples but the sidecar records {samples} "
+                                              f"(truncated or padded copy?)")
+    data = np.array(rows)
+    t = data[:, 0]
+    k = np.arange(len(t))
+    bad = np.flatnonzero(np.abs(t - k / rate) > 1e-6 + 1e-9 * k)
+    if len(bad):
+        i = int(bad[0])
+        raise TrajectoryFormatError(csv_path, f"t = {t[i]!r} but samples must be 1/rate_hz = {1 / rate:g} s apart "
+                                              f"from 0 (expected {i / rate:g})", i + 2, "t")
+    n = len(joints)
+    extra = {k_: v for k_, v in meta.items() if k_ not in ("format", "rate_hz", "joints", "samples")}
+    return JointTrajectory(list(joints), rate, t, data[:, 1:1 + n], data[:, 1 + n:], extra)

@@ -1,0 +1,266 @@
+"""Robot configuration: which arm, where the task stands, how the spindle is held, the limits.
+
+One TOML file per robot under ``config/robots/`` (``panda.toml`` is the reference, and an
+embedded copy is the default). Every table is typed here; an unknown key or a value of the
+wrong shape is a ConfigError naming the file and the key, never ignored.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from pbd.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Where the kinematic model comes from.
+
+    name: short robot name written into trajectories (e.g. "panda");
+    example_robot_data: a model name for ``example_robot_data.load`` (used when urdf is empty);
+    urdf: a URDF path (relative to the config file), package_dirs: where its meshes resolve;
+    srdf: optional SRDF whose disabled pairs are removed from the self-collision check;
+    tcp_frame: the tool frame that holds the spindle; arm_joints: the joints IK moves
+    (default: every actuated joint except the gripper's).
+    """
+
+    name: str = "panda"
+    example_robot_data: str = "panda"
+    urdf: str = ""
+    package_dirs: tuple[str, ...] = ()
+    srdf: str = ""
+    tcp_frame: str = "panda_hand_tcp"
+    arm_joints: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """The gripper joint that realises the head compression delta.
+
+    joint: the commanded joint; mimic: joints that copy it (the Panda's second finger);
+    position = offset + scale * delta: offset [m or rad], scale [(m or rad)/m].
+    """
+
+    joint: str = "panda_finger_joint1"
+    mimic: tuple[str, ...] = ("panda_finger_joint2",)
+    offset: float = 0.03
+    scale: float = -0.5
+
+
+@dataclass(frozen=True)
+class PlacementConfig:
+    """Where the task is: task_frame = T_world_task (4x4, [m]); grasp = T_body_tcp (4x4, [m])."""
+
+    task_frame: np.ndarray = field(default_factory=lambda: np.eye(4))
+    grasp: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Motion limits.
+
+    speed_factor: scales the URDF's joint velocity limits (0, 1];
+    acceleration, jerk: per trajectory joint (arm joints, then the gripper) [rad/s^2, rad/s^3 or m/..];
+    joint_margin: kept from every position limit [rad or m] (gripper_margin for the gripper);
+    contact_speed: TCP speed limit while the spindle is in or near contact [m/s];
+    contact_angular_speed: spindle rotation rate limit then [rad/s];
+    contact_distance: a C-space point whose spindle is within this of a support counts as in
+    contact [m]; reduced_speed: TCP speed limit everywhere in reduced-speed mode [m/s].
+    """
+
+    speed_factor: float = 1.0
+    acceleration: tuple[float, ...] = ()
+    jerk: tuple[float, ...] = ()
+    joint_margin: float = 0.05
+    gripper_margin: float = 0.001
+    contact_speed: float = 0.05
+    contact_angular_speed: float = 0.5
+    contact_distance: float = 0.005
+    reduced_speed: float = 0.25
+
+
+@dataclass(frozen=True)
+class IKConfig:
+    """Inverse kinematics.
+
+    posture: preferred arm configuration [rad] (null-space task, and the first seed);
+    position_tolerance [m], angle_tolerance [rad]: convergence; max_iterations per waypoint;
+    damping: Levenberg-Marquardt damping [m^2]; posture_gain: null-space pull per waypoint [-];
+    min_manipulability: Yoshikawa measure sqrt(det(J J^T)) below which a waypoint counts as
+    too close to a singularity [-]; max_joint_step: largest joint change allowed between
+    successive waypoints [rad]; waypoint_spacing: the C-space path is resampled at most this far
+    apart (C-space metric) before IK [m]; path_tolerance: how far the smoothed path (corners
+    rounded so the arm need not stop at each) may leave the plan's polyline [m, C-space metric];
+    restarts: random restarts for the first waypoint.
+    """
+
+    posture: tuple[float, ...] = ()
+    position_tolerance: float = 1e-9
+    angle_tolerance: float = 1e-8
+    max_iterations: int = 60
+    damping: float = 1e-8
+    posture_gain: float = 0.002
+    min_manipulability: float = 0.01
+    max_joint_step: float = 0.05
+    waypoint_spacing: float = 0.0005
+    path_tolerance: float = 0.0001
+    restarts: int = 20
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    """Collision bodies and margins.
+
+    support_thickness, spindle_thickness: the planar polygons extruded symmetrically about the
+    task plane by these [m]; margin: least clearance allowed between the robot (and the
+    spindle) and the supports [m]; self_margin: between robot links [m]; grasp_links: links
+    allowed to touch the spindle (the hand and fingers); check_stride: clearance distances
+    are computed at every n-th waypoint (collisions are checked at every one).
+    """
+
+    support_thickness: float = 0.02
+    spindle_thickness: float = 0.022
+    margin: float = 0.005
+    self_margin: float = 0.0
+    grasp_links: tuple[str, ...] = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
+    check_stride: int = 10
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Time-parameterisation: rate_hz [Hz] control rate; acceleration_margin (0, 1] fraction of
+    the acceleration limits the path-velocity profile plans with (the rest is left for the jerk
+    limit); knot_interval: Ruckig knots are about this far apart in time [s]."""
+
+    rate_hz: float = 500.0
+    acceleration_margin: float = 0.8
+    knot_interval: float = 0.02
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    source: str
+    model: ModelConfig
+    gripper: GripperConfig
+    placement: PlacementConfig
+    limits: LimitsConfig
+    ik: IKConfig
+    collision: CollisionConfig
+    timing: TimingConfig
+    base_dir: Path = Path(".")
+
+    def resolve(self, path: str) -> Path:
+        """A path from the config, relative to the config file's directory."""
+        p = Path(path)
+        return p if p.is_absolute() else self.base_dir / p
+
+
+def _matrix(value, where: str) -> np.ndarray:
+    try:
+        m = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: not a 4x4 matrix of numbers") from None
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ConfigError(f"{where}: expected a finite 4x4 matrix, got shape {m.shape}")
+    r = m[:3, :3]
+    if not np.allclose(m[3], [0, 0, 0, 1]) or not np.allclose(r.T @ r, np.eye(3), atol=1e-6) \
+            or np.linalg.det(r) < 0:
+        raise ConfigError(f"{where}: not a rigid transform (rotation not orthonormal or bottom row not 0 0 0 1)")
+    return m
+
+
+def _table(cls, data: dict, where: str, converters: dict | None = None):
+    names = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} "
+                          f"(known: {', '.join(names)})")
+    kwargs = {}
+    for key, value in data.items():
+        conv = (converters or {}).get(key)
+        default = getattr(cls(), key) if not conv else None
+        try:
+            if conv:
+                kwargs[key] = conv(value, f"{where}.{key}")
+            elif isinstance(default, tuple):
+                if not isinstance(value, list):
+                    raise TypeError
+                kwargs[key] = tuple(value)
+            elif isinstance(default, bool):
+                kwargs[key] = bool(value)
+            elif isinstance(default, int):
+                if isinstance(value, bool) or int(value) != value:
+                    raise TypeError
+                kwargs[key] = int(value)
+            elif isinstance(default, float):
+                if isinstance(value, bool) or not np.isfinite(float(value)):
+                    raise TypeError
+                kwargs[key] = float(value)
+            else:
+                if not isinstance(value, str):
+                    raise TypeError
+                kwargs[key] = value
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}.{key}: wrong type or non-finite value {value!r}") from None
+    return cls(**kwargs)
+
+
+def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path = Path(".")) -> RobotConfig:
+    known = {"robot", "gripper", "placement", "limits", "ik", "collision", "timing"}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"{source}: unknown table(s) {', '.join(sorted(unknown))}")
+    cfg = RobotConfig(
+        source=source,
+        model=_table(ModelConfig, data.get("robot", {}), f"{source}: [robot]"),
+        gripper=_table(GripperConfig, data.get("gripper", {}), f"{source}: [gripper]"),
+        placement=_table(PlacementConfig, data.get("placement", {}), f"{source}: [placement]",
+                         {"task_frame": _matrix, "grasp": _matrix}),
+        limits=_table(LimitsConfig, data.get("limits", {}), f"{source}: [limits]"),
+        ik=_table(IKConfig, data.get("ik", {}), f"{source}: [ik]"),
+        collision=_table(CollisionConfig, data.get("collision", {}), f"{source}: [collision]"),
+        timing=_table(TimingConfig, data.get("timing", {}), f"{source}: [timing]"),
+        base_dir=base_dir,
+    )
+    lim, t = cfg.limits, cfg.timing
+    positive = {"limits.speed_factor": lim.speed_factor, "limits.contact_speed": lim.contact_speed,
+                "limits.contact_angular_speed": lim.contact_angular_speed, "limits.reduced_speed": lim.reduced_speed,
+                "timing.rate_hz": t.rate_hz, "timing.acceleration_margin": t.acceleration_margin,
+                "timing.knot_interval": t.knot_interval, "ik.waypoint_spacing": cfg.ik.waypoint_spacing,
+                "collision.support_thickness": cfg.collision.support_thickness,
+                "collision.spindle_thickness": cfg.collision.spindle_thickness}
+    for key, value in positive.items():
+        if not value > 0:
+            raise ConfigError(f"{source}: {key} must be > 0, got {value}")
+    if lim.speed_factor > 1 or t.acceleration_margin > 1:
+        raise ConfigError(f"{source}: limits.speed_factor and timing.acceleration_margin must be <= 1")
+    for key in ("acceleration", "jerk"):
+        values = np.asarray(getattr(lim, key), dtype=float)
+        if values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
+            raise ConfigError(f"{source}: limits.{key} must list a positive limit per joint (arm joints, then gripper)")
+    return cfg
+
+
+def load_robot_config(path: str | Path) -> RobotConfig:
+    """Read a robot TOML file (see config/robots/panda.toml)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: robot config not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return robot_config_from_dict(data, str(path), path.resolve().parent)
+
+
+def default_robot_path() -> Path:
+    """The embedded copy of config/robots/panda.toml."""
+    return Path(__file__).resolve().parent / "data" / "panda.toml"
+
+
+def load_default_robot() -> RobotConfig:
+    return load_robot_config(default_robot_path())

@@ -1,0 +1,298 @@
+"""Retargeting: a C-space plan becomes a joint trajectory of the arm holding the spindle.
+
+Steps: resample the C-space command path (at most ``ik.waypoint_spacing`` apart in the task's
+C-space metric, every corner kept), map every waypoint through the kinematic contract to a TCP
+pose and a gripper position, solve IK warm-started along the path, reject the first waypoint
+that is unreachable, jumps branch, comes too near a singularity or collides, then
+time-parameterise (robot.timing) and measure what came out (deviation from the plan by forward
+kinematics, peaks against limits by finite differences, clearance, manipulability).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pinocchio as pin
+from scipy.spatial import cKDTree
+
+from pbd.errors import RetargetError
+from pbd.task.clearance import clearance
+from pbd.task.geometry import TaskGeometry
+from robot.collision import CollisionChecker
+from robot.ik import IKSolver
+from robot.kinematics import RobotModel
+from robot.timing import JointLimits, JointPath, TimedPath, finite_difference_peaks, time_parameterise
+
+log = logging.getLogger(__name__)
+
+
+def resample_path(path: np.ndarray, spacing: float, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Subdivide a polyline (n, 4) so that no step exceeds spacing [m] in the metric
+    sqrt(sum(weights^2 * dq^2)); every original vertex is kept, repeated points dropped.
+    Returns (points (m, 4), cumulative arc length s (m,) [m])."""
+    path = np.asarray(path, dtype=float)
+    d = np.diff(path, axis=0)
+    L = np.sqrt(((d * weights) ** 2).sum(axis=1))
+    keep = L > 1e-12
+    d, L, starts = d[keep], L[keep], path[:-1][keep]
+    if len(L) == 0:
+        return path[:1].copy(), np.zeros(1)
+    n = np.maximum(np.ceil(L / spacing).astype(int), 1)
+    seg = np.repeat(np.arange(len(L)), n)
+    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + 1) / np.repeat(n, n)
+    pts = np.vstack([starts[:1], starts[seg] + frac[:, None] * d[seg]])
+    s = np.concatenate([[0.0], np.cumsum(np.repeat(L / n, n))])
+    return pts, s
+
+
+def smooth_path(path: np.ndarray, tolerance: float, spacing: float, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth path within tolerance [m] (C-space metric) of the polyline (n, 4), sampled at
+    most spacing [m] apart -> (points (m, 4), arc length s (m,) [m]).
+
+    A polyline's corners would force the arm to stop at each (infinite curvature); a parametric
+    smoothing spline (FITPACK via scipy.interpolate.splprep) rounds them. Its smoothing factor
+    starts at what the tolerance allows and is cut by 4 until the largest deviation from the
+    polyline is within tolerance. The end points are kept exactly (heavy weights, then snapped).
+    """
+    from scipy.interpolate import splev, splprep
+
+    dense, s = resample_path(path, min(spacing, tolerance), weights)
+    if len(dense) < 4:
+        return dense, s
+    W = dense * weights
+    w = np.ones(len(s))
+    w[[0, -1]] = 1e3
+    budget = len(s) * (0.3 * tolerance) ** 2
+    for _ in range(8):
+        tck, _ = splprep(W.T, u=s, w=w, s=budget, k=3, quiet=2)
+        n = max(int(np.ceil(s[-1] / spacing)), 1) * 2 + 1
+        fine = np.array(splev(np.linspace(0.0, s[-1], n), tck)).T / weights
+        fine[0], fine[-1] = dense[0], dense[-1]
+        dpos, dang = path_deviation(dense, fine, weights, resolution=tolerance / 10)
+        metric = np.hypot(dpos, weights[2] * dang)
+        if metric.max() <= tolerance:
+            break
+        budget /= 4.0
+    else:
+        log.warning("path smoothing: deviation %.3g m above the tolerance; using the polyline", metric.max())
+        return dense, s
+    # Waypoints on the spline itself, evenly spaced in arc length (a polyline through the fine
+    # samples would bring back small corners, which show as joint-path curvature).
+    u = np.linspace(0.0, s[-1], n)
+    arc = np.concatenate([[0.0], np.cumsum(np.sqrt(((np.diff(fine, axis=0) * weights) ** 2).sum(axis=1)))])
+    m = max(int(np.ceil(arc[-1] / spacing)), 1) + 1
+    pts = np.array(splev(np.interp(np.linspace(0.0, arc[-1], m), arc, u), tck)).T / weights
+    pts[0], pts[-1] = dense[0], dense[-1]
+    s2 = np.concatenate([[0.0], np.cumsum(np.sqrt(((np.diff(pts, axis=0) * weights) ** 2).sum(axis=1)))])
+    return pts, s2
+
+
+def path_deviation(reference: np.ndarray, points: np.ndarray, weights: np.ndarray,
+                   resolution: float = 2e-5) -> tuple[np.ndarray, np.ndarray]:
+    """For each of points (m, 4): distance in the task plane [m] and |theta| difference [rad]
+    to the nearest point (C-space metric) of the polyline `reference` (n, 4), the polyline
+    resampled at `resolution` [m] for the search (so the figures are exact to about that)."""
+    dense, _ = resample_path(reference, resolution, weights)
+    tree = cKDTree(dense * weights)
+    _, idx = tree.query(points * weights)
+    near = dense[idx]
+    return np.hypot(points[:, 0] - near[:, 0], points[:, 1] - near[:, 1]), np.abs(points[:, 2] - near[:, 2])
+
+
+@dataclass
+class RetargetReport:
+    """What retargeting produced, all measured on the written samples.
+
+    duration [s]; peak_velocity / peak_acceleration / peak_jerk: per joint, the largest
+    finite-difference value at the control rate as a fraction of its limit; max_position_deviation
+    [m] and max_angle_deviation [rad]: sampled trajectory (forward kinematics) vs the plan;
+    max_out_of_plane [m]: the body origin's distance from the task plane; min_clearance [m] and
+    clearance_pair; min_manipulability [-]; ik_position_error [m] and ik_angle_error [rad]: the
+    worst waypoint; max_joint_step [rad] between successive waypoints; waypoints; samples;
+    in_contact: the fraction of waypoints under the contact speed limit; rounds: profile rounds.
+    """
+
+    duration: float
+    rate_hz: float
+    samples: int
+    waypoints: int
+    joints: list
+    peak_velocity: list
+    peak_acceleration: list
+    peak_jerk: list
+    max_position_deviation: float
+    max_angle_deviation: float
+    max_out_of_plane: float
+    min_clearance: float
+    clearance_pair: str
+    min_manipulability: float
+    ik_position_error: float
+    ik_angle_error: float
+    max_joint_step: float
+    in_contact: float
+    mode: str
+    rounds: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def lines(self) -> list[str]:
+        def worst(fr):
+            k = int(np.argmax(fr))
+            return f"{max(fr):.2f} ({self.joints[k]})"
+
+        return [
+            f"duration {self.duration:.2f} s, {self.samples} samples at {self.rate_hz:g} Hz, "
+            f"{self.waypoints} waypoints ({100 * self.in_contact:.0f} % under the contact speed limit), mode {self.mode}",
+            f"peaks as fractions of the limits: velocity {worst(self.peak_velocity)}, acceleration "
+            f"{worst(self.peak_acceleration)}, jerk {worst(self.peak_jerk)}",
+            f"deviation from the plan: {1e3 * self.max_position_deviation:.3f} mm, "
+            f"{math.degrees(self.max_angle_deviation):.3f} deg (out of plane {1e3 * self.max_out_of_plane:.4f} mm)",
+            f"IK worst waypoint {1e3 * self.ik_position_error:.5f} mm, {math.degrees(self.ik_angle_error):.5f} deg; "
+            f"largest joint step {self.max_joint_step:.4f} rad",
+            f"min clearance {1e3 * self.min_clearance:.1f} mm ({self.clearance_pair}); "
+            f"min manipulability {self.min_manipulability:.4f}",
+        ]
+
+
+@dataclass
+class Retargeted:
+    """joints: trajectory joint names; timed: the sampled trajectory; waypoints (m, 4): the
+    resampled C-space path; Q (m, n_joints): its IK solutions; report."""
+
+    joints: list
+    timed: TimedPath
+    waypoints: np.ndarray
+    Q: np.ndarray
+    report: RetargetReport
+
+
+def contact_mask(task: TaskGeometry, q: np.ndarray, distance: float) -> np.ndarray:
+    """Whether the spindle at each C-space point (m, 4) is within distance [m] of a support
+    (nominal geometry): the stretch that moves at the contact speed."""
+    c = clearance(task, q)
+    return c.overlap.any(axis=-1) | (c.distance.min(axis=-1) <= distance)
+
+
+def solve_waypoints(robot: RobotModel, waypoints: np.ndarray, progress=None) -> tuple[np.ndarray, dict]:
+    """IK for every C-space waypoint (m, 4), warm-started along the path -> (Q (m, n_joints), figures).
+
+    Raises RetargetError at the first waypoint that is unreachable, outside the gripper's range,
+    jumps branch or comes too near a singularity."""
+    cfg = robot.config.ik
+    ik = IKSolver(robot)
+    T = robot.placement.tcp_poses(waypoints)
+    grip = robot.placement.gripper_positions(waypoints)
+    g_lo, g_hi = robot.lower[-1] + robot.margin[-1], robot.upper[-1] - robot.margin[-1]
+    bad = np.flatnonzero((grip < g_lo) | (grip > g_hi))
+    if len(bad):
+        k = int(bad[0])
+        raise RetargetError(k, waypoints[k], f"gripper {robot.gripper_joint} would need {grip[k]:.4f}, outside "
+                                             f"[{g_lo:.4f}, {g_hi:.4f}] (limits less the margin)")
+    m = len(waypoints)
+    Q = np.empty((m, robot.n_joints))
+    pos_err, ang_err, manip = np.empty(m), np.empty(m), np.empty(m)
+    rng = np.random.default_rng(0)
+    q = None
+    for k in range(m):
+        target = pin.SE3(T[k])
+        res = ik.solve_first(target, rng) if q is None else ik.solve(target, q)
+        if not res.converged:
+            p = T[k][:3, 3]
+            raise RetargetError(k, waypoints[k], f"unreachable: TCP target ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m in "
+                                                 f"the robot base, IK residual {1e3 * res.position_error:.2f} mm / "
+                                                 f"{math.degrees(res.angle_error):.2f} deg")
+        if q is not None:
+            step = np.abs(res.q_arm - q)
+            j = int(np.argmax(step))
+            if step[j] > cfg.max_joint_step:
+                raise RetargetError(k, waypoints[k], f"{robot.arm_joints[j]} jumps {step[j]:.3f} rad from the previous "
+                                                     f"waypoint (> {cfg.max_joint_step} rad: another IK branch)")
+        q = res.q_arm
+        Q[k, :-1], Q[k, -1] = q, grip[k]
+        pos_err[k], ang_err[k] = res.position_error, res.angle_error
+        manip[k] = robot.manipulability(Q[k])
+        if manip[k] < cfg.min_manipulability:
+            raise RetargetError(k, waypoints[k], f"too close to a singularity: manipulability {manip[k]:.4f} < "
+                                                 f"{cfg.min_manipulability}")
+        if progress and k % 500 == 0:
+            progress(k, m)
+    steps = np.abs(np.diff(Q[:, :-1], axis=0))
+    return Q, {"position_error": float(pos_err.max()), "angle_error": float(ang_err.max()),
+               "min_manipulability": float(manip.min()), "max_joint_step": float(steps.max(initial=0.0))}
+
+
+def check_collisions(checker: CollisionChecker, waypoints: np.ndarray, Q: np.ndarray, stride: int) -> tuple[float, str]:
+    """Collision check at every waypoint (RetargetError at the first), clearance at every
+    stride-th and the last -> (min clearance [m], its pair)."""
+    margin = checker.robot.config.collision.margin
+    for k, q in enumerate(Q):
+        hits = checker.collisions(q)
+        if hits:
+            raise RetargetError(k, waypoints[k], f"collision: {hits[0]} (clearance below the {1e3 * margin:g} mm margin)"
+                                + (f", and {len(hits) - 1} more pair(s)" if len(hits) > 1 else ""))
+    best, pair = np.inf, ""
+    for k in sorted(set(range(0, len(Q), max(stride, 1))) | {len(Q) - 1}):
+        d, which = checker.clearance(Q[k])
+        if d < best:
+            best, pair = d, which
+    return best, pair
+
+
+def speed_caps(robot: RobotModel, task: TaskGeometry, waypoints: np.ndarray, s: np.ndarray,
+               reduced_speed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Path-speed caps sdot <= cap [m/s] per waypoint from the TCP and rotation speed limits ->
+    (cap, in_contact mask)."""
+    lim = robot.config.limits
+    p = robot.placement.tcp_poses(waypoints)[:, :3, 3]
+    if len(s) > 1:
+        dp = np.linalg.norm(np.gradient(p, s, axis=0), axis=1)
+        dth = np.abs(np.gradient(waypoints[:, 2], s))
+    else:
+        dp = dth = np.zeros(len(s))
+    contact = contact_mask(task, waypoints, lim.contact_distance)
+    with np.errstate(divide="ignore"):
+        cap = np.full(len(s), np.inf)
+        cap = np.where(contact, np.minimum(lim.contact_speed / dp, lim.contact_angular_speed / dth), cap)
+        if reduced_speed:
+            cap = np.minimum(cap, lim.reduced_speed / dp)
+    # A cap applies to the stretch on both sides of a waypoint: take the lower neighbour.
+    cap = np.minimum(cap, np.minimum(np.roll(cap, 1), np.roll(cap, -1)))
+    return cap, contact
+
+
+def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, reduced_speed: bool = False,
+             checker: CollisionChecker | None = None, progress=None) -> Retargeted:
+    """Map a C-space command path (n, 4) onto the robot; raises RetargetError at the first bad waypoint."""
+    cfg = robot.config
+    weights = task.metric_weights
+    waypoints, s = smooth_path(plan_command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, weights)
+    if len(waypoints) < 2:
+        raise RetargetError(0, waypoints[0], "the command path has no length: nothing to retarget")
+    Q, ik_fig = solve_waypoints(robot, waypoints, progress)
+    checker = checker or CollisionChecker(robot, task)
+    min_clear, pair = check_collisions(checker, waypoints, Q, cfg.collision.check_stride)
+    cap, contact = speed_caps(robot, task, waypoints, s, reduced_speed)
+    limits = JointLimits(robot.velocity, robot.acceleration, robot.jerk)
+    path = JointPath(s, Q)
+    timed = time_parameterise(path, limits, cap, cfg.timing.rate_hz, cfg.timing.acceleration_margin,
+                              cfg.timing.knot_interval)
+    q_back, off_plane = robot.cspace(timed.positions)
+    dpos, dang = path_deviation(np.asarray(plan_command, dtype=float), q_back, weights)
+    fv, fa, fj = finite_difference_peaks(timed.positions, cfg.timing.rate_hz)
+    report = RetargetReport(
+        duration=timed.duration, rate_hz=cfg.timing.rate_hz, samples=len(timed.t), waypoints=len(waypoints),
+        joints=list(robot.joints),
+        peak_velocity=(fv.max(axis=0) / robot.velocity).tolist(),
+        peak_acceleration=(fa.max(axis=0) / robot.acceleration).tolist() if len(fa) else [0.0] * robot.n_joints,
+        peak_jerk=(fj.max(axis=0) / robot.jerk).tolist() if len(fj) else [0.0] * robot.n_joints,
+        max_position_deviation=float(dpos.max()), max_angle_deviation=float(dang.max()),
+        max_out_of_plane=float(np.abs(off_plane[:, 0]).max()),
+        min_clearance=float(min_clear), clearance_pair=pair,
+        min_manipulability=ik_fig["min_manipulability"], ik_position_error=ik_fig["position_error"],
+        ik_angle_error=ik_fig["angle_error"], max_joint_step=ik_fig["max_joint_step"],
+        in_contact=float(contact.mean()), mode="reduced-speed" if reduced_speed else "normal", rounds=timed.rounds)
+    return Retargeted(list(robot.joints), timed, waypoints, Q, report)

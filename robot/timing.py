@@ -1,0 +1,335 @@
+"""Time-parameterisation of a joint path: phase-plane TOPP, then Ruckig between knots on s.
+
+The community Ruckig computes state-to-state motions only, so path following is built here:
+
+1. The joint path ``q(s)`` is a cubic spline through the IK waypoints, ``s`` the C-space arc
+   length [m]. Every joint follows it exactly whatever the time law ``s(t)`` is, so the
+   executed tool path deviates from the plan only by the spline between waypoints.
+2. A time-optimal velocity profile ``x(s) = sdot^2`` under joint velocity and acceleration
+   limits (the acceleration limits scaled by ``acceleration_margin``), the TCP and rotation
+   speed caps while in contact (or everywhere in reduced-speed mode) and a cap keeping the
+   path-curvature part of the jerk ``q''' sdot^3`` within a share of the jerk limit: the
+   classic backward / forward passes on a grid (Bobrow; Pham's TOPP-RA in its simplest form),
+   each step a closed-form bound vectorised over joints.
+3. The time law between knots (about ``knot_interval`` apart) is a 1-DoF Ruckig state-to-state
+   motion on ``s`` from ``(s, sdot, sddot)`` to the next knot's, with ``sdot >= 0`` (no
+   backing up along the path), velocity and acceleration within the profile's and the jerk
+   bound derived from the joints' jerk limits; so position, velocity and acceleration are
+   continuous and the jerk bounded everywhere.
+4. The sampled trajectory is checked by finite differences at the control rate; where a limit
+   is exceeded the profile is lowered there and steps 2-3 repeat (a few rounds at most).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
+from scipy.interpolate import CubicSpline
+
+from pbd.errors import PbdError
+
+log = logging.getLogger(__name__)
+
+
+class TimingError(PbdError):
+    """The path could not be time-parameterised within the limits."""
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per trajectory joint: velocity [unit/s], acceleration [unit/s^2], jerk [unit/s^3]."""
+
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+
+class JointPath:
+    """q(s): a cubic spline (natural ends) through waypoints Q (n, dof) at path parameters s (n,) [m]."""
+
+    def __init__(self, s: np.ndarray, Q: np.ndarray):
+        self.s = np.asarray(s, dtype=float)
+        self.Q = np.asarray(Q, dtype=float)
+        if len(self.s) < 2:
+            raise TimingError("a path needs at least two distinct waypoints")
+        if np.any(np.diff(self.s) <= 0):
+            raise TimingError("path parameters must increase strictly")
+        self.spline = CubicSpline(self.s, self.Q, axis=0, bc_type="natural")
+        self.d1, self.d2, self.d3 = (self.spline.derivative(k) for k in (1, 2, 3))
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1] - self.s[0])
+
+    def __call__(self, s: np.ndarray) -> np.ndarray:
+        return self.spline(np.clip(s, self.s[0], self.s[-1]))
+
+
+@dataclass
+class Profile:
+    """The path-velocity profile on a grid: s (N,) [m], x = sdot^2 (N,) [m^2/s^2], t (N,) [s]."""
+
+    s: np.ndarray
+    x: np.ndarray
+    t: np.ndarray
+
+
+def _accel_bounds(qs: np.ndarray, qss: np.ndarray, amax: np.ndarray):
+    """Per grid point and joint, the acceleration constraint  -a <= qs u + qss x <= a  written as
+    u in [alpha + beta x, gamma + delta x]  (only joints with qs != 0; the others give x bounds)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        moving = np.abs(qs) > 1e-12
+        inv = np.where(moving, 1.0 / np.where(moving, qs, 1.0), 0.0)
+        lo_c = np.where(qs > 0, -amax, amax) * inv
+        hi_c = np.where(qs > 0, amax, -amax) * inv
+        slope = -qss * inv
+    return moving, lo_c, slope, hi_c, slope
+
+
+def max_velocity_curve(qs, qss, qsss, limits: JointLimits, accel_margin: float, sdot_cap: np.ndarray,
+                       jerk_share: float = 0.3, speed_margin: float = 1.0) -> np.ndarray:
+    """The largest x = sdot^2 at each grid point that any feasible motion may have (N,), with
+    the acceleration limits scaled by accel_margin and the speed limits by speed_margin."""
+    v, a, j = limits.velocity * speed_margin, limits.acceleration * accel_margin, limits.jerk
+    sdot_cap = sdot_cap * speed_margin
+    with np.errstate(divide="ignore"):
+        x_vel = np.min((v / np.abs(qs)) ** 2, axis=1)
+        x_jerk = np.min((jerk_share * j / np.abs(qsss)) ** (2.0 / 3.0), axis=1)
+        # Joints standing still along the path still feel the curvature: |qss| x <= a.
+        x_still = np.min(np.where(np.abs(qs) <= 1e-12, a / np.abs(qss), np.inf), axis=1)
+    moving, alpha, beta, gamma, delta = _accel_bounds(qs, qss, a)
+    # u_lo(x) <= u_hi(x): for every pair (i, k) of moving joints, alpha_i + beta_i x <= gamma_k + delta_k x.
+    coef = beta[:, :, None] - delta[:, None, :]
+    rhs = gamma[:, None, :] - alpha[:, :, None]
+    both = moving[:, :, None] & moving[:, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = np.where(both & (coef > 1e-15), rhs / coef, np.inf)
+    x_acc = bound.reshape(len(qs), -1).min(axis=1)
+    return np.minimum.reduce([x_vel, x_jerk, x_still, np.maximum(x_acc, 0.0), sdot_cap ** 2])
+
+
+def topp(s: np.ndarray, qs: np.ndarray, qss: np.ndarray, mvc: np.ndarray, amax: np.ndarray) -> np.ndarray:
+    """Time-optimal x = sdot^2 on grid s under x <= mvc and |qs u + qss x| <= amax, at rest at both ends."""
+    n = len(s)
+    ds = np.diff(s)
+    moving, alpha, beta, gamma, delta = _accel_bounds(qs, qss, amax)
+    back = np.empty(n)
+    back[-1] = 0.0
+    for k in range(n - 2, -1, -1):
+        # Largest x with x + 2 ds u_lo(x) <= back[k+1], u_lo(x) = max_i alpha_i + beta_i x.
+        m = moving[k]
+        c = 1.0 + 2.0 * ds[k] * beta[k, m]
+        r = back[k + 1] - 2.0 * ds[k] * alpha[k, m]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lim = np.where(c > 1e-15, r / c, np.inf)
+        back[k] = max(0.0, min(mvc[k], lim.min(initial=np.inf)))
+    x = np.empty(n)
+    x[0] = 0.0
+    for k in range(n - 1):
+        m = moving[k]
+        u_hi = np.min(gamma[k, m] + delta[k, m] * x[k], initial=np.inf)
+        x[k + 1] = max(0.0, min(back[k + 1], x[k] + 2.0 * ds[k] * u_hi))
+    x[-1] = 0.0
+    return x
+
+
+def profile_times(s: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Times at the grid points for a profile x = sdot^2 (trapezoidal in sdot) [s]."""
+    v = np.sqrt(np.maximum(x, 0.0))
+    ds = np.diff(s)
+    vm = v[:-1] + v[1:]
+    with np.errstate(divide="ignore"):
+        dt = np.where(vm > 0, 2.0 * ds / vm, np.inf)
+    if not np.all(np.isfinite(dt)):
+        raise TimingError("the velocity profile stops inside the path (a limit leaves no feasible speed)")
+    return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+@dataclass
+class TimeLaw:
+    """s(t) as a chain of 1-DoF Ruckig trajectories; starts [s] holds each piece's start time."""
+
+    pieces: list
+    starts: np.ndarray
+    duration: float
+    s_end: float
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, sdot, sddot) at times t (m,) [s]; after the end the path stays at rest at its end."""
+        t = np.asarray(t, dtype=float)
+        s, v, a = np.empty(len(t)), np.zeros(len(t)), np.zeros(len(t))
+        k = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.pieces) - 1)
+        for i, (ti, ki) in enumerate(zip(t, k)):
+            if ti >= self.duration:
+                s[i] = self.s_end
+                continue
+            p, vv, aa = self.pieces[ki].at_time(ti - self.starts[ki])
+            s[i], v[i], a[i] = p[0], vv[0], aa[0]
+        return s, v, a
+
+
+def _knots(t: np.ndarray, interval: float) -> np.ndarray:
+    """Grid indices about `interval` [s] apart, first and last included."""
+    targets = np.arange(0.0, t[-1], interval)[1:]
+    idx = np.unique(np.searchsorted(t, targets))
+    idx = idx[(idx > 0) & (idx < len(t) - 1)]
+    return np.concatenate([[0], idx, [len(t) - 1]])
+
+
+def scurve_distance(v1: float, v2: float, amax: float, jmax: float) -> float:
+    """Least distance [m] to change speed from v1 to v2 [m/s] starting and ending at zero
+    acceleration, with |acceleration| <= amax and |jerk| <= jmax (an S-curve)."""
+    dv = abs(v2 - v1)
+    T = dv / amax + amax / jmax if dv >= amax * amax / jmax else 2.0 * np.sqrt(dv / jmax)
+    return 0.5 * (v1 + v2) * T
+
+
+def _reachable(v_other: float, ds: float, amax: float, jmax: float, cap: float) -> float:
+    """The largest speed <= cap [m/s] from which (or to which) speed v_other is reached within ds [m]."""
+    if cap <= v_other or scurve_distance(cap, v_other, amax, jmax) <= ds:
+        return cap
+    lo, hi = v_other, cap
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if scurve_distance(mid, v_other, amax, jmax) <= ds:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def ruckig_time_law(prof: Profile, limits: JointLimits, knot_interval: float, qs: np.ndarray, qss: np.ndarray,
+                    qsss: np.ndarray, x_cap: np.ndarray) -> TimeLaw:
+    """The time law s(t): 1-DoF Ruckig state-to-state motions on s between knots.
+
+    Knots sit about knot_interval [s] apart along the time-optimal profile; each piece gets a
+    speed cap (the lowest of x_cap over the piece), a path-acceleration bound (what the joints'
+    full acceleration limits allow at that speed) and a jerk bound (what the joints' jerk limits
+    leave after the curvature terms). Knot speeds come from a backward and a forward pass with
+    S-curves (zero acceleration at every knot), so every piece is feasible by construction and
+    Ruckig computes it time-optimally."""
+    s = prof.s
+    knots = _knots(prof.t, knot_interval)
+    moving, alpha, beta, gamma, delta = _accel_bounds(qs, qss, limits.acceleration)
+    j = limits.jerk
+    m = len(knots) - 1
+    cap, amax, jmax = np.empty(m), np.empty(m), np.empty(m)
+    for p in range(m):
+        seg = slice(knots[p], knots[p + 1] + 1)
+        x = float(x_cap[seg].min())
+        mv = moving[seg]
+        for _ in range(30):
+            lo = np.where(mv, alpha[seg] + beta[seg] * x, -np.inf).max()
+            hi = np.where(mv, gamma[seg] + delta[seg] * x, np.inf).min()
+            if lo < -0.05 * hi and hi > 0:
+                break
+            x *= 0.8  # too fast for the curvature here: slower speeds leave acceleration room
+        cap[p] = np.sqrt(x)
+        amax[p] = float(np.clip(min(hi, -lo), 1e-6, 1e6))
+        v = cap[p]
+        rest = j - 3.0 * np.abs(qss[seg]) * v * amax[p] - np.abs(qsss[seg]) * v ** 3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            js = np.where(np.abs(qs[seg]) > 1e-12, np.maximum(rest, 0.1 * j) / np.abs(qs[seg]), np.inf)
+        jmax[p] = float(np.clip(0.9 * js.min(), 1e-6, 1e9))
+    ds = np.diff(s[knots])
+    v = np.zeros(m + 1)
+    v[1:-1] = np.minimum(cap[:-1], cap[1:])
+    for k in range(m - 1, -1, -1):
+        v[k] = _reachable(v[k + 1], ds[k], amax[k], jmax[k], v[k])
+    for k in range(m):
+        v[k + 1] = _reachable(v[k], ds[k], amax[k], jmax[k], v[k + 1])
+    otg = Ruckig(1)
+    pieces, starts, t0 = [], [], 0.0
+    for k in range(m):
+        traj = None
+        for shrink in (1.0, 0.99, 0.95, 0.8, 0.5, 0.0):
+            inp = InputParameter(1)
+            inp.current_position, inp.current_velocity, inp.current_acceleration = [s[knots[k]]], [v[k]], [0.0]
+            inp.target_position, inp.target_velocity, inp.target_acceleration = [s[knots[k + 1]]], [v[k + 1] * shrink], [0.0]
+            inp.max_velocity, inp.min_velocity = [max(cap[k], v[k], v[k + 1]) + 1e-12], [0.0]
+            inp.max_acceleration, inp.max_jerk = [amax[k]], [jmax[k]]
+            cand = Trajectory(1)
+            try:
+                ok = otg.calculate(inp, cand) in (Result.Working, Result.Finished)
+            except RuckigError:
+                ok = False
+            if ok:
+                traj = cand
+                v[k + 1] *= shrink
+                break
+        if traj is None:
+            raise TimingError(f"Ruckig found no motion from path position {s[knots[k]]:.4f} m to {s[knots[k + 1]]:.4f} m")
+        pieces.append(traj)
+        starts.append(t0)
+        t0 += traj.duration
+    return TimeLaw(pieces, np.array(starts), t0, float(s[-1]))
+
+
+@dataclass
+class TimedPath:
+    """The result: sampled times t (m,) [s], positions (m, dof), velocities (m, dof), and the
+    path parameter s (m,) [m] of every sample; rounds: profile-lowering rounds that were needed."""
+
+    t: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    s: np.ndarray
+    duration: float
+    rounds: int
+
+
+def finite_difference_peaks(positions: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """|velocity|, |acceleration|, |jerk| per sample and joint by finite differences at the rate."""
+    dt = 1.0 / rate_hz
+    v = np.abs(np.diff(positions, 1, axis=0)) / dt
+    a = np.abs(np.diff(positions, 2, axis=0)) / dt ** 2
+    j = np.abs(np.diff(positions, 3, axis=0)) / dt ** 3
+    return v, a, j
+
+
+def time_parameterise(path: JointPath, limits: JointLimits, sdot_cap: np.ndarray, rate_hz: float,
+                      accel_margin: float = 0.9, knot_interval: float = 0.02, max_rounds: int = 12) -> TimedPath:
+    """Time-parameterise path under limits; sdot_cap (n,) [m/s] caps the path speed at each
+    waypoint of the path (e.g. TCP speed while in contact). Samples at rate_hz [Hz], at rest at
+    both ends."""
+    s = path.s
+    qs, qss, qsss = path.d1(s), path.d2(s), path.d3(s)
+    cap = np.asarray(sdot_cap, dtype=float).copy()
+    scale = np.ones(len(s))
+    a_plan = limits.acceleration * accel_margin
+    dt = 1.0 / rate_hz
+    for rounds in range(max_rounds):
+        mvc = max_velocity_curve(qs, qss, qsss, limits, accel_margin, cap, speed_margin=0.97) * scale ** 2
+        mvc_hard = max_velocity_curve(qs, qss, qsss, limits, 1.0, cap, jerk_share=0.5)
+        x = topp(s, qs, qss, mvc, a_plan)
+        prof = Profile(s, x, profile_times(s, x))
+        law = ruckig_time_law(prof, limits, knot_interval, qs, qss, qsss, mvc_hard * scale ** 2)
+        n = int(np.ceil(law.duration / dt)) + 1
+        t = np.arange(n) * dt
+        ss, sd, _ = law.sample(t)
+        ss = np.clip(ss, s[0], s[-1])
+        if np.any(np.diff(ss) < -1e-12):
+            raise TimingError("the time law moved backwards along the path")
+        P = path(ss)
+        V = path.d1(ss) * sd[:, None]
+        V[-1] = 0.0
+        fv, fa, fj = finite_difference_peaks(P, rate_hz)
+        bad = np.zeros(n, dtype=bool)
+        for arr, lim, width in ((fv, limits.velocity, 1), (fa, limits.acceleration, 2), (fj, limits.jerk, 3)):
+            over = np.any(arr > lim * (1 - 1e-9), axis=1)
+            for w in range(width + 1):
+                bad[w:w + len(over)] |= over
+        if not bad.any():
+            return TimedPath(t, P, V, ss, float(t[-1]), rounds)
+        # Lower the profile near each offending sample (a few grid steps either side) and retry.
+        bad_s = np.unique(ss[bad])
+        pad = max(5 * float(np.diff(s).max()), 1e-4)
+        k = np.clip(np.searchsorted(bad_s, s), 1, len(bad_s) - 1) if len(bad_s) > 1 else np.zeros(len(s), int)
+        near = np.minimum(np.abs(s - bad_s[k]), np.abs(s - bad_s[np.maximum(k - 1, 0)]))
+        scale[near <= pad] *= 0.85
+        lo, hi = bad_s[0], bad_s[-1]
+        log.debug("timing round %d: %d samples beyond limits near s in [%.4f, %.4f]", rounds, bad.sum(), lo, hi)
+    raise TimingError(f"limits still exceeded after {max_rounds} rounds of lowering the velocity profile")
