@@ -132,13 +132,13 @@ class CollisionConfig:
 
 @dataclass(frozen=True)
 class TimingConfig:
-    """Time-parameterisation: rate_hz [Hz] control rate; acceleration_margin (0, 1] fraction of
-    the acceleration limits the path-velocity profile plans with (the rest is left for the jerk
-    limit); knot_interval: Ruckig knots are about this far apart in time [s]."""
+    """Time-parameterisation: rate_hz [Hz] control rate; acceleration_margin (0, 1]: the
+    fraction of the acceleration limits the motion is planned with (every sample is then checked
+    against the full limits); knot_interval: the longest Ruckig piece of the time law [s]."""
 
     rate_hz: float = 500.0
-    acceleration_margin: float = 0.8
-    knot_interval: float = 0.02
+    acceleration_margin: float = 0.95
+    knot_interval: float = 0.01
 
 
 @dataclass(frozen=True)

@@ -68,15 +68,6 @@ class JointPath:
         return self.spline(np.clip(s, self.s[0], self.s[-1]))
 
 
-@dataclass
-class Profile:
-    """The path-velocity profile on a grid: s (N,) [m], x = sdot^2 (N,) [m^2/s^2], t (N,) [s]."""
-
-    s: np.ndarray
-    x: np.ndarray
-    t: np.ndarray
-
-
 def _accel_bounds(qs: np.ndarray, qss: np.ndarray, amax: np.ndarray):
     """Per grid point and joint, the acceleration constraint  -a <= qs u + qss x <= a  written as
     u in [alpha + beta x, gamma + delta x]  (only joints with qs != 0; the others give x bounds)."""
@@ -156,6 +147,7 @@ class TimeLaw:
     starts: np.ndarray
     duration: float
     s_end: float
+    knot_s: np.ndarray  # path position of every knot [m] (pieces run between consecutive ones)
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, sdot, sddot) at times t (m,) [s]; after the end the path stays at rest at its end."""
@@ -169,14 +161,6 @@ class TimeLaw:
             p, vv, aa = self.pieces[ki].at_time(ti - self.starts[ki])
             s[i], v[i], a[i] = p[0], vv[0], aa[0]
         return s, v, a
-
-
-def _knots(t: np.ndarray, interval: float) -> np.ndarray:
-    """Grid indices about `interval` [s] apart, first and last included."""
-    targets = np.arange(0.0, t[-1], interval)[1:]
-    idx = np.unique(np.searchsorted(t, targets))
-    idx = idx[(idx > 0) & (idx < len(t) - 1)]
-    return np.concatenate([[0], idx, [len(t) - 1]])
 
 
 def scurve_distance(v1: float, v2: float, amax: float, jmax: float) -> float:
@@ -201,42 +185,81 @@ def _reachable(v_other: float, ds: float, amax: float, jmax: float, cap: float) 
     return lo
 
 
-def ruckig_time_law(prof: Profile, limits: JointLimits, knot_interval: float, qs: np.ndarray, qss: np.ndarray,
-                    qsss: np.ndarray, x_cap: np.ndarray) -> TimeLaw:
-    """The time law s(t): 1-DoF Ruckig state-to-state motions on s between knots.
+def _extremum_knots(t: np.ndarray, sdot: np.ndarray, max_piece: float, riding: np.ndarray | None = None) -> np.ndarray:
+    """Knot indices: both ends, every local extremum of the speed profile (so each piece only
+    speeds up or only slows down), every grid point where the profile rides its limit curve
+    (riding (N,) bool: a time-optimal piece there would hold speed above the profile and then
+    brake), and more so that no piece lasts longer than max_piece [s]."""
+    d = np.sign(np.diff(sdot))
+    for k in range(1, len(d)):  # a plateau keeps the previous trend
+        if d[k] == 0:
+            d[k] = d[k - 1]
+    turns = np.flatnonzero(d[1:] * d[:-1] < 0) + 1
+    extra = np.flatnonzero(riding) if riding is not None else []
+    base = np.unique(np.concatenate([[0], turns, extra, [len(t) - 1]]).astype(int))
+    out = [base[:1]]
+    for a, b in zip(base[:-1], base[1:]):
+        n = int(np.ceil((t[b] - t[a]) / max_piece))
+        if n > 1:
+            out.append(np.unique(np.searchsorted(t, t[a] + (t[b] - t[a]) * np.arange(1, n) / n)))
+        out.append([b])
+    idx = np.unique(np.concatenate(out))
+    return idx
 
-    Knots sit about knot_interval [s] apart along the time-optimal profile; each piece gets a
-    speed cap (the lowest of x_cap over the piece), a path-acceleration bound (what the joints'
-    full acceleration limits allow at that speed) and a jerk bound (what the joints' jerk limits
-    leave after the curvature terms). Knot speeds come from a backward and a forward pass with
-    S-curves (zero acceleration at every knot), so every piece is feasible by construction and
-    Ruckig computes it time-optimally."""
-    s = prof.s
-    knots = _knots(prof.t, knot_interval)
+
+def ruckig_time_law(s: np.ndarray, x: np.ndarray, t: np.ndarray, limits: JointLimits, qs: np.ndarray,
+                    qss: np.ndarray, qsss: np.ndarray, max_piece: float, cap: np.ndarray | None = None,
+                    room_scale: np.ndarray | None = None, mvc: np.ndarray | None = None) -> TimeLaw:
+    """The time law s(t): 1-DoF Ruckig state-to-state motions on s between knots of the
+    time-optimal profile x = sdot^2 (N,) on grid s with times t.
+
+    Knots sit at the profile's speed extrema (and at most max_piece [s] apart), each at zero
+    path acceleration. Each piece gets the path-acceleration bound the joints' acceleration
+    limits allow at the piece's top speed and a jerk bound (what the joints' jerk limits leave
+    after the curvature terms). Knot speeds are then lowered where needed by a backward and a
+    forward pass with S-curves, so that every piece is feasible; Ruckig computes each piece
+    time-optimally without exceeding its end speeds, nor the lowest path-speed cap (N,) [m/s]
+    over the piece; room_scale (N,) scales the acceleration bounds (lowered where a sample overshot)."""
+    sd = np.sqrt(np.maximum(x, 0.0))
+    riding = (x >= 0.97 * mvc) & (x > 0) if mvc is not None else None
+    knots = _extremum_knots(t, sd, max_piece, riding)
     moving, alpha, beta, gamma, delta = _accel_bounds(qs, qss, limits.acceleration)
     j = limits.jerk
     m = len(knots) - 1
-    cap, amax, jmax = np.empty(m), np.empty(m), np.empty(m)
+    amax, jmax = np.empty(m), np.empty(m)
+    v = sd[knots].copy()
+    with np.errstate(invalid="ignore"):
+        u_lo = np.where(moving, alpha + beta * x[:, None], -np.inf).max(axis=1)
+        u_hi = np.where(moving, gamma + delta * x[:, None], np.inf).min(axis=1)
+    if room_scale is not None:
+        u_lo, u_hi = u_lo * room_scale, u_hi * room_scale
     for p in range(m):
         seg = slice(knots[p], knots[p + 1] + 1)
-        x = float(x_cap[seg].min())
-        mv = moving[seg]
-        for _ in range(30):
-            lo = np.where(mv, alpha[seg] + beta[seg] * x, -np.inf).max()
-            hi = np.where(mv, gamma[seg] + delta[seg] * x, np.inf).min()
+        if cap is not None:
+            c = float(cap[seg].min())
+            v[p], v[p + 1] = min(v[p], c), min(v[p + 1], c)
+        # A piece only speeds up or only slows down: its bound is the room the joints'
+        # acceleration limits leave in that direction at the profile's own speeds.
+        room = float((u_hi[seg] if v[p + 1] >= v[p] else -u_lo[seg]).min())
+        # Where the profile rides the curvature limit that room can vanish; then take the room
+        # both directions share at a lowered top speed (the knot speeds get lowered to match).
+        xs, mv = float(x[seg].max()), moving[seg]
+        for _ in range(40):
+            lo = np.where(mv, alpha[seg] + beta[seg] * xs, -np.inf).max()
+            hi = np.where(mv, gamma[seg] + delta[seg] * xs, np.inf).min()
             if lo < -0.05 * hi and hi > 0:
                 break
-            x *= 0.8  # too fast for the curvature here: slower speeds leave acceleration room
-        cap[p] = np.sqrt(x)
-        amax[p] = float(np.clip(min(hi, -lo), 1e-6, 1e6))
-        v = cap[p]
-        rest = j - 3.0 * np.abs(qss[seg]) * v * amax[p] - np.abs(qsss[seg]) * v ** 3
+            xs *= 0.8
+        shared = float(min(hi, -lo)) * (float(room_scale[seg].min()) if room_scale is not None else 1.0)
+        if shared >= room:
+            v[p], v[p + 1] = min(v[p], np.sqrt(xs)), min(v[p + 1], np.sqrt(xs))
+        amax[p] = float(np.clip(max(room, shared), 1e-6, 1e6))
+        rest = j - 3.0 * np.abs(qss[seg]) * (sd[seg] * amax[p])[:, None] - np.abs(qsss[seg]) * (sd[seg] ** 3)[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
             js = np.where(np.abs(qs[seg]) > 1e-12, np.maximum(rest, 0.1 * j) / np.abs(qs[seg]), np.inf)
         jmax[p] = float(np.clip(0.9 * js.min(), 1e-6, 1e9))
     ds = np.diff(s[knots])
-    v = np.zeros(m + 1)
-    v[1:-1] = np.minimum(cap[:-1], cap[1:])
+    v[0] = v[-1] = 0.0
     for k in range(m - 1, -1, -1):
         v[k] = _reachable(v[k + 1], ds[k], amax[k], jmax[k], v[k])
     for k in range(m):
@@ -249,7 +272,7 @@ def ruckig_time_law(prof: Profile, limits: JointLimits, knot_interval: float, qs
             inp = InputParameter(1)
             inp.current_position, inp.current_velocity, inp.current_acceleration = [s[knots[k]]], [v[k]], [0.0]
             inp.target_position, inp.target_velocity, inp.target_acceleration = [s[knots[k + 1]]], [v[k + 1] * shrink], [0.0]
-            inp.max_velocity, inp.min_velocity = [max(cap[k], v[k], v[k + 1]) + 1e-12], [0.0]
+            inp.max_velocity, inp.min_velocity = [max(v[k], v[k + 1]) + 1e-12], [0.0]
             inp.max_acceleration, inp.max_jerk = [amax[k]], [jmax[k]]
             cand = Trajectory(1)
             try:
@@ -265,7 +288,7 @@ def ruckig_time_law(prof: Profile, limits: JointLimits, knot_interval: float, qs
         pieces.append(traj)
         starts.append(t0)
         t0 += traj.duration
-    return TimeLaw(pieces, np.array(starts), t0, float(s[-1]))
+    return TimeLaw(pieces, np.array(starts), t0, float(s[-1]), s[knots])
 
 
 @dataclass
@@ -291,22 +314,25 @@ def finite_difference_peaks(positions: np.ndarray, rate_hz: float) -> tuple[np.n
 
 
 def time_parameterise(path: JointPath, limits: JointLimits, sdot_cap: np.ndarray, rate_hz: float,
-                      accel_margin: float = 0.9, knot_interval: float = 0.02, max_rounds: int = 12) -> TimedPath:
+                      accel_margin: float = 0.95, knot_interval: float = 0.01, max_rounds: int = 20) -> TimedPath:
     """Time-parameterise path under limits; sdot_cap (n,) [m/s] caps the path speed at each
-    waypoint of the path (e.g. TCP speed while in contact). Samples at rate_hz [Hz], at rest at
-    both ends."""
+    waypoint of the path (e.g. TCP speed while in contact). accel_margin: the fraction of the
+    acceleration limits planned with; knot_interval: the longest Ruckig piece [s]. Samples at
+    rate_hz [Hz], at rest at both ends; checks every sample and lowers the profile where needed."""
     s = path.s
     qs, qss, qsss = path.d1(s), path.d2(s), path.d3(s)
     cap = np.asarray(sdot_cap, dtype=float).copy()
     scale = np.ones(len(s))
-    a_plan = limits.acceleration * accel_margin
+    room_scale = np.ones(len(s))
     dt = 1.0 / rate_hz
+    plan = JointLimits(limits.velocity, limits.acceleration * accel_margin, limits.jerk)
     for rounds in range(max_rounds):
-        mvc = max_velocity_curve(qs, qss, qsss, limits, accel_margin, cap, speed_margin=0.97) * scale ** 2
-        mvc_hard = max_velocity_curve(qs, qss, qsss, limits, 1.0, cap, jerk_share=0.5)
-        x = topp(s, qs, qss, mvc, a_plan)
-        prof = Profile(s, x, profile_times(s, x))
-        law = ruckig_time_law(prof, limits, knot_interval, qs, qss, qsss, mvc_hard * scale ** 2)
+        mvc = max_velocity_curve(qs, qss, qsss, plan, 1.0, cap, jerk_share=0.8) * scale ** 2
+        # Between grid points the speed and the curvature both change: bound each grid point by
+        # its neighbours too, so that no interval carries a speed its ends could not.
+        mvc = np.minimum(mvc, np.minimum(np.r_[mvc[1:], mvc[-1]], np.r_[mvc[0], mvc[:-1]]))
+        x = topp(s, qs, qss, mvc, plan.acceleration)
+        law = ruckig_time_law(s, x, profile_times(s, x), plan, qs, qss, qsss, knot_interval, cap * scale, room_scale, mvc)
         n = int(np.ceil(law.duration / dt)) + 1
         t = np.arange(n) * dt
         ss, sd, _ = law.sample(t)
@@ -317,19 +343,32 @@ def time_parameterise(path: JointPath, limits: JointLimits, sdot_cap: np.ndarray
         V = path.d1(ss) * sd[:, None]
         V[-1] = 0.0
         fv, fa, fj = finite_difference_peaks(P, rate_hz)
-        bad = np.zeros(n, dtype=bool)
-        for arr, lim, width in ((fv, limits.velocity, 1), (fa, limits.acceleration, 2), (fj, limits.jerk, 3)):
-            over = np.any(arr > lim * (1 - 1e-9), axis=1)
+        # Per sample, the factor its path speed would have to shrink by to meet every limit:
+        # speed caps and velocities scale with sdot, accelerations with sdot^2, jerks with sdot^3.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            factor = np.where(sd > 0, np.minimum(1.0, np.interp(ss, s, cap) / sd), 1.0)
+        counts = [int((factor < 1 - 1e-6).sum())]
+        for arr, lim, width, power in ((fv, limits.velocity, 1, 1.0), (fa, limits.acceleration, 2, 0.5),
+                                       (fj, limits.jerk, 3, 1.0 / 3.0)):
+            ratio = np.minimum(1.0, (lim / np.maximum(arr, 1e-300)).min(axis=1) * (1 - 1e-9)) ** power
+            counts.append(int((ratio < 1).sum()))
             for w in range(width + 1):
-                bad[w:w + len(over)] |= over
+                factor[w:w + len(ratio)] = np.minimum(factor[w:w + len(ratio)], ratio)
+        bad = factor < 1 - 1e-6
         if not bad.any():
             return TimedPath(t, P, V, ss, float(t[-1]), rounds)
-        # Lower the profile near each offending sample (a few grid steps either side) and retry.
-        bad_s = np.unique(ss[bad])
-        pad = max(5 * float(np.diff(s).max()), 1e-4)
-        k = np.clip(np.searchsorted(bad_s, s), 1, len(bad_s) - 1) if len(bad_s) > 1 else np.zeros(len(s), int)
-        near = np.minimum(np.abs(s - bad_s[k]), np.abs(s - bad_s[np.maximum(k - 1, 0)]))
-        scale[near <= pad] *= 0.85
-        lo, hi = bad_s[0], bad_s[-1]
-        log.debug("timing round %d: %d samples beyond limits near s in [%.4f, %.4f]", rounds, bad.sum(), lo, hi)
+        # Lower the profile over the whole Ruckig piece of each offending sample (and a few grid
+        # steps either side) by what the sample lacked, and a little more, then retry.
+        piece = np.clip(np.searchsorted(law.starts, t[bad], side="right") - 1, 0, len(law.pieces) - 1)
+        pad = 3 * float(np.diff(s).max())
+        lo_s, hi_s = law.knot_s[piece] - pad, law.knot_s[np.minimum(piece + 1, len(law.knot_s) - 1)] + pad
+        for a_s, b_s, f in zip(lo_s, hi_s, factor[bad]):
+            g = slice(np.searchsorted(s, a_s), np.searchsorted(s, b_s, side="right"))
+            scale[g] *= float(np.clip(0.98 * f, 0.85, 0.97))
+            room_scale[g] *= 1.0  # the piece's own acceleration bound too (tangential overshoot)
+        bad_s = ss[bad]
+        if rounds >= max_rounds // 2:
+            scale *= 0.95  # slow to converge locally: lower everywhere a little as well
+        log.debug("timing round %d (%.3f s): samples beyond the speed cap / velocity / acceleration / jerk limits: %s, "
+                  "near s in [%.4f, %.4f]", rounds, law.duration, counts, bad_s.min(), bad_s.max())
     raise TimingError(f"limits still exceeded after {max_rounds} rounds of lowering the velocity profile")
