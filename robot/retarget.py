@@ -259,9 +259,30 @@ def speed_caps(robot: RobotModel, task: TaskGeometry, waypoints: np.ndarray, s: 
         cap = np.where(contact, np.minimum(lim.contact_speed / dp, lim.contact_angular_speed / dth), cap)
         if reduced_speed:
             cap = np.minimum(cap, lim.reduced_speed / dp)
-    # A cap applies to the stretch on both sides of a waypoint: take the lower neighbour.
-    cap = np.minimum(cap, np.minimum(np.roll(cap, 1), np.roll(cap, -1)))
-    return cap, contact
+    # A cap applies to the stretch on both sides of a waypoint: take the lower neighbour; and
+    # plan at 98 % of it, so that the TCP speed measured between samples stays under the limit.
+    cap = np.minimum(cap, np.minimum(np.r_[cap[1:], cap[-1]], np.r_[cap[0], cap[:-1]]))
+    return 0.98 * cap, contact
+
+
+def tcp_speed_check(robot: RobotModel, task: TaskGeometry, s: np.ndarray, contact: np.ndarray, reduced_speed: bool):
+    """The TCP speed limits measured on the samples themselves (forward kinematics, finite
+    differences at the control rate): per sample the factor (<= 1) its speed must shrink by."""
+    lim = robot.config.limits
+    rate = robot.config.timing.rate_hz
+
+    def check(P: np.ndarray, ss: np.ndarray) -> np.ndarray:
+        p = robot.tcp_poses(P)[:, :3, 3]
+        v = np.linalg.norm(np.diff(p, axis=0), axis=1) * rate
+        speed = np.maximum(np.r_[v, 0.0], np.r_[0.0, v])  # each sample's neighbouring intervals
+        near = np.interp(ss, s, contact.astype(float)) > 0
+        limit = np.where(near, lim.contact_speed, np.inf)
+        if reduced_speed:
+            limit = np.minimum(limit, lim.reduced_speed)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(speed > limit, limit / speed * (1 - 1e-9), 1.0)
+
+    return check
 
 
 def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, reduced_speed: bool = False,
@@ -279,7 +300,7 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
     limits = JointLimits(robot.velocity, robot.acceleration, robot.jerk)
     path = JointPath(s, Q)
     timed = time_parameterise(path, limits, cap, cfg.timing.rate_hz, cfg.timing.acceleration_margin,
-                              cfg.timing.knot_interval)
+                              cfg.timing.knot_interval, check=tcp_speed_check(robot, task, s, contact, reduced_speed))
     q_back, off_plane = robot.cspace(timed.positions)
     dpos, dang = path_deviation(np.asarray(plan_command, dtype=float), q_back, weights)
     fv, fa, fj = finite_difference_peaks(timed.positions, cfg.timing.rate_hz)

@@ -314,11 +314,14 @@ def finite_difference_peaks(positions: np.ndarray, rate_hz: float) -> tuple[np.n
 
 
 def time_parameterise(path: JointPath, limits: JointLimits, sdot_cap: np.ndarray, rate_hz: float,
-                      accel_margin: float = 0.95, knot_interval: float = 0.01, max_rounds: int = 20) -> TimedPath:
+                      accel_margin: float = 0.95, knot_interval: float = 0.01, max_rounds: int = 20,
+                      check=None) -> TimedPath:
     """Time-parameterise path under limits; sdot_cap (n,) [m/s] caps the path speed at each
     waypoint of the path (e.g. TCP speed while in contact). accel_margin: the fraction of the
     acceleration limits planned with; knot_interval: the longest Ruckig piece [s]. Samples at
-    rate_hz [Hz], at rest at both ends; checks every sample and lowers the profile where needed."""
+    rate_hz [Hz], at rest at both ends; checks every sample and lowers the profile where needed.
+    check(positions (m, dof), s (m,)) -> (m,) optional extra test: per sample the factor (<= 1)
+    its speed must shrink by (e.g. the TCP speed measured by forward kinematics)."""
     s = path.s
     qs, qss, qsss = path.d1(s), path.d2(s), path.d3(s)
     cap = np.asarray(sdot_cap, dtype=float).copy()
@@ -347,6 +350,8 @@ def time_parameterise(path: JointPath, limits: JointLimits, sdot_cap: np.ndarray
         # speed caps and velocities scale with sdot, accelerations with sdot^2, jerks with sdot^3.
         with np.errstate(divide="ignore", invalid="ignore"):
             factor = np.where(sd > 0, np.minimum(1.0, np.interp(ss, s, cap) / sd), 1.0)
+        if check is not None:
+            factor = np.minimum(factor, check(P, ss))
         counts = [int((factor < 1 - 1e-6).sum())]
         for arr, lim, width, power in ((fv, limits.velocity, 1, 1.0), (fa, limits.acceleration, 2, 0.5),
                                        (fj, limits.jerk, 3, 1.0 / 3.0)):

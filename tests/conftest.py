@@ -45,3 +45,26 @@ def raw_task() -> dict:
 @pytest.fixture(scope="session")
 def raw_offset_task() -> dict:
     return load_raw(OFFSET_TASK_FILE)
+
+
+@pytest.fixture(scope="session")
+def default_plan_file(tmp_path_factory) -> Path:
+    """The embedded default demonstrations fitted and denoised, as `pbd run` does: plan.json."""
+    from pbd.cli import default_demos_dir, denoise_demos, fit_demos, validate_paths
+
+    out = tmp_path_factory.mktemp("default_plan")
+    task = load_task(REFERENCE_TASK_FILE)
+    demos, bad = validate_paths([default_demos_dir()], task)
+    assert not bad
+    fit_demos(task, demos, "refined", True, out / "model.json", None)
+    denoise_demos(task, demos, out / "model.json", out / "plan.json")
+    return out / "plan.json"
+
+
+@pytest.fixture(scope="session")
+def panda():
+    """The default robot (Franka Panda from example-robot-data, config/robots/panda.toml)."""
+    from robot.config import load_robot_config
+    from robot.kinematics import RobotModel
+
+    return RobotModel(load_robot_config(ROOT / "config" / "robots" / "panda.toml"))

@@ -65,7 +65,7 @@ def run(plan_path: Path | None, repeat: int) -> None:
     from pbd.task.geometry import load_default_task
     from robot.config import load_default_robot
     from robot.kinematics import RobotModel
-    from robot.retarget import smooth_path, solve_waypoints, speed_caps
+    from robot.retarget import smooth_path, solve_waypoints, speed_caps, tcp_speed_check
     from robot.timing import JointLimits, JointPath, time_parameterise
 
     task = load_default_task()
@@ -86,14 +86,15 @@ def run(plan_path: Path | None, repeat: int) -> None:
     print(f"IK of {len(waypoints)} waypoints: median {statistics.median(ik_times):.3f} s "
           f"({1e6 * statistics.median(ik_times) / len(waypoints):.0f} us per waypoint), worst error "
           f"{1e3 * fig['position_error']:.2e} mm / {np.degrees(fig['angle_error']):.2e} deg")
-    cap, _ = speed_caps(robot, task, waypoints, s, False)
+    cap, contact = speed_caps(robot, task, waypoints, s, False)
+    check = tcp_speed_check(robot, task, s, contact, False)
     limits = JointLimits(robot.velocity, robot.acceleration, robot.jerk)
     path = JointPath(s, Q)
     tp_times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         timed = time_parameterise(path, limits, cap, cfg.timing.rate_hz, cfg.timing.acceleration_margin,
-                                  cfg.timing.knot_interval)
+                                  cfg.timing.knot_interval, check=check)
         tp_times.append(time.perf_counter() - t0)
     print(f"time-parameterisation (TOPP + Ruckig knots, {len(timed.t)} samples): median "
           f"{statistics.median(tp_times):.3f} s, {timed.rounds} lowering rounds")
