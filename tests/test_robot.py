@@ -428,3 +428,33 @@ def test_retarget_rejects_a_bad_plan(tmp_path, capsys):
     assert main(["retarget", str(bad), "--out", str(tmp_path / "t.csv")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "command[1]" in err[0]
+
+
+def test_any_urdf_with_package_dirs_and_srdf(panda, tmp_path):
+    """The same arm loaded from its URDF file (+ SRDF) instead of by example-robot-data name."""
+    from example_robot_data.robots_loader import getModelPath
+
+    from robot.kinematics import RobotModel
+
+    base = Path(getModelPath("panda_description/urdf/panda.urdf"))
+    text = PANDA_TOML.read_text().replace(
+        'example_robot_data = "panda"',
+        f'urdf = "{base / "panda_description/urdf/panda.urdf"}"\n'
+        f'package_dirs = ["{base.parent.parent}"]\n'
+        f'srdf = "{base / "panda_description/srdf/panda.srdf"}"')
+    cfg_path = tmp_path / "urdf.toml"
+    cfg_path.write_text(text)
+    robot = RobotModel(load_robot_config(cfg_path))
+    assert robot.urdf.endswith("panda.urdf")
+    assert len(robot.collision_model.collisionPairs) == len(panda.collision_model.collisionPairs)
+    q = np.r_[panda.posture + 0.1, 0.02]
+    assert np.allclose(robot.tcp_pose(q).homogeneous, panda.tcp_pose(q).homogeneous)
+
+
+def test_a_missing_urdf_is_a_config_error(tmp_path):
+    from robot.kinematics import RobotModel
+
+    cfg_path = tmp_path / "bad.toml"
+    cfg_path.write_text(PANDA_TOML.read_text().replace('example_robot_data = "panda"', 'urdf = "nowhere.urdf"'))
+    with pytest.raises(ConfigError, match="nowhere.urdf not found"):
+        RobotModel(load_robot_config(cfg_path))
