@@ -11,13 +11,17 @@ The community Ruckig computes state-to-state motions only, so path following is 
    path-curvature part of the jerk ``q''' sdot^3`` within a share of the jerk limit: the
    classic backward / forward passes on a grid (Bobrow; Pham's TOPP-RA in its simplest form),
    each step a closed-form bound vectorised over joints.
-3. The time law between knots (about ``knot_interval`` apart) is a 1-DoF Ruckig state-to-state
-   motion on ``s`` from ``(s, sdot, sddot)`` to the next knot's, with ``sdot >= 0`` (no
-   backing up along the path), velocity and acceleration within the profile's and the jerk
-   bound derived from the joints' jerk limits; so position, velocity and acceleration are
-   continuous and the jerk bounded everywhere.
-4. The sampled trajectory is checked by finite differences at the control rate; where a limit
-   is exceeded the profile is lowered there and steps 2-3 repeat (a few rounds at most).
+3. The time law ``s(t)`` is a chain of 1-DoF Ruckig state-to-state motions on ``s`` between
+   knots at the profile's speed extrema (and where it rides its limit curve, and at most
+   ``knot_interval`` apart), each knot at zero path acceleration: per piece a path-acceleration
+   bound (what the joints' acceleration limits leave at the profile's speeds) and a jerk bound
+   (what the joints' jerk limits leave after the curvature terms); knot speeds lowered by a
+   backward and a forward pass with S-curves so every piece is feasible; ``sdot >= 0`` (no
+   backing up along the path). Position, velocity and acceleration are continuous and the
+   jerk bounded everywhere.
+4. Every sample is checked by finite differences at the control rate (and by an optional
+   caller's check, e.g. the TCP speed by forward kinematics); where a limit is exceeded the
+   profile is lowered over that Ruckig piece and steps 2-3 repeat.
 """
 
 from __future__ import annotations
