@@ -1,0 +1,161 @@
+"""A virtual CiA 402 drive: the device side of the protocol on a canopen LocalNode.
+
+It answers SDO (the LocalNode's server), takes its PDO mapping from its own dictionary when
+NMT starts it, runs the power state machine on the controlword, follows the target position of
+each SYNC with first-order dynamics, answers each SYNC with its TPDO, produces heartbeats, and
+watches what a real drive watches: the master's heartbeat (consumer time, 0x1016), the
+setpoint stream (a command timeout) and the following error (0x6065/0x6066); each of those
+faults it with an EMCY and a quick stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import canopen
+
+from drivers.cia402 import od
+from drivers.cia402.statemachine import (
+    FAULT,
+    OPERATION_ENABLED,
+    QUICK_STOP_ACTIVE,
+    SWITCH_ON_DISABLED,
+    next_state,
+    statusword_of,
+)
+from drivers.virtual_drive import VirtualDriveBase
+
+log = logging.getLogger(__name__)
+
+
+class VirtualCiA402Drive(VirtualDriveBase):
+    def __init__(self, network: canopen.Network, spec, protocol, position: float, rng):
+        super().__init__(spec, protocol, position, rng)
+        self.network = network
+        self.node = canopen.LocalNode(spec.node_id, od.cia402_dictionary(spec.node_id))
+        network.add_node(self.node)
+        self.state = SWITCH_ON_DISABLED
+        self.controlword = 0
+        self.following_error = False
+        self.pdo_ready = False
+        self.master_heartbeat = 0.0
+        self.master_id = protocol.master_node_id
+        network.subscribe(0x80, self._on_sync)
+        network.subscribe(0x700 + self.master_id, self._on_master_heartbeat)
+        self._set_actual()
+
+    # -- SDO / NMT -------------------------------------------------------------------------------
+
+    def _ensure_pdo(self) -> None:
+        if self.pdo_ready or self.node.nmt.state != "OPERATIONAL":
+            return
+        self.node.rpdo.read()
+        self.node.tpdo.read()
+        self.node.rpdo[1].add_callback(self._on_rpdo)
+        self.node.rpdo.subscribe()
+        self.pdo_ready = True
+
+    def _on_master_heartbeat(self, can_id, data, timestamp):
+        self.master_heartbeat = time.monotonic()
+
+    # -- RPDO / SYNC -------------------------------------------------------------------------------
+
+    def _on_rpdo(self, pdo_map) -> None:
+        with self.lock:
+            if self.faults.silent:
+                return
+            cw = int(pdo_map[od.CONTROLWORD].raw)
+            target = float(pdo_map[od.TARGET_POSITION].raw)
+            new = next_state(self.state, cw, self.controlword)
+            if new == OPERATION_ENABLED and self.state != OPERATION_ENABLED:
+                self.dyn.target = self.dyn.position  # enabling holds where the joint is
+                self.beyond_since = None
+            self.state, self.controlword = new, cw
+            if self.state == OPERATION_ENABLED:
+                self._pending_target = target
+            self.last_command = time.monotonic()
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        with self.lock:
+            self._ensure_pdo()
+            now = time.monotonic()
+            if self.state == OPERATION_ENABLED and hasattr(self, "_pending_target"):
+                self.dyn.target = self._pending_target  # CSP: the target takes effect at SYNC
+            self._step(now)
+            if not self.pdo_ready:
+                return
+            tp = self.node.tpdo[1]
+            self._set_actual()
+            tp[od.STATUSWORD].raw = statusword_of(self.state, self.following_error)
+            tp[od.POSITION_ACTUAL].raw = int(round(self.dyn.position))
+            payload = bytes(tp.data)
+            self._reply(self.network.send_message, tp.cob_id, payload)
+
+    def _mode(self) -> str:
+        if self.state == OPERATION_ENABLED:
+            return "follow"
+        if self.state == QUICK_STOP_ACTIVE:
+            return "stop"
+        return "hold"
+
+    def _step(self, now: float) -> None:
+        self.dyn.step(self._mode(), now, self.faults.jammed)
+        if self.state == OPERATION_ENABLED and self.following_error_exceeded(now):
+            self.following_error = True
+            self._fault(0x8611)
+
+    def _set_actual(self) -> None:
+        self.node.sdo[od.POSITION_ACTUAL].raw = int(round(self.dyn.position))
+        self.node.sdo[od.STATUSWORD].raw = statusword_of(self.state, self.following_error)
+
+    def _fault(self, code: int) -> None:
+        if self.state == FAULT:
+            return
+        self.state = FAULT
+        # Fault reaction: the drive stops the joint itself (here: it coasts to rest and holds).
+        self.dyn.target = self.dyn.position
+        self.node.sdo[od.ERROR_CODE].raw = code
+        if not self.faults.silent:
+            self.node.emcy.send(code, 0x01)
+
+    # -- faults and watchdogs -------------------------------------------------------------------
+
+    def raise_fault(self, code: int = 0x5000) -> None:
+        with self.lock:
+            self._fault(code)
+
+    def tick(self, now: float) -> None:
+        with self.lock:
+            # The heartbeat producer runs in the NmtSlave; an injected loss stops it.
+            if self.faults.no_heartbeat and self.node.nmt._send_task is not None:
+                self.node.nmt.stop_heartbeat()
+            if self.state not in (OPERATION_ENABLED, QUICK_STOP_ACTIVE):
+                return
+            consumer = self.node.sdo[od.CONSUMER_HEARTBEAT][1].raw & 0xFFFF
+            if consumer and self.master_heartbeat and now - self.master_heartbeat > consumer / 1e3:
+                self._fault(0x8130)
+                return
+            if self.state == OPERATION_ENABLED and now - self.last_command > self.protocol.command_timeout:
+                # No setpoint for too long: a real drive quick-stops and reports an RPDO timeout.
+                self._fault(0x8250)
+
+
+def attach(bus, config, positions, rng):
+    """Virtual drives for every joint of `config` on `bus` (motor-unit start positions);
+    returns (drives, close)."""
+    network = canopen.Network(bus)
+    network.connect()
+    drives = [VirtualCiA402Drive(network, spec, config.protocol, float(p), rng)
+              for spec, p in zip(config.joints, positions)]
+    for d in drives:
+        d.node.nmt.state = "PRE-OPERATIONAL"
+
+    def close():
+        for d in drives:
+            d.node.nmt.stop_heartbeat()
+        if network.notifier is not None:
+            network.notifier.stop(0.2)
+        network.bus = None
+
+    return drives, close

@@ -1,0 +1,229 @@
+"""CiA 402 cyclic synchronous position over CANopen, on the canopen library.
+
+Set-up per drive (SDO, in PRE-OPERATIONAL): mode 8 (CSP), the interpolation period and the
+communication cycle, the following-error window and time, the drive's heartbeat producer time
+and its consumer time for the master's heartbeat; PDO mapping: RPDO1 = controlword + target
+position, TPDO1 = statusword + position actual, both synchronous (every SYNC). Then NMT start,
+the master's heartbeat producer, and per cycle: every RPDO, then one SYNC; the drives answer the
+SYNC with their TPDO. EMCY messages and the drives' heartbeats are watched.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import canopen
+import numpy as np
+
+from drivers.cia402 import od
+from drivers.cia402.statemachine import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_FAULT_RESET,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    CW_SWITCH_ON,
+    FAULT,
+    FAULT_REACTION,
+    OPERATION_ENABLED,
+    state_of,
+)
+from drivers.errors import DriveFault, DriverError
+from drivers.protocol import DriveProtocol
+
+log = logging.getLogger(__name__)
+
+EMCY_TEXT = {
+    0x0000: "error reset or no error",
+    0x1000: "generic error",
+    0x5000: "device hardware",
+    0x8130: "life guard or heartbeat error",
+    0x8250: "RPDO timeout",
+    0x8611: "following error",
+    0x8612: "reference limit",
+}
+
+
+class CiA402Protocol(DriveProtocol):
+    """The drives of one bus in CSP mode (node ids from the config)."""
+
+    def __init__(self, bus, config):
+        super().__init__(bus, config)
+        self.network: canopen.Network | None = None
+        self.nodes: list[canopen.RemoteNode] = []
+        self._last_emcy: dict[int, int] = {}
+        self._heartbeat_seen = [0.0] * len(config.joints)
+        self._heartbeat_task = None
+        self._lock = threading.Lock()
+        self._prev_pos: list[tuple[float, float] | None] = [None] * len(config.joints)
+
+    # -- set-up ------------------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        cfg, proto = self.config, self.config.protocol
+        self.network = canopen.Network(self.bus)
+        self.network.connect()
+        for i, jd in enumerate(cfg.joints):
+            node = canopen.RemoteNode(jd.node_id, od.cia402_dictionary(jd.node_id))
+            node.sdo.RESPONSE_TIMEOUT = 0.5
+            self.network.add_node(node)
+            self.nodes.append(node)
+            self.network.subscribe(0x700 + jd.node_id, self._heartbeat_callback(i))
+            node.emcy.add_callback(self._emcy_callback(i))
+        self.network.nmt.state = "PRE-OPERATIONAL"
+        period_us = int(round(1e6 / proto.rate_hz))
+        for i, (jd, node) in enumerate(zip(cfg.joints, self.nodes)):
+            try:
+                sdo = node.sdo
+                sdo[od.MODES_OF_OPERATION].raw = od.CSP
+                sdo[od.COMMUNICATION_CYCLE].raw = period_us
+                sdo[od.INTERPOLATION_PERIOD][1].raw = max(1, int(round(1e3 / proto.rate_hz)))
+                sdo[od.FOLLOWING_ERROR_WINDOW].raw = int(round(jd.following_error_window * jd.scale))
+                sdo[od.FOLLOWING_ERROR_TIMEOUT].raw = int(round(1e3 * proto.following_error_time))
+                consumer = (proto.master_node_id << 16) | int(round(1e3 * proto.heartbeat_timeout))
+                sdo[od.CONSUMER_HEARTBEAT][1].raw = consumer
+                sdo[od.PRODUCER_HEARTBEAT].raw = int(round(1e3 * proto.heartbeat_period))
+                node.rpdo.read()
+                node.tpdo.read()
+                for n in range(2, 5):
+                    node.rpdo[n].enabled = False
+                    node.tpdo[n].enabled = False
+                rp, tp = node.rpdo[1], node.tpdo[1]
+                rp.clear()
+                rp.add_variable(od.CONTROLWORD)
+                rp.add_variable(od.TARGET_POSITION)
+                rp.trans_type, rp.enabled = 1, True
+                tp.clear()
+                tp.add_variable(od.STATUSWORD)
+                tp.add_variable(od.POSITION_ACTUAL)
+                tp.trans_type, tp.enabled = 1, True
+                node.rpdo.save()
+                node.tpdo.save()
+            except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+                raise DriverError(f"{jd.name} (node {jd.node_id}): set-up over SDO failed: {exc}") from None
+            tp.add_callback(self._tpdo_callback(i))
+        self._heartbeat_task = self.network.send_periodic(0x700 + proto.master_node_id, [0x05],
+                                                          proto.heartbeat_period)
+        self.network.nmt.state = "OPERATIONAL"
+
+    # -- callbacks (notifier thread) ---------------------------------------------------------------
+
+    def _tpdo_callback(self, i: int):
+        def on_tpdo(pdo_map):
+            now = time.monotonic()
+            status = pdo_map[od.STATUSWORD].raw
+            pos = float(pdo_map[od.POSITION_ACTUAL].raw)
+            fb = self.feedback[i]
+            prev = self._prev_pos[i]
+            if prev is not None and now > prev[1]:
+                fb.velocity = (pos - prev[0]) / (now - prev[1])
+            self._prev_pos[i] = (pos, now)
+            fb.position, fb.stamp = pos, now
+            state = state_of(status)
+            fb.enabled = state == OPERATION_ENABLED
+            if state in (FAULT, FAULT_REACTION):
+                code = self._last_emcy.get(i, 0x1000)
+                fb.fault = (code, EMCY_TEXT.get(code, "drive fault"))
+            else:
+                fb.fault = None
+            fb.status = state
+        return on_tpdo
+
+    def _emcy_callback(self, i: int):
+        def on_emcy(entry):
+            if entry.code == 0:
+                return
+            self._last_emcy[i] = entry.code
+            text = EMCY_TEXT.get(entry.code, "emergency")
+            self.events.append(f"EMCY {self.config.joints[i].name}: 0x{entry.code:04X} {text}")
+            self.feedback[i].fault = (entry.code, text)
+        return on_emcy
+
+    def _heartbeat_callback(self, i: int):
+        def on_heartbeat(can_id, data, timestamp):
+            self._heartbeat_seen[i] = time.monotonic()
+        return on_heartbeat
+
+    def heartbeat_age(self) -> np.ndarray:
+        """Seconds since each drive's last heartbeat (inf before the first)."""
+        now = time.monotonic()
+        return np.array([now - t if t else np.inf for t in self._heartbeat_seen])
+
+    def faults(self):
+        out = super().faults()
+        age = self.heartbeat_age()
+        for i, a in enumerate(age):
+            if np.isfinite(a) and a > self.config.protocol.heartbeat_timeout and not self.feedback[i].fault:
+                out.append((i, 0x8130, f"heartbeat lost ({1e3 * a:.0f} ms)"))
+        return out
+
+    # -- cycle ------------------------------------------------------------------------------------
+
+    def _write(self, controlword: int, setpoints=None) -> None:
+        for i, node in enumerate(self.nodes):
+            rp = node.rpdo[1]
+            rp[od.CONTROLWORD].raw = controlword
+            if setpoints is not None:
+                rp[od.TARGET_POSITION].raw = int(round(float(setpoints[i])))
+            rp.transmit()
+        self.network.sync.transmit()
+
+    def _wait_state(self, want: str, timeout: float) -> None:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if all(getattr(f, "status", None) == want for f in self.feedback):
+                return
+            self.network.sync.transmit()
+            time.sleep(0.005)
+        bad = [self.config.joints[i].name for i, f in enumerate(self.feedback) if getattr(f, "status", None) != want]
+        raise DriverError(f"drives did not reach {want}: {', '.join(bad)}")
+
+    def enable(self, positions: np.ndarray) -> None:
+        faulted = [i for i, f in enumerate(self.feedback) if f.fault]
+        if faulted:
+            self._write(CW_FAULT_RESET, positions)
+            time.sleep(0.01)
+            self._write(CW_DISABLE_VOLTAGE, positions)
+            for i in faulted:
+                self.feedback[i].fault = None
+                self._last_emcy.pop(i, None)
+        for cw in (CW_SHUTDOWN, CW_SWITCH_ON):
+            self._write(cw, positions)
+            time.sleep(0.005)
+        self._write(CW_ENABLE_OPERATION, positions)
+        self._wait_state(OPERATION_ENABLED, 0.5)
+        for i, f in enumerate(self.feedback):
+            if f.fault:
+                jd = self.config.joints[i]
+                raise DriveFault(jd.name, *f.fault)
+
+    def send(self, setpoints: np.ndarray, contact: bool = False) -> None:
+        self._write(CW_ENABLE_OPERATION, setpoints)
+
+    def request_feedback(self) -> None:
+        self.network.sync.transmit()
+
+    def quick_stop(self) -> None:
+        self._write(CW_QUICK_STOP)
+
+    def disable(self) -> None:
+        self._write(CW_DISABLE_VOLTAGE)
+
+    def close(self) -> None:
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+            self._heartbeat_task = None
+        if self.network is not None:
+            for node in self.nodes:
+                node.pdo.stop()
+            if self.network.notifier is not None:
+                self.network.notifier.stop(0.2)
+            self.network.bus = None  # the bus belongs to the caller
+            self.network = None
+
+    @classmethod
+    def cycle_frames(cls, config):
+        n = len(config.joints)
+        return [(0, False)] + [(6, False)] * (2 * n)  # SYNC, n RPDO, n TPDO

@@ -1,0 +1,59 @@
+"""Driver exceptions: one root (a PbdError), subclasses that carry the joint, value and limit."""
+
+from __future__ import annotations
+
+from pbd.errors import InputError, PbdError
+
+
+class DriverError(PbdError):
+    """Something at the drives or on the bus stopped the motion."""
+
+
+class NotConnectedError(DriverError):
+    """An arm or drive was used before connect() (or after close())."""
+
+
+class NotEnabledError(DriverError):
+    """A command was sent to drives that are not enabled (after any stop, enable() again)."""
+
+
+class BusLoadError(InputError):
+    """The configured rate, drives and bitrate need more than the allowed share of the bus.
+
+    load: the worst-case share [0..]; limit: the allowed share."""
+
+    def __init__(self, load: float, limit: float, detail: str):
+        self.load, self.limit = float(load), float(limit)
+        super().__init__(f"bus load {100 * load:.1f} % exceeds {100 * limit:.0f} % ({detail})")
+
+
+class PreflightError(InputError):
+    """A trajectory is rejected before any frame is sent.
+
+    reason: which check; joint: the joint concerned (or ""); sample: 0-based sample index;
+    value and limit: what was found and what is allowed."""
+
+    def __init__(self, reason: str, joint: str = "", sample: int | None = None,
+                 value: float | None = None, limit: float | None = None, hint: str = ""):
+        self.reason, self.joint, self.sample, self.value, self.limit = reason, joint, sample, value, limit
+        parts = [reason]
+        if joint:
+            parts.append(f"joint {joint}")
+        if sample is not None:
+            parts.append(f"sample {sample}")
+        if value is not None:
+            parts.append(f"value {value:.6g}" + (f" beyond the limit {limit:.6g}" if limit is not None else ""))
+        msg = ", ".join(parts)
+        super().__init__(msg + (f"; {hint}" if hint else ""))
+
+
+class DriveFault(DriverError):
+    """A drive reported a fault: joint, the drive's error code and its meaning."""
+
+    def __init__(self, joint: str, code: int, text: str):
+        self.joint, self.code, self.text = joint, int(code), text
+        super().__init__(f"{joint}: drive fault 0x{code:04X} ({text})")
+
+
+class ConfigMismatch(InputError):
+    """The trajectory and the drive configuration do not describe the same joints."""

@@ -1,0 +1,2 @@
+"""MIT-mode impedance actuators (the protocol of the MIT Cheetah motor controller, used by
+many low-cost CAN arm motors): codec, master protocol and a virtual actuator."""

@@ -1,0 +1,99 @@
+"""A virtual MIT-mode actuator: decodes command and special frames, runs an impedance joint
+(first-order position response whose time constant grows as kp drops; pure damping at kp = 0),
+answers every frame with a reply, and times out like the firmware does: no command for
+command_timeout while enabled -> error 0xD (communication lost) and damping to rest."""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+from drivers.mit import codec
+from drivers.virtual_drive import VirtualDriveBase
+
+REFERENCE_KP = 120.0  # the stiffness at which the joint's time constant is dyn.tau
+
+
+class VirtualMITDrive(VirtualDriveBase):
+    def __init__(self, bus: can.BusABC, spec, protocol, position: float, rng):
+        super().__init__(spec, protocol, position, rng)
+        self.bus = bus
+        self.ranges = protocol.mit
+        self.state = codec.STATE_DISABLED
+        self.kp = self.kd = 0.0
+        self._fd = False
+
+    def on_message(self, msg: can.Message) -> None:
+        if msg.arbitration_id != self.spec.node_id or msg.is_error_frame or len(msg.data) != 8:
+            return
+        with self.lock:
+            if self.faults.silent:
+                return
+            self._fd = msg.is_fd
+            now = time.monotonic()
+            data = bytes(msg.data)
+            kind = codec.SPECIAL.get(data)
+            self._step(now)
+            if kind == "enable" and self.state == codec.STATE_DISABLED:
+                self.state = codec.STATE_ENABLED
+                self.dyn.target = self.dyn.position
+                self.kp = self.kd = 0.0
+                self.last_command = now
+                self.beyond_since = None
+            elif kind == "disable" and self.state < 0x8:
+                self.state = codec.STATE_DISABLED
+            elif kind == "clear" and self.state >= 0x8:
+                self.state = codec.STATE_DISABLED
+            elif kind == "zero":
+                self.dyn.position = self.dyn.target = 0.0
+            elif kind is None and self.state == codec.STATE_ENABLED:
+                p, v, kp, kd, t = codec.unpack_command(data, self.ranges)
+                self.dyn.target, self.kp, self.kd = p, kp, kd
+                self.last_command = now
+            self._send_reply()
+
+    def _mode(self) -> str:
+        if self.state != codec.STATE_ENABLED:
+            return "stop" if self.state >= 0x8 else "hold"
+        if self.kp <= 0.0:
+            return "stop" if self.kd > 0 else "hold"
+        return "follow"
+
+    def _step(self, now: float) -> None:
+        if self.state == codec.STATE_ENABLED and self.kp > 0:
+            self.dyn.tau = 0.002 * REFERENCE_KP / self.kp
+        self.dyn.step(self._mode(), now, self.faults.jammed)
+        if self.state == codec.STATE_ENABLED and self.kp > 0 and self.following_error_exceeded(now):
+            self.state = 0xE
+
+    def _send_reply(self) -> None:
+        torque = self.kp * (self.dyn.target - self.dyn.position) - self.kd * self.dyn.velocity
+        data = codec.pack_reply(self.spec.node_id, self.state, self.dyn.position, self.dyn.velocity, torque,
+                                35.0, 30.0, self.ranges)
+        msg = can.Message(arbitration_id=codec.REPLY_BASE + self.spec.node_id, data=data, is_extended_id=False,
+                          is_fd=self._fd, bitrate_switch=self._fd)
+        self._reply(self.bus.send, msg)
+
+    def raise_fault(self, code: int = 0xA) -> None:
+        with self.lock:
+            self.state = code
+            self._send_reply()
+
+    def tick(self, now: float) -> None:
+        with self.lock:
+            self._step(now)
+            if self.state == codec.STATE_ENABLED and now - self.last_command > self.protocol.command_timeout:
+                self.state = 0xD  # communication lost: the firmware damps the joint to rest
+                self.kp, self.kd = 0.0, self.protocol.stop_kd
+
+
+def attach(bus, config, positions, rng):
+    """Virtual actuators for every joint of `config` on `bus`; returns (drives, close)."""
+    drives = [VirtualMITDrive(bus, spec, config.protocol, float(p), rng) for spec, p in zip(config.joints, positions)]
+    notifier = can.Notifier(bus, [d.on_message for d in drives], 0.05)
+
+    def close():
+        notifier.stop(0.2)
+
+    return drives, close

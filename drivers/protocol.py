@@ -1,0 +1,112 @@
+"""The protocol layer: what every drive family offers the arm driver, and the registry that
+finds a family by name (``[protocol] family`` in a drives config).
+
+A protocol object owns the drives of one bus. It speaks in motor units (see drivers.config);
+the arm driver above it converts joints, checks limits and refuses use before connect.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from drivers.config import DrivesConfig
+
+# family name -> "module:class"; imported only when a config asks for it.
+PROTOCOLS = {
+    "cia402": "drivers.cia402.master:CiA402Protocol",
+    "mit": "drivers.mit.master:MITProtocol",
+}
+DEVICES = {
+    "cia402": "drivers.cia402.device:attach",
+    "mit": "drivers.mit.device:attach",
+}
+
+
+def _load(table: dict, family: str):
+    try:
+        module, name = table[family].split(":")
+    except KeyError:
+        raise KeyError(f"no drive family {family!r} (known: {', '.join(sorted(table))})") from None
+    return getattr(importlib.import_module(module), name)
+
+
+def protocol_class(family: str) -> type[DriveProtocol]:
+    return _load(PROTOCOLS, family)
+
+
+def device_factory(family: str):
+    """attach(bus, config, motor_positions, rng) -> (virtual drives, close) of a family."""
+    return _load(DEVICES, family)
+
+
+@dataclass
+class DriveFeedback:
+    """The latest reply of one drive: position [motor units], velocity [motor units/s], torque
+    [N m or drive units]; stamp: time.monotonic() of its arrival (0 before any); enabled;
+    fault: None, or the drive's error code and text; status: the drive's own state name."""
+
+    position: float = 0.0
+    velocity: float = 0.0
+    torque: float = 0.0
+    stamp: float = 0.0
+    enabled: bool = False
+    fault: tuple[int, str] | None = None
+    temperature: float = float("nan")
+    status: str = ""
+
+
+class DriveProtocol(ABC):
+    """One drive family on one bus. Subclasses implement the methods below; all take and
+    return motor units, one entry per drive in config order."""
+
+    def __init__(self, bus: can.BusABC, config: DrivesConfig):
+        self.bus, self.config = bus, config
+        self.feedback = [DriveFeedback() for _ in config.joints]
+        self.events: list[str] = []  # EMCY, heartbeat and bus events, newest last
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Bring the drives to a state where they can be enabled (NMT, set-up, PDO mapping)."""
+
+    @abstractmethod
+    def enable(self, positions: np.ndarray) -> None:
+        """Switch the drives on holding `positions` (their measured positions)."""
+
+    @abstractmethod
+    def send(self, setpoints: np.ndarray, contact: bool = False) -> None:
+        """One cycle's position setpoints (contact: a contact segment, where impedance drives
+        use their lower stiffness). Raises can.CanOperationError if the bus refuses a frame."""
+
+    @abstractmethod
+    def request_feedback(self) -> None:
+        """Ask every drive for its state without moving it (a scan or a hold)."""
+
+    @abstractmethod
+    def quick_stop(self) -> None:
+        """Each drive's own fastest stop (CiA 402 quick stop; MIT: damping only)."""
+
+    @abstractmethod
+    def disable(self) -> None:
+        """Remove power from the motors (drives stay connected)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Stop heartbeats and listeners; the bus itself belongs to the caller."""
+
+    @classmethod
+    @abstractmethod
+    def cycle_frames(cls, config: DrivesConfig) -> list[tuple[int, bool]]:
+        """The frames one cycle puts on the bus: [(data bytes, is CAN FD)] (for the bus load)."""
+
+    def velocity_resolution(self) -> np.ndarray:
+        """The smallest velocity step each drive reports [motor units/s] (0: exact)."""
+        return np.zeros(len(self.config.joints))
+
+    def faults(self) -> list[tuple[int, int, str]]:
+        """(drive index, code, text) of every drive that reports a fault now."""
+        return [(i, f.fault[0], f.fault[1]) for i, f in enumerate(self.feedback) if f.fault]

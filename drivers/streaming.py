@@ -1,0 +1,260 @@
+"""The fixed-rate streaming loop with its safety behaviours.
+
+Each cycle (deadline k / rate on the monotonic clock; sleep until ``spin`` before it, then spin):
+read the latest feedback, run the watchdogs, send this cycle's setpoints, record. Behaviours,
+each with its stop reason:
+
+- ``completed``: the last sample was sent; the arm holds it until at rest, then is disabled;
+- ``drive fault``: a drive reports a fault or an EMCY -> controlled stop of all joints;
+- ``heartbeat lost``: a drive's heartbeat is older than the timeout -> controlled stop;
+- ``feedback lost``: no feedback from a drive for feedback_timeout_cycles -> controlled stop;
+- ``path tolerance``: commanded vs measured beyond path_tolerance -> controlled stop;
+- ``bus-off`` / ``bus errors`` / ``send failure``: the controller left the bus, error frames
+  were received, or a send raised CanOperationError -> controlled stop while frames still go
+  out; a setpoint that failed is never sent again (the next cycle sends the next ramp value);
+- ``interrupt``: request_stop() (Ctrl-C, SIGTERM) -> controlled stop; a second request is a
+  ``quick stop`` (the drives' own fastest stop);
+- ``protective stop``: deadline_miss_limit cycles in a row started late.
+
+A controlled stop is IEC 60204-1 category 1: Ruckig decelerates every joint from its last
+commanded state to rest, the loop waits until the measured joints are at rest, then disables the
+drives. After any stop the arm refuses commands until enable() is called again.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from drivers.arm import ArmDriver
+from drivers.config import DrivesConfig
+from drivers.stopping import StopRamp
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StreamResult:
+    """stop_reason: "completed" or the behaviour that stopped the motion (with detail);
+    fault_cycle: the cycle the stop began (None when completed); t [s], commanded and measured
+    (cycles, joints) per cycle; lateness [s] of every cycle start after its deadline;
+    deadline_misses; latency [s]: command-to-feedback per cycle (nan where none came);
+    at_rest: whether rest was confirmed before disabling; planned_load; measured_load."""
+
+    stop_reason: str
+    fault_cycle: int | None
+    t: np.ndarray
+    commanded: np.ndarray
+    measured: np.ndarray
+    lateness: np.ndarray
+    deadline_misses: int
+    latency: np.ndarray
+    at_rest: bool
+    events: list = field(default_factory=list)
+    planned_load: float = float("nan")
+    measured_load: float = float("nan")
+
+    def summary(self) -> dict:
+        err = np.abs(self.commanded[:-1] - self.measured[1:]) if len(self.t) > 1 else np.zeros((0, 0))
+        lat = self.latency[np.isfinite(self.latency)]
+        pct = lambda a, q: float(np.percentile(a, q)) if len(a) else float("nan")  # noqa: E731
+        return {
+            "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle,
+            "cycles": int(len(self.t)), "duration": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
+            "max_following_error": err.max(axis=0).tolist() if err.size else [],
+            "jitter_us": {"p50": 1e6 * pct(self.lateness, 50), "p99": 1e6 * pct(self.lateness, 99),
+                          "max": 1e6 * float(self.lateness.max()) if len(self.lateness) else float("nan")},
+            "deadline_misses": int(self.deadline_misses),
+            "latency_ms": {"p50": 1e3 * pct(lat, 50), "p99": 1e3 * pct(lat, 99)},
+            "bus_load": {"planned": self.planned_load, "measured": self.measured_load},
+            "at_rest": bool(self.at_rest), "events": self.events,
+        }
+
+
+class Streamer:
+    """Streams joint positions (cycles, joints) [joint units] at the config's rate to an
+    enabled ArmDriver. hook(k, streamer), if given, runs at the start of every cycle (tests use
+    it to inject faults at a chosen cycle)."""
+
+    def __init__(self, arm: ArmDriver, config: DrivesConfig, hook=None, bus_state=None):
+        self.arm, self.config = arm, config
+        self.period = 1.0 / config.protocol.rate_hz
+        self.hook = hook
+        self._stop_requests = 0
+        self._lock = threading.Lock()
+        self._bus = arm.bus
+        self.errors_seen = 0
+
+    # -- stop requests ----------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        """First call: controlled stop; a second: quick stop. Safe from signal handlers."""
+        with self._lock:
+            self._stop_requests += 1
+
+    @contextmanager
+    def signal_handlers(self):
+        """SIGINT and SIGTERM request stops while the context is active (main thread only)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        for s in old:
+            signal.signal(s, lambda *_: self.request_stop())
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def _wait(self, deadline: float) -> None:
+        spin = self.config.stream.spin
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            if left > spin:
+                time.sleep(left - spin)
+
+    def _watchdogs(self, k: int, state, commanded_prev) -> str | None:
+        s, cfg = self.config.stream, self.config
+        with self._lock:
+            requests = self._stop_requests
+        if requests:
+            return "interrupt"
+        if state.faults:
+            joint, code, text = state.faults[0]
+            kind = "heartbeat lost" if code == 0x8130 and "heartbeat lost" in text else "drive fault"
+            return f"{kind}: {joint} 0x{code:04X} {text}"
+        bus_state = getattr(self._bus, "state", can.BusState.ACTIVE)
+        if bus_state == can.BusState.ERROR:
+            return "bus-off: the CAN controller left the bus"
+        errors = getattr(self._bus, "error_frames", 0)
+        if errors > self.errors_seen:
+            self.errors_seen = errors
+            return f"bus errors: {errors} error frame(s) received"
+        if k >= s.feedback_timeout_cycles:
+            limit = s.feedback_timeout_cycles * self.period
+            late = np.flatnonzero(state.age > limit + 0.5 * self.period)
+            if len(late):
+                j = int(late[0])
+                return f"feedback lost: {cfg.names[j]} silent for {1e3 * state.age[j]:.0f} ms"
+        if commanded_prev is not None and k > 2:
+            err = np.abs(state.positions - commanded_prev)
+            j = int(np.argmax(err))
+            if err[j] > s.path_tolerance:
+                return f"path tolerance: {cfg.names[j]} {err[j]:.4f} from its setpoint (> {s.path_tolerance})"
+        return None
+
+    def run(self, positions: np.ndarray, contact: np.ndarray | None = None) -> StreamResult:
+        positions = np.asarray(positions, dtype=float)
+        n = len(positions)
+        contact = np.zeros(n, dtype=bool) if contact is None else np.asarray(contact, dtype=bool)
+        cfg, s = self.config, self.config.stream
+        dt = self.period
+        acc, jerk = cfg.limits("acceleration"), cfg.limits("jerk")
+        t_rec, cmd_rec, meas_rec, late_rec, lat_rec = [], [], [], [], []
+        reason, fault_cycle, ramp = None, None, None
+        quick = False
+        misses = consecutive = 0
+        history = [positions[0], positions[0], positions[0]]  # last commanded setpoints
+        sent_at = None
+        rest_count, at_rest = 0, False
+        hold_cycles = 0
+        send_failures = 0
+        start = time.monotonic() + dt
+        k = 0
+        while True:
+            deadline = start + k * dt
+            self._wait(deadline)
+            now = time.monotonic()
+            lateness = now - deadline
+            late_rec.append(lateness)
+            if lateness > s.late_factor * dt:
+                misses += 1
+                consecutive += 1
+            else:
+                consecutive = 0
+            if self.hook is not None:
+                self.hook(k, self)
+            state = self.arm.read_state()
+            if sent_at is not None:
+                fresh = state.age < (now - sent_at)
+                lat_rec.append(float((now - state.age[fresh]).min() - sent_at) if fresh.any() else np.nan)
+            if reason is None:
+                why = self._watchdogs(k, state, history[-2] if k > 0 else None)
+                if why is None and consecutive >= s.deadline_miss_limit:
+                    why = f"protective stop: {consecutive} deadline misses in a row"
+                if why is not None:
+                    reason, fault_cycle = why, k
+                    v = (history[-1] - history[-2]) / dt
+                    a = (history[-1] - 2 * history[-2] + history[-3]) / dt ** 2
+                    ramp = StopRamp(history[-1], v, a, acc, jerk, dt)
+                    log.warning("stopping at cycle %d: %s", k, why)
+            elif not quick:
+                with self._lock:
+                    if self._stop_requests >= 2:
+                        quick = True
+                        reason += "; quick stop (second request)"
+                        try:
+                            self.arm.quick_stop()
+                        except can.CanError:
+                            pass
+            # This cycle's setpoint.
+            if quick:
+                setpoint = None
+            elif ramp is not None:
+                setpoint = ramp.step()
+            elif k < n:
+                setpoint = positions[k]
+            else:
+                setpoint = positions[-1]  # completed: hold the last point until at rest
+            if setpoint is not None:
+                try:
+                    self.arm.command(setpoint, bool(contact[min(k, n - 1)]))
+                    sent_at = time.monotonic()
+                    send_failures = 0
+                except can.CanOperationError as exc:
+                    send_failures += 1
+                    sent_at = None
+                    if reason is None:
+                        reason, fault_cycle = f"send failure: {exc}", k
+                        v = (history[-1] - history[-2]) / dt
+                        a = (history[-1] - 2 * history[-2] + history[-3]) / dt ** 2
+                        ramp = StopRamp(history[-1], v, a, acc, jerk, dt)
+                history = history[1:] + [np.asarray(setpoint, dtype=float)]
+            t_rec.append(now)
+            cmd_rec.append(history[-1])
+            meas_rec.append(state.positions)
+            k += 1
+            # Finishing: after the trajectory or the ramp, wait until the measured joints rest.
+            finishing = quick or (ramp is not None and ramp.done) or (reason is None and k >= n)
+            if finishing:
+                moving = np.abs(state.velocities) > s.rest_velocity + state.velocity_resolution
+                rest_count = rest_count + 1 if not moving.any() else 0
+                hold_cycles += 1
+                if rest_count >= s.rest_cycles:
+                    at_rest = True
+                if at_rest or hold_cycles > int(1.0 / dt) or send_failures >= 3:
+                    break
+        if reason is None:
+            reason = "completed"
+        try:
+            self.arm.disable()
+        except can.CanError as exc:
+            log.warning("disable failed: %s (the drives' own command timeout stops them)", exc)
+            self.arm.enabled = False
+        measured_load = getattr(self._bus, "measured_load", lambda: float("nan"))()
+        return StreamResult(reason, fault_cycle, np.array(t_rec), np.array(cmd_rec), np.array(meas_rec),
+                            np.array(late_rec), misses, np.array(lat_rec), at_rest,
+                            events=list(self.arm.read_state().events) if self.arm.protocol else [],
+                            measured_load=measured_load)

@@ -1,0 +1,115 @@
+"""Virtual drives for tests, dry runs and teaching: one simulated drive per joint (and the
+gripper) on a python-can bus, speaking the configured family's device side, with a watchdog
+thread that runs each drive's own timers about every millisecond.
+
+    with VirtualDrives(config, joint_positions) as drives:   # on config.bus (virtual channel)
+        drives["panda_joint3"].inject(silent=True)           # fault injection
+
+Also ``FaultyBus``: a bus wrapper for the master side that fails sends (CanOperationError, e.g.
+ENOBUFS), goes bus-off, or delivers error frames, as a real controller does.
+"""
+
+from __future__ import annotations
+
+import errno
+import random
+import threading
+import time
+
+import can
+import numpy as np
+
+from drivers.bus import open_bus
+from drivers.config import DrivesConfig
+from drivers.protocol import device_factory
+
+
+class VirtualDrives:
+    """positions: joint values the drives start at (joint units); bus: a bus for the drives'
+    side (default: a new bus on config.bus, e.g. the same virtual channel as the master)."""
+
+    def __init__(self, config: DrivesConfig, positions=None, bus: can.BusABC | None = None, seed: int = 0):
+        self.config = config
+        n = len(config.joints)
+        q = np.zeros(n) if positions is None else np.asarray(positions, dtype=float)
+        motor = [j.to_motor(v) for j, v in zip(config.joints, q)]
+        self._own_bus = bus is None
+        self.bus = bus or open_bus(config.bus)
+        self.drives, self._close = device_factory(config.protocol.family)(self.bus, config, motor,
+                                                                          random.Random(seed))
+        self._by_name = {j.name: d for j, d in zip(config.joints, self.drives)}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watchdog, name="virtual-drives", daemon=True)
+        self._thread.start()
+
+    def _watchdog(self) -> None:
+        while not self._stop.is_set():
+            now = time.monotonic()
+            for d in self.drives:
+                d.tick(now)
+            time.sleep(0.001)
+
+    def __getitem__(self, joint: str):
+        return self._by_name[joint]
+
+    def joint_positions(self) -> np.ndarray:
+        """Every drive's actual position, in joint units."""
+        return np.array([j.to_joint(d.dyn.position) for j, d in zip(self.config.joints, self.drives)])
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self._close()
+        if self._own_bus:
+            self.bus.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class FaultyBus(can.BusABC):
+    """Wraps a bus; fail_sends(n) makes the next n sends raise CanOperationError (ENOBUFS),
+    bus_off() makes the controller bus-off (state ERROR, every send fails), error_frames(n)
+    delivers n error frames to the receiver."""
+
+    def __init__(self, inner: can.BusABC):
+        self.inner = inner
+        self._fail = 0
+        self._off = False
+        self._errors = 0
+        super().__init__(channel=getattr(inner, "channel_info", "faulty"))
+        self.channel_info = f"faulty {inner.channel_info}"
+
+    def fail_sends(self, n: int = 1) -> None:
+        self._fail = n
+
+    def bus_off(self) -> None:
+        self._off = True
+
+    def error_frames(self, n: int = 1) -> None:
+        self._errors += n
+
+    @property
+    def state(self):
+        return can.BusState.ERROR if self._off else can.BusState.ACTIVE
+
+    def send(self, msg: can.Message, timeout=None) -> None:
+        if self._off:
+            raise can.CanOperationError("bus-off: the controller left the bus", errno.ENETDOWN)
+        if self._fail > 0:
+            self._fail -= 1
+            raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout):
+        if self._errors > 0:
+            self._errors -= 1
+            return can.Message(is_error_frame=True, arbitration_id=0x20000004, timestamp=time.time()), False
+        return self.inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.inner.shutdown()

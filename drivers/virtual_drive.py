@@ -1,0 +1,115 @@
+"""What every simulated drive shares: first-order joint dynamics, the drive's own watchdogs
+(command timeout, following error), and fault injection. The protocol-specific device sides
+(drivers.cia402.device, drivers.mit.device) build on it.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from dataclasses import dataclass
+
+
+@dataclass
+class Faults:
+    """Injected faults of one virtual drive.
+
+    silent: it stops replying altogether; no_heartbeat: its heartbeat producer stops; jammed:
+    the joint stops moving (so a following error builds up); delay [s]: replies go out this late;
+    drop: probability [0, 1] that a reply is lost; fault_code: raise this fault (EMCY) at once."""
+
+    silent: bool = False
+    no_heartbeat: bool = False
+    jammed: bool = False
+    delay: float = 0.0
+    drop: float = 0.0
+
+
+class JointDynamics:
+    """A position-controlled joint: the actual position follows the target with a first-order
+    lag tau [s]; in a quick stop it coasts to rest with time constant stop_tau [s]."""
+
+    def __init__(self, position: float, tau: float = 0.002, stop_tau: float = 0.02):
+        self.position = float(position)
+        self.velocity = 0.0
+        self.target = float(position)
+        self.tau, self.stop_tau = tau, stop_tau
+        self.t = time.monotonic()
+
+    def step(self, mode: str, now: float, jammed: bool = False) -> None:
+        """mode: "follow" (track the target), "stop" (coast to rest) or "hold" (brake)."""
+        dt = max(now - self.t, 0.0)
+        self.t = now
+        if dt == 0.0:
+            return
+        if jammed or mode == "hold":
+            self.velocity = 0.0
+            return
+        if mode == "stop":
+            v = self.velocity * math.exp(-dt / self.stop_tau)
+            self.position += 0.5 * (self.velocity + v) * dt
+            self.velocity = v if abs(v) > 1e-9 else 0.0
+            return
+        old = self.position
+        self.position = self.target + (self.position - self.target) * math.exp(-dt / self.tau)
+        self.velocity = (self.position - old) / dt
+
+
+class VirtualDriveBase:
+    """Common device-side behaviour; subclasses provide the protocol."""
+
+    def __init__(self, spec, protocol, position: float, rng: random.Random):
+        self.spec, self.protocol = spec, protocol
+        self.dyn = JointDynamics(position)
+        self.faults = Faults()
+        self.rng = rng
+        self.lock = threading.RLock()
+        self.last_command = 0.0
+        self.beyond_since: float | None = None
+        self.frames_sent = 0
+
+    # fault injection ------------------------------------------------------------------------------
+
+    def inject(self, **faults) -> None:
+        """Set injected faults, e.g. inject(silent=True) or inject(delay=0.02)."""
+        for k, v in faults.items():
+            if not hasattr(self.faults, k):
+                raise AttributeError(f"no fault {k!r}")
+            setattr(self.faults, k, v)
+
+    def raise_fault(self, code: int) -> None:  # pragma: no cover - protocol specific
+        raise NotImplementedError
+
+    def move_externally(self, position: float) -> None:
+        """A hand moves the joint (compliant mode, teaching): the actual position becomes this."""
+        with self.lock:
+            now = time.monotonic()
+            dt = max(now - self.dyn.t, 1e-6)
+            self.dyn.velocity = (position - self.dyn.position) / dt
+            self.dyn.position = float(position)
+            self.dyn.t = now
+
+    def _reply(self, send, *args) -> None:
+        """Send a reply through `send`, unless silent, dropped, or later when delayed."""
+        if self.faults.silent or (self.faults.drop and self.rng.random() < self.faults.drop):
+            return
+        self.frames_sent += 1
+        if self.faults.delay > 0:
+            threading.Timer(self.faults.delay, send, args).start()
+        else:
+            send(*args)
+
+    def following_error_exceeded(self, now: float) -> bool:
+        """The drive's own following-error detection: beyond the window for longer than the time."""
+        window = self.spec.following_error_window * self.spec.scale
+        if abs(self.dyn.target - self.dyn.position) <= window:
+            self.beyond_since = None
+            return False
+        if self.beyond_since is None:
+            self.beyond_since = now
+        return now - self.beyond_since >= self.protocol.following_error_time
+
+    def tick(self, now: float) -> None:  # pragma: no cover - protocol specific
+        """Called about every millisecond by the group's watchdog thread."""
