@@ -118,6 +118,7 @@ class InstrumentedBus(can.BusABC):
         self.inner.send(msg, timeout)
         if msg.timestamp == 0.0:
             msg.timestamp = time.time()
+        msg.is_rx = False
         self.frames_sent += 1
         self._note(msg)
 
@@ -137,5 +138,5 @@ class InstrumentedBus(can.BusABC):
         return self.wire_time / max(time.monotonic() - self.opened, 1e-9)
 
     def shutdown(self) -> None:
+        """Only this wrapper: the inner bus belongs to whoever opened it."""
         super().shutdown()
-        self.inner.shutdown()

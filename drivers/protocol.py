@@ -62,7 +62,13 @@ class DriveFeedback:
 
 class DriveProtocol(ABC):
     """One drive family on one bus. Subclasses implement the methods below; all take and
-    return motor units, one entry per drive in config order."""
+    return motor units, one entry per drive in config order.
+
+    feedback_lag_cycles: the feedback read at the start of cycle k answers the setpoint sent
+    that many cycles before (CiA 402: the TPDO of SYNC k-1 shows the target of cycle k-1; MIT:
+    the reply to command k-1 shows the joint before that command took effect)."""
+
+    feedback_lag_cycles = 1
 
     def __init__(self, bus: can.BusABC, config: DrivesConfig):
         self.bus, self.config = bus, config

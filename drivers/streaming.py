@@ -23,8 +23,10 @@ drives. After any stop the arm refuses commands until enable() is called again.
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
+import sys
 import threading
 import time
 from contextlib import contextmanager
@@ -46,7 +48,10 @@ class StreamResult:
     fault_cycle: the cycle the stop began (None when completed); t [s], commanded and measured
     (cycles, joints) per cycle; lateness [s] of every cycle start after its deadline;
     deadline_misses; latency [s]: command-to-feedback per cycle (nan where none came);
-    at_rest: whether rest was confirmed before disabling; planned_load; measured_load."""
+    at_rest: whether rest was confirmed before disabling; planned_load: the worst-case share of
+    the bus the configuration needs; measured_load: the worst-case wire time of the frames that
+    actually went over the bus, as a share of the run; sent: whether each cycle's setpoint went
+    out (a failed send is never repeated)."""
 
     stop_reason: str
     fault_cycle: int | None
@@ -60,9 +65,18 @@ class StreamResult:
     events: list = field(default_factory=list)
     planned_load: float = float("nan")
     measured_load: float = float("nan")
+    sent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    lag: int = 1
+
+    def following_error(self) -> np.ndarray:
+        """|setpoint - the feedback that answers it| per cycle and joint (see feedback_lag_cycles)."""
+        lag = self.lag
+        if len(self.t) <= lag:
+            return np.zeros((0, self.commanded.shape[1] if self.commanded.ndim == 2 else 0))
+        return np.abs(self.commanded[:-lag] - self.measured[lag:])
 
     def summary(self) -> dict:
-        err = np.abs(self.commanded[:-1] - self.measured[1:]) if len(self.t) > 1 else np.zeros((0, 0))
+        err = self.following_error()
         lat = self.latency[np.isfinite(self.latency)]
         pct = lambda a, q: float(np.percentile(a, q)) if len(a) else float("nan")  # noqa: E731
         return {
@@ -91,6 +105,7 @@ class Streamer:
         self._lock = threading.Lock()
         self._bus = arm.bus
         self.errors_seen = 0
+        self.lag = type(arm.protocol).feedback_lag_cycles if arm.protocol is not None else 1
 
     # -- stop requests ----------------------------------------------------------------------------
 
@@ -156,17 +171,32 @@ class Streamer:
         return None
 
     def run(self, positions: np.ndarray, contact: np.ndarray | None = None) -> StreamResult:
+        # A full garbage collection can stall every thread for tens of milliseconds: keep the
+        # collector off while streaming (collect() before enabling the drives, see execute()).
+        # And hand the interpreter lock over more often than every 5 ms, so that the threads
+        # that receive feedback are not held up behind the loop's spin.
+        was_enabled, interval = gc.isenabled(), sys.getswitchinterval()
+        gc.disable()
+        sys.setswitchinterval(min(interval, 2e-4))
+        try:
+            return self._run(positions, contact)
+        finally:
+            sys.setswitchinterval(interval)
+            if was_enabled:
+                gc.enable()
+
+    def _run(self, positions: np.ndarray, contact: np.ndarray | None) -> StreamResult:
         positions = np.asarray(positions, dtype=float)
         n = len(positions)
         contact = np.zeros(n, dtype=bool) if contact is None else np.asarray(contact, dtype=bool)
         cfg, s = self.config, self.config.stream
         dt = self.period
         acc, jerk = cfg.limits("acceleration"), cfg.limits("jerk")
-        t_rec, cmd_rec, meas_rec, late_rec, lat_rec = [], [], [], [], []
+        t_rec, cmd_rec, meas_rec, late_rec, lat_rec, sent_rec = [], [], [], [], [], []
         reason, fault_cycle, ramp = None, None, None
         quick = False
         misses = consecutive = 0
-        history = [positions[0], positions[0], positions[0]]  # last commanded setpoints
+        history = [positions[0]] * 4  # the last commanded setpoints, newest last
         sent_at = None
         rest_count, at_rest = 0, False
         hold_cycles = 0
@@ -191,7 +221,8 @@ class Streamer:
                 fresh = state.age < (now - sent_at)
                 lat_rec.append(float((now - state.age[fresh]).min() - sent_at) if fresh.any() else np.nan)
             if reason is None:
-                why = self._watchdogs(k, state, history[-2] if k > 0 else None)
+                lag = self.lag
+                why = self._watchdogs(k, state, history[-1 - lag] if k > lag else None)
                 if why is None and consecutive >= s.deadline_miss_limit:
                     why = f"protective stop: {consecutive} deadline misses in a row"
                 if why is not None:
@@ -218,11 +249,13 @@ class Streamer:
                 setpoint = positions[k]
             else:
                 setpoint = positions[-1]  # completed: hold the last point until at rest
+            sent = False
             if setpoint is not None:
                 try:
                     self.arm.command(setpoint, bool(contact[min(k, n - 1)]))
                     sent_at = time.monotonic()
                     send_failures = 0
+                    sent = True
                 except can.CanOperationError as exc:
                     send_failures += 1
                     sent_at = None
@@ -233,6 +266,7 @@ class Streamer:
                         ramp = StopRamp(history[-1], v, a, acc, jerk, dt)
                 history = history[1:] + [np.asarray(setpoint, dtype=float)]
             t_rec.append(now)
+            sent_rec.append(sent)
             cmd_rec.append(history[-1])
             meas_rec.append(state.positions)
             k += 1
@@ -257,4 +291,4 @@ class Streamer:
         return StreamResult(reason, fault_cycle, np.array(t_rec), np.array(cmd_rec), np.array(meas_rec),
                             np.array(late_rec), misses, np.array(lat_rec), at_rest,
                             events=list(self.arm.read_state().events) if self.arm.protocol else [],
-                            measured_load=measured_load)
+                            measured_load=measured_load, sent=np.array(sent_rec), lag=self.lag)

@@ -28,6 +28,10 @@ EXAMPLES = {
     "denoise": "example:\n  pbd denoise demos/ --model model.json --out plan.json",
     "retarget": "examples:\n  pbd retarget plan.json --robot config/robots/panda.toml --out traj.csv\n"
                 "  pbd retarget plan.json --out traj.csv --reduced-speed --rate 1000",
+    "execute": "examples:\n  pbd execute traj.csv --drives config/drives/panda_cia402.toml --log run-log/   # virtual drives\n"
+               "  pbd execute traj.csv --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml --approach",
+    "drives": "examples:\n  pbd drives status --drives config/drives/panda_mit.toml\n"
+              "  pbd drives status --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -336,6 +340,85 @@ def cmd_retarget(args) -> int:
     return 0
 
 
+# --- execute / drives ------------------------------------------------------------------------------
+
+
+def _drives_config(args):
+    from dataclasses import replace
+
+    from drivers.config import default_drives_path, load_drives_config
+
+    cfg = load_drives_config(args.drives) if args.drives else load_drives_config(default_drives_path())
+    bus = cfg.bus
+    if args.bus:
+        bus = replace(bus, interface=args.bus)
+    if args.channel:
+        bus = replace(bus, channel=args.channel)
+    return replace(cfg, bus=bus)
+
+
+def _virtual_drives(cfg, positions):
+    """Simulated drives on the same virtual channel, when the bus is python-can's virtual one."""
+    from contextlib import nullcontext
+
+    if cfg.bus.interface != "virtual":
+        return nullcontext()
+    from drivers.virtual import VirtualDrives
+
+    return VirtualDrives(cfg, positions)
+
+
+def cmd_execute(args) -> int:
+    from drivers.execute import execute, prepare
+    from pbd.io.trajectory import read_trajectory
+
+    cfg = _drives_config(args)
+    traj = read_trajectory(args.trajectory)
+    log_dir = Path(args.log) if args.log else None
+    start = prepare(traj, cfg)[0][0]
+    if cfg.bus.interface == "virtual":
+        _say(f"dry run: virtual {cfg.protocol.family} drives on python-can's virtual bus '{cfg.bus.channel}'")
+    with _virtual_drives(cfg, start):
+        run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach)
+    s = run.result.summary()
+    ferr = max(s["max_following_error"]) if s["max_following_error"] else float("nan")
+    _say(f"stop reason: {s['stop_reason']} after {s['cycles']} cycles ({s['duration']:.2f} s at "
+         f"{cfg.protocol.rate_hz:g} Hz{', after a %d-cycle approach' % run.approach_cycles if run.approach_cycles else ''})")
+    _say(f"max following error {ferr:.5f}; cycle jitter p50 {s['jitter_us']['p50']:.0f} us, p99 "
+         f"{s['jitter_us']['p99']:.0f} us, max {s['jitter_us']['max']:.0f} us; {s['deadline_misses']} deadline misses; "
+         f"command-to-feedback p50 {s['latency_ms']['p50']:.2f} ms")
+    _say(f"bus load: planned {100 * run.result.planned_load:.1f} % (worst case), measured "
+         f"{100 * run.result.measured_load:.1f} %; at rest: {'yes' if s['at_rest'] else 'NOT CONFIRMED'}"
+         + (f"; logs in {log_dir}/" if log_dir else ""))
+    return 0 if s["stop_reason"] == "completed" else 1
+
+
+def cmd_drives(args) -> int:
+    from drivers.arm import ArmDriver
+    from drivers.bus import open_bus
+
+    cfg = _drives_config(args)
+    names = cfg.names
+    with _virtual_drives(cfg, None):
+        bus = open_bus(cfg.bus)
+        try:
+            with ArmDriver(cfg, bus) as arm:
+                arm.request_feedback()
+                time.sleep(0.05)
+                st = arm.read_state()
+                status = [getattr(f, "status", "") for f in arm.protocol.feedback]
+        finally:
+            bus.shutdown()
+    _say(f"{cfg.protocol.family} drives on {cfg.bus.interface}:{cfg.bus.channel}")
+    _say(f"{'joint':22s} {'node':>4s} {'state':26s} {'position':>10s} fault")
+    for j, name in enumerate(names):
+        fault = next((f"0x{c:04X} {t}" for n, c, t in st.faults if n == name), "-")
+        _say(f"{name:22s} {cfg.joints[j].node_id:4d} {status[j][:26]:26s} {st.positions[j]:10.5f} {fault}")
+    for e in st.events:
+        _say(f"event: {e}")
+    return 0 if not st.faults else 1
+
+
 # --- run -------------------------------------------------------------------------------------------
 
 
@@ -458,6 +541,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="limit the TCP to the reduced speed (0.25 m/s) everywhere, not only in contact")
     rt.add_argument("--report", help="Markdown report (default: next to --out, .md)")
     rt.set_defaults(func=cmd_retarget)
+
+    ex = sub.add_parser("execute", help="stream a trajectory to the joint drives over CAN", epilog=EXAMPLES["execute"],
+                        formatter_class=fmt)
+    ex.add_argument("trajectory", help="trajectory from pbd retarget (pbd-trajectory/1)")
+    ex.add_argument("--drives", help="drives TOML (default: the embedded config/drives/panda_cia402.toml)")
+    ex.add_argument("--bus", help="python-can interface: virtual (simulated drives, the default) or socketcan, ...")
+    ex.add_argument("--channel", help="bus channel, e.g. can0 (default from the drives config)")
+    ex.add_argument("--log", help="directory for bus.log (candump), joints.csv and summary.json")
+    ex.add_argument("--approach", action="store_true",
+                    help="if the arm is not at the first point, move there first, slowly (else: refuse)")
+    ex.set_defaults(func=cmd_execute)
+
+    dr = sub.add_parser("drives", help="scan the drives: state, position, faults", epilog=EXAMPLES["drives"],
+                        formatter_class=fmt)
+    dr.add_argument("action", choices=["status"])
+    dr.add_argument("--drives", help="drives TOML (default: the embedded config/drives/panda_cia402.toml)")
+    dr.add_argument("--bus", help="python-can interface (default from the drives config)")
+    dr.add_argument("--channel", help="bus channel (default from the drives config)")
+    dr.set_defaults(func=cmd_drives)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

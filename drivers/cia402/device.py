@@ -127,6 +127,8 @@ class VirtualCiA402Drive(VirtualDriveBase):
 
     def tick(self, now: float) -> None:
         with self.lock:
+            if now - self.dyn.t > 0.005:
+                self._step(now)  # the drive's own control loop runs on without SYNC
             # The heartbeat producer runs in the NmtSlave; an injected loss stops it.
             if self.faults.no_heartbeat and self.node.nmt._send_task is not None:
                 self.node.nmt.stop_heartbeat()

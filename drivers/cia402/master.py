@@ -14,6 +14,7 @@ import logging
 import threading
 import time
 
+import can
 import canopen
 import numpy as np
 
@@ -44,6 +45,33 @@ EMCY_TEXT = {
     0x8611: "following error",
     0x8612: "reference limit",
 }
+
+
+class HeartbeatProducer:
+    """The master's heartbeat (NMT state operational) every period [s], on its own thread; a
+    send that fails is noted in events, not raised into the thread (a bus-off is the streamer's
+    to handle)."""
+
+    def __init__(self, bus, cob_id: int, period: float, events: list):
+        self.bus, self.period, self.events = bus, period, events
+        self.msg = can.Message(arbitration_id=cob_id, data=[0x05], is_extended_id=False)
+        self._stop = threading.Event()
+        self.failures = 0
+        self._thread = threading.Thread(target=self._run, name=f"heartbeat 0x{cob_id:X}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            try:
+                self.bus.send(self.msg)
+            except can.CanError as exc:
+                self.failures += 1
+                if self.failures == 1:
+                    self.events.append(f"master heartbeat not sent: {exc}")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
 
 
 class CiA402Protocol(DriveProtocol):
@@ -104,8 +132,8 @@ class CiA402Protocol(DriveProtocol):
             except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
                 raise DriverError(f"{jd.name} (node {jd.node_id}): set-up over SDO failed: {exc}") from None
             tp.add_callback(self._tpdo_callback(i))
-        self._heartbeat_task = self.network.send_periodic(0x700 + proto.master_node_id, [0x05],
-                                                          proto.heartbeat_period)
+        self._heartbeat_task = HeartbeatProducer(self.bus, 0x700 + proto.master_node_id, proto.heartbeat_period,
+                                                 self.events)
         self.network.nmt.state = "OPERATIONAL"
 
     # -- callbacks (notifier thread) ---------------------------------------------------------------

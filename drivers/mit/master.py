@@ -23,6 +23,7 @@ log = logging.getLogger(__name__)
 
 
 class MITProtocol(DriveProtocol):
+    feedback_lag_cycles = 2
     def __init__(self, bus, config):
         super().__init__(bus, config)
         self.ranges = config.protocol.mit

@@ -1,0 +1,120 @@
+"""Executing a trajectory file on the drives: pre-flight, optional approach, streaming, logs.
+
+The log directory gets ``bus.log`` (every frame sent and received, candump -L format through
+python-can's CanutilsLogWriter), ``joints.csv`` (commanded vs measured per cycle) and
+``summary.json`` (duration, max following error, jitter percentiles, deadline misses, latency,
+bus load, stop reason).
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import json
+import logging
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from drivers.arm import ArmDriver
+from drivers.bus import InstrumentedBus, open_bus
+from drivers.config import DrivesConfig
+from drivers.preflight import approach, check_bus_load, check_start, check_trajectory, joint_columns, resample
+from drivers.streaming import Streamer, StreamResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Execution:
+    result: StreamResult
+    planned: np.ndarray  # the positions streamed (cycles, joints), approach included
+    approach_cycles: int
+    log_dir: Path | None
+
+
+def prepare(traj, config: DrivesConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The trajectory's positions in the drives' joint order at the cycle rate, checked; and
+    its contact flags (none in the file: all False)."""
+    P, V = joint_columns(traj.joints, traj.positions, traj.velocities, config)
+    rate = config.protocol.rate_hz
+    if abs(traj.rate_hz - rate) > 1e-9:
+        log.info("resampling the trajectory from %g Hz to the drives' %g Hz", traj.rate_hz, rate)
+        P, V = resample(traj.t, P, V, rate)
+    t = np.arange(len(P)) / rate
+    check_trajectory(t, P, config)
+    return P, np.zeros(len(P), dtype=bool)
+
+
+def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load: float) -> None:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with (log_dir / "joints.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", *(f"{n}.cmd" for n in names), *(f"{n}.meas" for n in names)])
+        t0 = res.t[0] if len(res.t) else 0.0
+        for t, c, m in zip(res.t, res.commanded, res.measured):
+            w.writerow([f"{t - t0:.6f}", *(f"{v:.9g}" for v in c), *(f"{v:.9g}" for v in m)])
+    summary = res.summary()
+    summary["bus_load"]["planned"] = planned_load
+    summary["joints"] = names
+    (log_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+
+
+def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: Path | None = None,
+            allow_approach: bool = False, hook=None, signals: bool = True, contact=None,
+            listeners=()) -> Execution:
+    """Run `traj` (a JointTrajectory) on the drives of `config` over `bus` (default: open
+    config.bus). Raises PreflightError / BusLoadError before any motion. listeners: extra
+    receivers of every frame (e.g. a test's capture); hook: see Streamer."""
+    planned_load = check_bus_load(config)
+    positions, flags = prepare(traj, config)
+    if contact is not None:
+        flags = np.asarray(contact, dtype=bool)
+    with ExitStack() as stack:
+        raw = bus if bus is not None else stack.enter_context(_closing(open_bus(config.bus)))
+        listeners = list(listeners)
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            writer = can.CanutilsLogWriter(str(log_dir / "bus.log"), channel=config.bus.channel)
+            stack.callback(writer.stop)
+            listeners.append(writer)
+        ibus = InstrumentedBus(raw, config.bus, listeners)
+        stack.callback(ibus.shutdown)
+        arm = stack.enter_context(ArmDriver(config, ibus))
+        state = arm.read_state()
+        n_approach = 0
+        try:
+            check_start(positions[0], state.positions, config)
+        except Exception:
+            if not allow_approach:
+                raise
+            move = approach(state.positions, positions[0], config)
+            n_approach = len(move)
+            positions = np.vstack([move, positions])
+            flags = np.concatenate([np.zeros(n_approach, dtype=bool), flags])
+        gc.collect()  # not while streaming (the streamer keeps the collector off)
+        arm.enable()
+        streamer = Streamer(arm, config, hook=hook)
+        if signals:
+            with streamer.signal_handlers():
+                res = streamer.run(positions, flags)
+        else:
+            res = streamer.run(positions, flags)
+        res.planned_load = planned_load
+        if log_dir is not None:
+            write_logs(log_dir, res, config.names, planned_load)
+    return Execution(res, positions, n_approach, log_dir)
+
+
+class _closing:
+    def __init__(self, bus):
+        self.bus = bus
+
+    def __enter__(self):
+        return self.bus
+
+    def __exit__(self, *exc):
+        self.bus.shutdown()

@@ -1,0 +1,583 @@
+"""Drivers (issue 6): the bus layer, both protocols against their virtual device sides on
+python-can's virtual bus, and every safety behaviour of the streamer, each injected fault
+asserting the stop reason, that nothing after the fault goes beyond the stopping ramp, and that
+the joints end at rest."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import uuid
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.arm import ArmDriver
+from drivers.bus import BusConfig, cycle_load, frame_time, open_bus
+from drivers.cia402 import statemachine as sm
+from drivers.config import load_drives_config
+from drivers.errors import BusLoadError, NotConnectedError, NotEnabledError, PreflightError
+from drivers.execute import execute
+from drivers.mit import codec
+from drivers.preflight import check_trajectory
+from drivers.virtual import FaultyBus, VirtualDrives
+from pbd.cli import main
+from pbd.errors import LimitViolation
+from pbd.io.trajectory import JointTrajectory, write_trajectory
+
+ROOT = Path(__file__).resolve().parent.parent
+FAMILIES = ["cia402", "mit"]
+Q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785, 0.02])
+
+
+def config(family: str, **stream):
+    cfg = load_drives_config(ROOT / "config" / "drives" / f"panda_{family}.toml")
+    cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"))
+    if stream:
+        cfg = replace(cfg, stream=replace(cfg.stream, **stream))
+    return cfg
+
+
+def motion(cfg, seconds: float = 1.6, amplitude: float = 0.3) -> JointTrajectory:
+    """Every arm joint moving by `amplitude` [rad] on a cosine profile (at rest at both ends)."""
+    rate = cfg.protocol.rate_hz
+    t = np.arange(int(seconds * rate) + 1) / rate
+    s = 0.5 * (1 - np.cos(np.pi * t / seconds))
+    sd = 0.5 * np.pi / seconds * np.sin(np.pi * t / seconds)
+    amp = np.r_[np.full(7, amplitude), 0.01]
+    P = Q0 + s[:, None] * amp
+    V = sd[:, None] * amp
+    return JointTrajectory(cfg.names, rate, t, P, V)
+
+
+class Capture:
+    """Every frame the master sent, decoded to per-joint setpoints [joint units]."""
+
+    def __init__(self, cfg):
+        self.cfg, self.frames = cfg, []
+
+    def __call__(self, msg):
+        if not msg.is_rx:
+            self.frames.append(msg)
+
+    def setpoints(self) -> dict[int, list[float]]:
+        out = {i: [] for i in range(len(self.cfg.joints))}
+        ids = {j.node_id: i for i, j in enumerate(self.cfg.joints)}
+        for m in self.frames:
+            if self.cfg.protocol.family == "cia402":
+                i = ids.get(m.arbitration_id - 0x200)
+                if i is not None and len(m.data) == 6 and m.data[0] & 0x0F == 0x0F:
+                    counts = int.from_bytes(bytes(m.data[2:6]), "little", signed=True)
+                    out[i].append(self.cfg.joints[i].to_joint(counts))
+            else:
+                i = ids.get(m.arbitration_id)
+                if i is not None and bytes(m.data) not in codec.SPECIAL:
+                    p = codec.unpack_command(bytes(m.data), self.cfg.protocol.mit)[0]
+                    out[i].append(self.cfg.joints[i].to_joint(p))
+        return out
+
+
+def resolution(cfg) -> np.ndarray:
+    if cfg.protocol.family == "cia402":
+        return np.array([1.0 / j.scale for j in cfg.joints])
+    return np.array([codec.resolution(cfg.protocol.mit) / j.scale for j in cfg.joints])
+
+
+def run(cfg, traj, hook=None, bus=None, start=None, **kw):
+    cap = Capture(cfg)
+    with VirtualDrives(cfg, traj.positions[0] if start is None else start) as vd:
+        master = bus or open_bus(cfg.bus)
+        try:
+            ex = execute(traj, cfg, bus=master, hook=hook, signals=kw.pop("signals", False), listeners=[cap], **kw)
+        finally:
+            master.shutdown()
+        time.sleep(0.05)
+        rest = max(abs(d.dyn.velocity) / d.spec.scale for d in vd.drives)
+        final = vd.joint_positions()
+    return ex, cap, rest, final
+
+
+def assert_ramp_stop(ex, cap, rest, cfg, reason: str):
+    res = ex.result
+    assert res.stop_reason.startswith(reason), res.stop_reason
+    f = res.fault_cycle
+    assert f is not None and f > 0
+    dt = 1.0 / cfg.protocol.rate_hz
+    C = res.commanded
+    v = np.diff(C, axis=0) / dt
+    acc, jerk = cfg.limits("acceleration"), cfg.limits("jerk")
+    v_f = np.abs(v[f - 1])
+    # Nothing after the fault speeds up beyond what the ramp's first cycles allow ...
+    assert np.all(np.abs(v[f:]) <= v_f + 2 * acc * dt + 1e-9)
+    # ... and the stop covers no more than its stopping distance.
+    t_stop = v_f / acc + 2 * acc / jerk + 3 * dt
+    assert np.all(np.abs(C[-1] - C[f - 1]) <= v_f * t_stop + 1e-6)
+    # The last setpoint frames on the bus are the ramp's end, not a trajectory point.
+    sent = cap.setpoints()
+    for i, seq in sent.items():
+        if seq:
+            assert abs(seq[-1] - C[-1][i]) <= 1.01 * resolution(cfg)[i] + 1e-12 or not res.sent[-1]
+    planned_after = ex.planned[min(f + 10, len(ex.planned) - 1)]
+    assert np.any(np.abs(C[-1] - planned_after) > 1e-3), "the arm went on along the trajectory"
+    assert rest < 1e-3, f"joints still moving at {rest} rad/s"
+
+
+# --- bus layer ------------------------------------------------------------------------------------
+
+
+def test_worst_case_frame_lengths():
+    c = BusConfig()
+    assert frame_time(8, c) * c.bitrate == 135  # 8 x 8 + 47 + floor(97 / 4)
+    assert frame_time(0, c) * c.bitrate == 55
+    assert frame_time(8, c, extended=True) * c.bitrate == 64 + 67 + (54 + 64 - 1) // 4
+    fd = BusConfig(fd=True, data_bitrate=5_000_000)
+    assert frame_time(8, fd, fd_frame=True) < frame_time(8, c)  # the data phase is 5x faster
+    assert cycle_load([(8, False)] * 16, 500.0, c) == pytest.approx(1.08)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bus_load_above_the_limit_is_refused(family, tmp_path, capsys):
+    cfg = config(family)
+    text = (ROOT / "config" / "drives" / f"panda_{family}.toml").read_text().replace("rate_hz = 250.0", "rate_hz = 500.0")
+    path = tmp_path / "fast.toml"
+    path.write_text(text)
+    traj = motion(replace(cfg, protocol=replace(cfg.protocol, rate_hz=500.0)))
+    write_trajectory(traj, tmp_path / "t.csv")
+    assert main(["execute", str(tmp_path / "t.csv"), "--drives", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bus load" in err[0] and "exceeds 80 %" in err[0]
+    fd = replace(cfg, bus=replace(cfg.bus, fd=True), protocol=replace(cfg.protocol, rate_hz=500.0))
+    if family == "mit":  # MIT frames go out as CAN FD frames then, and fit
+        from drivers.preflight import check_bus_load
+
+        assert check_bus_load(fd) < 0.8
+    with pytest.raises(BusLoadError):
+        from drivers.preflight import check_bus_load
+
+        check_bus_load(replace(cfg, protocol=replace(cfg.protocol, rate_hz=500.0)))
+
+
+# --- protocol pieces ---------------------------------------------------------------------------
+
+
+def test_cia402_state_machine():
+    s = sm.SWITCH_ON_DISABLED
+    for cw, want in ((sm.CW_SHUTDOWN, sm.READY), (sm.CW_SWITCH_ON, sm.SWITCHED_ON),
+                     (sm.CW_ENABLE_OPERATION, sm.OPERATION_ENABLED), (sm.CW_QUICK_STOP, sm.QUICK_STOP_ACTIVE),
+                     (sm.CW_DISABLE_VOLTAGE, sm.SWITCH_ON_DISABLED)):
+        s = sm.next_state(s, cw, 0)
+        assert s == want
+        assert sm.state_of(sm.statusword_of(s)) == s
+    assert sm.next_state(sm.FAULT, sm.CW_ENABLE_OPERATION, 0) == sm.FAULT
+    assert sm.next_state(sm.FAULT, sm.CW_FAULT_RESET, 0) == sm.SWITCH_ON_DISABLED
+    assert sm.next_state(sm.FAULT, sm.CW_FAULT_RESET, sm.CW_FAULT_RESET) == sm.FAULT  # needs a rising edge
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-12.5, 12.5), st.floats(-10, 10), st.floats(0, 500), st.floats(0, 5), st.floats(-28, 28))
+def test_mit_command_round_trip(p, v, kp, kd, t):
+    r = load_drives_config(ROOT / "config" / "drives" / "panda_mit.toml").protocol.mit
+    data = codec.pack_command(p, v, kp, kd, t, r)
+    assert len(data) == 8 and data not in codec.SPECIAL or abs(p) > 12.49
+    got = codec.unpack_command(data, r)
+    steps = [2 * r.p_max / 65535, 2 * r.v_max / 4095, r.kp_max / 4095, r.kd_max / 4095, 2 * r.t_max / 4095]
+    for x, y, s in zip((p, v, kp, kd, t), got, steps):
+        assert abs(x - y) <= 0.5 * s + 1e-9
+    assert codec.in_range(p, v, kp, kd, t, r) is None
+    assert "position" in codec.in_range(13.0, v, kp, kd, t, r)
+
+
+def test_mit_reply_round_trip():
+    r = load_drives_config(ROOT / "config" / "drives" / "panda_mit.toml").protocol.mit
+    d = codec.pack_reply(5, 0xD, 1.234, -2.5, 3.0, 40.0, 35.0, r)
+    out = codec.unpack_reply(d, r)
+    assert out["id"] == 5 and out["state"] == 0xD and out["t_rotor"] == 35.0
+    assert abs(out["position"] - 1.234) < 2 * r.p_max / 65535
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_arm_fails_loudly_before_connect_and_beyond_limits(family):
+    cfg = config(family)
+    with VirtualDrives(cfg, Q0):
+        bus = open_bus(cfg.bus)
+        arm = ArmDriver(cfg, bus)
+        with pytest.raises(NotConnectedError):
+            arm.command(Q0)
+        with pytest.raises(NotConnectedError):
+            arm.read_state()
+        with arm:
+            with pytest.raises(NotEnabledError):
+                arm.command(Q0)
+            arm.enable()
+            bad = Q0.copy()
+            bad[3] = 0.5  # panda_joint4's upper limit is -0.0698
+            with pytest.raises(LimitViolation) as info:
+                arm.command(bad)
+            assert info.value.joint == "panda_joint4" and info.value.value == 0.5
+            assert info.value.limit == pytest.approx(-0.0698)
+            bad[3] = np.nan
+            with pytest.raises(LimitViolation):
+                arm.command(bad)
+        bus.shutdown()
+
+
+def test_drive_command_timeout_and_master_heartbeat_loss():
+    """The drive's own watchdogs: no setpoint -> RPDO timeout; no master heartbeat -> heartbeat error."""
+    cfg = config("cia402")
+    with VirtualDrives(cfg, Q0) as vd:
+        bus = open_bus(cfg.bus)
+        with ArmDriver(cfg, bus) as arm:
+            arm.enable()
+            time.sleep(3 * cfg.protocol.command_timeout)
+            assert vd.drives[0].state == sm.FAULT
+            assert vd.drives[0].node.sdo[0x603F].raw == 0x8250
+            arm.request_feedback()
+            time.sleep(0.02)
+            assert any(code == 0x8250 for _, code, _ in arm.read_state().faults)
+            arm.enable()  # fault reset and enable again
+            assert vd.drives[0].state == sm.OPERATION_ENABLED
+            arm.protocol._heartbeat_task.stop()
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end and vd.drives[0].state != sm.FAULT:
+                arm.command(Q0)
+                time.sleep(0.004)
+            assert vd.drives[0].node.sdo[0x603F].raw == 0x8130
+        bus.shutdown()
+
+
+# --- full trajectories ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def default_trajectory(default_plan_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("exec") / "traj.csv"
+    assert main(["retarget", str(default_plan_file), "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", FAMILIES)
+def test_default_trajectory_executes_and_the_log_decodes(family, default_trajectory, tmp_path):
+    from pbd.io.trajectory import read_trajectory
+
+    cfg = config(family)
+    traj = read_trajectory(default_trajectory)
+    ex, cap, rest, final = run(cfg, _at(traj, cfg), log_dir=tmp_path / "log")
+    res = ex.result
+    assert res.stop_reason == "completed" and res.at_rest
+    ferr = res.following_error().max(axis=0)
+    assert np.all(ferr < cfg.limits("following_error_window")), ferr
+    # The candump log, read back with python-can, carries the commanded trajectory.
+    log_cap = Capture(cfg)
+    for msg in can.LogReader(str(tmp_path / "log" / "bus.log")):
+        msg.is_rx = False
+        log_cap(msg)
+    decoded = log_cap.setpoints()
+    res_j = resolution(cfg)
+    for i in range(len(cfg.joints)):
+        seq = np.array(decoded[i])
+        want = res.commanded[res.sent][:, i]
+        n = min(len(seq), len(want))
+        assert n >= len(ex.planned)
+        assert np.all(np.abs(seq[-n:] - want[-n:]) <= 0.5 * res_j[i] + 1e-12)
+    assert (tmp_path / "log" / "joints.csv").exists() and (tmp_path / "log" / "summary.json").exists()
+    assert np.abs(final - traj.positions[-1][[traj.joints.index(n) for n in cfg.names]]).max() < 2 * res_j.max() + 1e-3
+
+
+def _at(traj, cfg):
+    """The trajectory at the drives' rate (the executor resamples too; done here to build the start)."""
+    from drivers.preflight import joint_columns, resample
+
+    P, V = joint_columns(traj.joints, traj.positions, traj.velocities, cfg)
+    P, V = resample(traj.t, P, V, cfg.protocol.rate_hz)
+    t = np.arange(len(P)) / cfg.protocol.rate_hz
+    return JointTrajectory(cfg.names, cfg.protocol.rate_hz, t, P, V)
+
+
+# --- pre-flight rejections --------------------------------------------------------------------------
+
+
+def _bang_bang(P, j, rate=250.0):
+    """Joint j accelerates at +1 then at once -1 (units/s^2): within the gripper's acceleration
+    limit (2), beyond its jerk limit (400: the switch is 2 / (1/250) = 500)."""
+    a = np.zeros(len(P))
+    a[60:70], a[70:80] = 1.0, -1.0
+    v = np.cumsum(a) / rate
+    P[:, j] += np.cumsum(v) / rate
+
+
+def _bad(cfg, edit):
+    tr = motion(cfg)
+    P = tr.positions.copy()
+    edit(P)
+    return JointTrajectory(tr.joints, tr.rate_hz, tr.t, P, tr.velocities)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("case, edit, match", [
+    ("non-finite", lambda P: P.__setitem__((40, 2), np.nan), "non-finite value, joint panda_joint3, sample 40"),
+    ("position", lambda P: P.__setitem__((50, 3), 0.2), "above the upper position limit, joint panda_joint4, sample 50"),
+    ("velocity", lambda P: P.__setitem__((slice(60, None), 0), P[60:, 0] + 0.05), "velocity limit.*panda_joint1"),
+    ("acceleration", lambda P: P.__setitem__((slice(60, None), 1), P[60:, 1] + 0.0035 * np.arange(len(P) - 60)),
+     "acceleration limit.*panda_joint2"),
+    ("jerk", lambda P: _bang_bang(P, 7), "jerk limit.*panda_finger_joint1"),
+])
+def test_preflight_rejects_before_any_frame(family, case, edit, match):
+    cfg = config(family)
+    cap = Capture(cfg)
+    with VirtualDrives(cfg, Q0) as vd:
+        bus = open_bus(cfg.bus)
+        with pytest.raises(PreflightError, match=match):
+            execute(_bad(cfg, edit), cfg, bus=bus, signals=False, listeners=[cap])
+        bus.shutdown()
+        assert cap.frames == []
+        assert all(abs(d.dyn.velocity) == 0 for d in vd.drives)
+
+
+def test_preflight_rejects_non_increasing_time():
+    cfg = config("cia402")
+    tr = motion(cfg)
+    t = tr.t.copy()
+    t[30] = t[29]
+    with pytest.raises(PreflightError, match="non-increasing time, sample 30"):
+        check_trajectory(t, tr.positions, cfg)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_far_start_is_refused_then_approached(family):
+    cfg = config(family)
+    traj = motion(cfg, seconds=0.5)
+    start = traj.positions[0] + np.r_[0.05, np.zeros(7)]
+    with pytest.raises(PreflightError, match="first point is far.*panda_joint1.*--approach"):
+        run(cfg, traj, start=start)
+    ex, cap, rest, final = run(cfg, traj, start=start, allow_approach=True)
+    assert ex.result.stop_reason == "completed" and ex.approach_cycles > 0
+    # The approach stays within approach_speed x the limits.
+    v = np.abs(np.diff(ex.planned[:ex.approach_cycles], axis=0)) * cfg.protocol.rate_hz
+    assert np.all(v <= cfg.stream.approach_speed * cfg.limits("velocity") * (1 + 1e-6))
+
+
+# --- faults while streaming ---------------------------------------------------------------------------
+
+
+def at(cycle, action):
+    def hook(k, streamer):
+        if k == cycle:
+            action(streamer)
+    return hook
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_drive_stops_replying(family):
+    cfg = config(family)
+    vd_holder = {}
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint3"].inject(silent=True), vd_holder)
+    assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint3")
+
+
+def _run_injected(cfg, action, holder, cycle=100, bus_wrap=None, **kw):
+    """Run the test motion; at `cycle` call action(virtual_drives, streamer)."""
+    traj = motion(cfg)
+    cap = Capture(cfg)
+    with VirtualDrives(cfg, traj.positions[0]) as vd:
+        inner = open_bus(cfg.bus)
+        master = bus_wrap(inner) if bus_wrap else inner
+        holder["bus"] = master
+        try:
+            ex = execute(traj, cfg, bus=master, hook=at(cycle, lambda s: action(vd, s)), signals=kw.pop("signals", False),
+                         listeners=[cap], **kw)
+        finally:
+            master.shutdown()
+        # A silent or disconnected drive is stopped by its own watchdog; give it that time.
+        time.sleep(2 * cfg.protocol.command_timeout + 0.05)
+        rest = max(abs(d.dyn.velocity) / d.spec.scale for d in vd.drives)
+    return ex, cap, rest, vd
+
+
+def test_heartbeat_loss():
+    cfg = config("cia402")
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint2"].inject(no_heartbeat=True), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "heartbeat lost: panda_joint2")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_drive_fault_with_emcy(family):
+    cfg = config(family)
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint5"].raise_fault(), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "drive fault: panda_joint5")
+    if family == "cia402":
+        assert any("EMCY panda_joint5: 0x5000" in e for e in ex.result.events)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_following_error_detected_by_the_drive(family):
+    cfg = config(family)
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint1"].inject(jammed=True), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "drive fault: panda_joint1")
+    assert "following error" in ex.result.stop_reason
+
+
+def test_path_tolerance_watchdog():
+    cfg = config("cia402")
+    # Drives with a wide window do not fault; the master's path-tolerance watchdog must stop.
+    cfg = replace(cfg, joints=tuple(replace(j, following_error_window=1.0) for j in cfg.joints))
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint4"].inject(jammed=True), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "path tolerance: panda_joint4")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_delayed_replies(family):
+    cfg = config(family)
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint6"].inject(delay=0.03), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint6")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_dropped_frames(family):
+    """One lost reply is tolerated; losing them for more than three cycles is not."""
+    cfg = config(family)
+
+    def brief(k, s, vd):
+        if k == 100:
+            vd["panda_joint7"].inject(drop=1.0)
+        if k == 101:
+            vd["panda_joint7"].inject(drop=0.0)
+
+    traj = motion(cfg)
+    with VirtualDrives(cfg, traj.positions[0]) as vd:
+        bus = open_bus(cfg.bus)
+        ex = execute(traj, cfg, bus=bus, hook=lambda k, s: brief(k, s, vd), signals=False)
+        bus.shutdown()
+    assert ex.result.stop_reason == "completed"
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint7"].inject(drop=1.0), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint7")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bus_errors(family):
+    cfg = config(family)
+    holder = {}
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: holder["bus"].error_frames(2), holder, bus_wrap=FaultyBus)
+    assert_ramp_stop(ex, cap, rest, cfg, "bus errors")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bus_off(family):
+    cfg = config(family)
+    holder = {}
+    ex, cap, rest, vd = _run_injected(cfg, lambda vd, s: holder["bus"].bus_off(), holder, bus_wrap=FaultyBus)
+    res = ex.result
+    assert res.stop_reason.startswith("bus-off"), res.stop_reason
+    # No frame can go out: the drives stop on their own command timeout, and nothing was resent.
+    assert not res.sent[res.fault_cycle:].any()
+    assert rest < 1e-3
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_send_failure_enobufs(family):
+    cfg = config(family)
+    holder = {}
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: holder["bus"].fail_sends(1), holder, bus_wrap=FaultyBus)
+    assert_ramp_stop(ex, cap, rest, cfg, "send failure")
+    assert "No buffer space" in ex.result.stop_reason
+    f = ex.result.fault_cycle
+    assert not ex.result.sent[f] and ex.result.sent[f + 1]  # the failed setpoint is not resent
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_interrupt_is_a_controlled_stop(family):
+    cfg = config(family)
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: s.request_stop(), {})
+    assert_ramp_stop(ex, cap, rest, cfg, "interrupt")
+    assert ex.result.at_rest
+
+
+def test_second_interrupt_is_a_quick_stop():
+    cfg = config("cia402")
+
+    def twice(vd, s):
+        s.request_stop()
+        s.request_stop()
+
+    ex, cap, rest, vd = _run_injected(cfg, twice, {})
+    assert "quick stop" in ex.result.stop_reason
+    assert rest < 1e-3
+
+
+def test_sigterm_in_the_main_thread():
+    assert threading.current_thread() is threading.main_thread()
+    cfg = config("cia402")
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: os.kill(os.getpid(), signal.SIGTERM), {}, signals=True)
+    assert_ramp_stop(ex, cap, rest, cfg, "interrupt")
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is removed afterwards
+
+
+def test_deadline_misses_are_a_protective_stop():
+    cfg = config("cia402", deadline_miss_limit=3)
+    period = 1.0 / cfg.protocol.rate_hz
+
+    def slow(k, s):
+        if 100 <= k < 104:
+            time.sleep(2.5 * period)
+
+    traj = motion(cfg)
+    cap = Capture(cfg)
+    with VirtualDrives(cfg, traj.positions[0]) as vd:
+        bus = open_bus(cfg.bus)
+        ex = execute(traj, cfg, bus=bus, hook=slow, signals=False, listeners=[cap])
+        bus.shutdown()
+        time.sleep(0.05)
+        rest = max(abs(d.dyn.velocity) / d.spec.scale for d in vd.drives)
+    assert_ramp_stop(ex, cap, rest, cfg, "protective stop: 3 deadline misses")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_after_a_stop_motion_needs_an_explicit_enable(family):
+    cfg = config(family)
+    traj = motion(cfg, seconds=0.6)
+    with VirtualDrives(cfg, traj.positions[0]):
+        bus = open_bus(cfg.bus)
+        with ArmDriver(cfg, bus) as arm:
+            arm.enable()
+            from drivers.streaming import Streamer
+
+            res = Streamer(arm, cfg, hook=at(40, lambda s: s.request_stop())).run(traj.positions)
+            assert res.stop_reason == "interrupt"
+            with pytest.raises(NotEnabledError):
+                arm.command(arm.read_state().positions)
+            arm.enable()
+            arm.command(arm.read_state().positions)
+        bus.shutdown()
+
+
+def test_mit_contact_segments_use_the_lower_stiffness():
+    cfg = config("mit")
+    traj = motion(cfg, seconds=0.6)
+    contact = np.zeros(len(traj.t), dtype=bool)
+    contact[50:100] = True
+    ex, cap, rest, _ = run(cfg, traj, contact=contact)
+    kps = [codec.unpack_command(bytes(m.data), cfg.protocol.mit)[2] for m in cap.frames
+           if m.arbitration_id == 1 and bytes(m.data) not in codec.SPECIAL]
+    step = cfg.protocol.mit.kp_max / 4095
+    assert any(abs(k - cfg.protocol.contact_kp) <= step for k in kps)
+    assert any(abs(k - cfg.protocol.kp) <= step for k in kps)
+
+
+def test_drives_status_command(capsys):
+    assert main(["drives", "status", "--drives", str(ROOT / "config" / "drives" / "panda_mit.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "panda_joint7" in out and "disabled" in out
+
+
+def test_embedded_drive_configs_are_the_repository_ones():
+    from drivers.config import default_drives_path
+
+    for family in FAMILIES:
+        assert default_drives_path(family).read_text() == (ROOT / "config" / "drives" / f"panda_{family}.toml").read_text()
