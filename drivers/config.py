@@ -90,7 +90,9 @@ class StreamConfig:
     units]: the first trajectory point may differ this much from the measured position;
     approach_speed: share of the limits an approach move uses; rest_velocity [joint units/s]
     and rest_cycles: at rest when every joint moves slower for that many cycles; spin [s]: the
-    loop sleeps until this long before a deadline, then spins."""
+    loop sleeps until this long before a deadline, then spins; realtime_priority: if > 0, the
+    streaming thread asks for SCHED_FIFO at this priority (Linux; needs CAP_SYS_NICE or root, and
+    says so when refused)."""
 
     feedback_timeout_cycles: int = 3
     deadline_miss_limit: int = 5
@@ -102,6 +104,7 @@ class StreamConfig:
     rest_cycles: int = 5
     spin: float = 0.0005
     contact_distance: float = 0.005
+    realtime_priority: int = 0
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import signal
 import sys
 import threading
@@ -178,12 +179,28 @@ class Streamer:
         was_enabled, interval = gc.isenabled(), sys.getswitchinterval()
         gc.disable()
         sys.setswitchinterval(min(interval, 2e-4))
+        policy = self._realtime()
         try:
-            return self._run(positions, contact)
+            res = self._run(positions, contact)
+            res.events.append(f"scheduling: {policy}")
+            return res
         finally:
+            if policy.startswith("SCHED_FIFO"):
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             sys.setswitchinterval(interval)
             if was_enabled:
                 gc.enable()
+
+    def _realtime(self) -> str:
+        prio = self.config.stream.realtime_priority
+        if prio <= 0:
+            return "normal (realtime_priority = 0)"
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (AttributeError, PermissionError, OSError) as exc:
+            log.warning("realtime priority %d refused (%s): streaming with normal scheduling", prio, exc)
+            return f"normal (SCHED_FIFO {prio} refused: {exc})"
+        return f"SCHED_FIFO {prio}"
 
     def _run(self, positions: np.ndarray, contact: np.ndarray | None) -> StreamResult:
         positions = np.asarray(positions, dtype=float)

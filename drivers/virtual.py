@@ -113,3 +113,44 @@ class FaultyBus(can.BusABC):
     def shutdown(self) -> None:
         super().shutdown()
         self.inner.shutdown()
+
+
+def main(argv=None) -> int:
+    """Serve virtual drives on a bus until interrupted (for a second process, e.g. over
+    python-can-remote: ``python -m drivers.virtual --drives X --interface remote --channel
+    ws://127.0.0.1:54701/``)."""
+    import argparse
+    from dataclasses import replace
+
+    from drivers.config import load_drives_config
+
+    p = argparse.ArgumentParser(prog="python -m drivers.virtual", description=main.__doc__)
+    p.add_argument("--drives", required=True, help="drives TOML")
+    p.add_argument("--interface", help="python-can interface (default from the config)")
+    p.add_argument("--channel", help="channel (default from the config)")
+    p.add_argument("--fd", action="store_true", help="CAN FD bus")
+    p.add_argument("--positions", help="comma-separated start positions [joint units]")
+    a = p.parse_args(argv)
+    cfg = load_drives_config(a.drives)
+    bus_cfg = replace(cfg.bus, interface=a.interface or cfg.bus.interface, channel=a.channel or cfg.bus.channel,
+                      fd=a.fd or cfg.bus.fd)
+    cfg = replace(cfg, bus=bus_cfg)
+    q = [float(v) for v in a.positions.split(",")] if a.positions else None
+    # A drive answers within a cycle: no collector pauses here, short interpreter-lock slices.
+    import gc
+    import sys
+
+    gc.disable()
+    sys.setswitchinterval(2e-4)
+    with VirtualDrives(cfg, q):
+        print("ready", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

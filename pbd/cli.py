@@ -473,8 +473,21 @@ def cmd_run(args) -> int:
     _say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
          f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
          f"min clearance {1e3 * rep.min_clearance:.1f} mm -> {out / 'trajectory.csv'}")
+    from drivers.config import default_drives_path, load_drives_config
+    from drivers.execute import execute, prepare
+    from pbd.io.trajectory import read_trajectory
+
+    drives = load_drives_config(default_drives_path("cia402"))
+    traj = read_trajectory(out / "trajectory.csv")
+    with _virtual_drives(drives, prepare(traj, drives)[0][0]):
+        run = execute(traj, drives, log_dir=out / "execute")
+    sm = run.result.summary()
+    _say(f"7. execute (virtual CiA 402 drives, {drives.protocol.rate_hz:g} Hz): {sm['stop_reason']}, "
+         f"{sm['cycles']} cycles, max following error {max(sm['max_following_error']):.4f} rad, jitter p99 "
+         f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")
     _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model {out / 'model.json'}, "
-         f"plan {out / 'plan.json'}, trajectory {out / 'trajectory.csv'}")
+         f"plan {out / 'plan.json'}, trajectory {out / 'trajectory.csv'}, execution logs {out / 'execute'}/")
+    ok = ok and sm["stop_reason"] == "completed"
     return 0 if ok and same else 1
 
 
