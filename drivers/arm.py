@@ -31,13 +31,14 @@ log = logging.getLogger(__name__)
 @dataclass
 class ArmState:
     """positions [joint units], velocities [joint units/s] (to within velocity_resolution), age
-    [s] since each drive's last feedback, enabled per joint, faults [(joint, code, text)],
+    [s] since each drive's last feedback, stamps: its arrival times (time.monotonic()), enabled per joint, faults [(joint, code, text)],
     events (EMCY, heartbeat...)."""
 
     positions: np.ndarray
     velocities: np.ndarray
     velocity_resolution: np.ndarray
     age: np.ndarray
+    stamps: np.ndarray
     enabled: np.ndarray
     faults: list
     events: list
@@ -144,4 +145,5 @@ class ArmDriver:
         age = np.array([now - f.stamp if f.stamp else np.inf for f in fb])
         faults = [(self.joints[i], code, text) for i, code, text in proto.faults()]
         res = proto.velocity_resolution() / np.array([j.scale for j in self.config.joints])
-        return ArmState(pos, vel, res, age, np.array([f.enabled for f in fb]), faults, list(proto.events))
+        stamps = np.array([f.stamp for f in fb])
+        return ArmState(pos, vel, res, age, stamps, np.array([f.enabled for f in fb]), faults, list(proto.events))

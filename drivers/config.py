@@ -8,14 +8,14 @@ motor radians for MIT-mode actuators).
 
 from __future__ import annotations
 
-import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from drivers.bus import BusConfig
 from pbd.errors import ConfigError
+from pbd.tomlconfig import load_toml, typed_table
 
 
 @dataclass(frozen=True)
@@ -123,57 +123,22 @@ class DrivesConfig:
         return np.array([getattr(j, key) for j in self.joints], dtype=float)
 
 
-def _typed(cls, data: dict, where: str, nested: dict | None = None):
-    names = {f.name: f for f in fields(cls)}
-    unknown = set(data) - set(names)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (known: {', '.join(names)})")
-    kwargs = {}
-    proto = cls.__dataclass_fields__
-    for key, value in data.items():
-        if nested and key in nested:
-            kwargs[key] = nested[key](value, f"{where}.{key}")
-            continue
-        default = proto[key].default
-        try:
-            if isinstance(default, bool):
-                if not isinstance(value, bool):
-                    raise TypeError
-            elif isinstance(default, int) and not isinstance(default, bool):
-                if isinstance(value, bool) or int(value) != value:
-                    raise TypeError
-                value = int(value)
-            elif isinstance(default, float):
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise TypeError
-                value = float(value)
-                if np.isnan(value):
-                    raise TypeError
-            elif isinstance(default, str) and not isinstance(value, str):
-                raise TypeError
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}.{key}: wrong type {value!r}") from None
-        kwargs[key] = value
-    try:
-        return cls(**kwargs)
-    except TypeError as exc:
-        raise ConfigError(f"{where}: {exc}") from None
-
-
 def drives_config_from_dict(data: dict, source: str = "<memory>") -> DrivesConfig:
     unknown = set(data) - {"bus", "protocol", "stream", "joints"}
     if unknown:
         raise ConfigError(f"{source}: unknown table(s) {', '.join(sorted(unknown))}")
-    bus = _typed(BusConfig, data.get("bus", {}), f"{source}: [bus]")
-    proto = _typed(ProtocolConfig, data.get("protocol", {}), f"{source}: [protocol]",
-                   {"mit": lambda v, w: _typed(MITRanges, v, w)})
-    stream = _typed(StreamConfig, data.get("stream", {}), f"{source}: [stream]")
+    bus = typed_table(BusConfig, data.get("bus", {}), f"{source}: [bus]")
+    proto = typed_table(ProtocolConfig, data.get("protocol", {}), f"{source}: [protocol]",
+                   {"mit": lambda v, w: typed_table(MITRanges, v, w)})
+    stream = typed_table(StreamConfig, data.get("stream", {}), f"{source}: [stream]")
     joints = []
     for i, j in enumerate(data.get("joints", [])):
         where = f"{source}: [[joints]] #{i + 1}"
         if "name" not in j or "node_id" not in j:
             raise ConfigError(f"{where}: needs name and node_id")
-        jd = _typed(JointDrive, j, where)
+        jd = typed_table(JointDrive, j, where)
+        if not isinstance(jd.name, str) or isinstance(jd.node_id, bool) or not isinstance(jd.node_id, int):
+            raise ConfigError(f"{where}: name must be a string and node_id an integer")
         if jd.direction not in (1, -1) or not (jd.scale > 0 and np.isfinite(jd.scale)):
             raise ConfigError(f"{where} ({jd.name}): direction must be 1 or -1 and scale > 0")
         if not (1 <= jd.node_id <= 127):
@@ -193,13 +158,7 @@ def drives_config_from_dict(data: dict, source: str = "<memory>") -> DrivesConfi
 
 def load_drives_config(path: str | Path) -> DrivesConfig:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: drives config not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return drives_config_from_dict(data, str(path))
+    return drives_config_from_dict(load_toml(path, "drives config"), str(path))
 
 
 def default_drives_path(family: str = "cia402") -> Path:

@@ -158,12 +158,20 @@ class Streamer:
         if errors > self.errors_seen:
             self.errors_seen = errors
             return f"bus errors: {errors} error frame(s) received"
-        if k >= s.feedback_timeout_cycles:
-            limit = s.feedback_timeout_cycles * self.period
-            late = np.flatnonzero(state.age > limit + 0.5 * self.period)
-            if len(late):
-                j = int(late[0])
-                return f"feedback lost: {cfg.names[j]} silent for {1e3 * state.age[j]:.0f} ms"
+        # Missing feedback is counted in cycles the loop ran (a cycle the loop itself was late
+        # for gave the drive nothing new to answer): a drive whose latest feedback did not change
+        # since the previous cycle missed that cycle.
+        stamps = state.stamps
+        if self._stamps is not None:
+            new = stamps != self._stamps
+            self._silent = np.where(new, 0, self._silent + 1)
+        self._stamps = stamps
+        if k > s.feedback_timeout_cycles:
+            over = np.flatnonzero(self._silent >= s.feedback_timeout_cycles)
+            if len(over):
+                j = int(over[0])
+                return (f"feedback lost: {cfg.names[j]} silent for {self._silent[j]} cycles "
+                        f"({1e3 * state.age[j]:.0f} ms)")
         if commanded_prev is not None and k > 2:
             err = np.abs(state.positions - commanded_prev)
             j = int(np.argmax(err))
@@ -218,10 +226,11 @@ class Streamer:
         rest_count, at_rest = 0, False
         hold_cycles = 0
         send_failures = 0
-        start = time.monotonic() + dt
+        deadline = time.monotonic() + dt
         k = 0
+        self._silent = np.zeros(len(cfg.joints), dtype=int)
+        self._stamps = None
         while True:
-            deadline = start + k * dt
             self._wait(deadline)
             now = time.monotonic()
             lateness = now - deadline
@@ -229,8 +238,12 @@ class Streamer:
             if lateness > s.late_factor * dt:
                 misses += 1
                 consecutive += 1
+                # A late cycle is not made up by a burst of setpoints (the drives would see the
+                # motion sped up): the schedule starts again from now, the motion is delayed.
+                deadline = now + dt
             else:
                 consecutive = 0
+                deadline += dt
             if self.hook is not None:
                 self.hook(k, self)
             state = self.arm.read_state()

@@ -7,13 +7,13 @@ wrong shape is a ConfigError naming the file and the key, never ignored.
 
 from __future__ import annotations
 
-import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pbd.errors import ConfigError
+from pbd.tomlconfig import load_toml, typed_table
 
 
 @dataclass(frozen=True)
@@ -173,42 +173,6 @@ def _matrix(value, where: str) -> np.ndarray:
     return m
 
 
-def _table(cls, data: dict, where: str, converters: dict | None = None):
-    names = {f.name: f for f in fields(cls)}
-    unknown = set(data) - set(names)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} "
-                          f"(known: {', '.join(names)})")
-    kwargs = {}
-    for key, value in data.items():
-        conv = (converters or {}).get(key)
-        default = getattr(cls(), key) if not conv else None
-        try:
-            if conv:
-                kwargs[key] = conv(value, f"{where}.{key}")
-            elif isinstance(default, tuple):
-                if not isinstance(value, list):
-                    raise TypeError
-                kwargs[key] = tuple(value)
-            elif isinstance(default, bool):
-                kwargs[key] = bool(value)
-            elif isinstance(default, int):
-                if isinstance(value, bool) or int(value) != value:
-                    raise TypeError
-                kwargs[key] = int(value)
-            elif isinstance(default, float):
-                if isinstance(value, bool) or not np.isfinite(float(value)):
-                    raise TypeError
-                kwargs[key] = float(value)
-            else:
-                if not isinstance(value, str):
-                    raise TypeError
-                kwargs[key] = value
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where}.{key}: wrong type or non-finite value {value!r}") from None
-    return cls(**kwargs)
-
-
 def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path = Path(".")) -> RobotConfig:
     known = {"robot", "gripper", "placement", "limits", "ik", "collision", "timing"}
     unknown = set(data) - known
@@ -216,14 +180,14 @@ def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path 
         raise ConfigError(f"{source}: unknown table(s) {', '.join(sorted(unknown))}")
     cfg = RobotConfig(
         source=source,
-        model=_table(ModelConfig, data.get("robot", {}), f"{source}: [robot]"),
-        gripper=_table(GripperConfig, data.get("gripper", {}), f"{source}: [gripper]"),
-        placement=_table(PlacementConfig, data.get("placement", {}), f"{source}: [placement]",
+        model=typed_table(ModelConfig, data.get("robot", {}), f"{source}: [robot]"),
+        gripper=typed_table(GripperConfig, data.get("gripper", {}), f"{source}: [gripper]"),
+        placement=typed_table(PlacementConfig, data.get("placement", {}), f"{source}: [placement]",
                          {"task_frame": _matrix, "grasp": _matrix}),
-        limits=_table(LimitsConfig, data.get("limits", {}), f"{source}: [limits]"),
-        ik=_table(IKConfig, data.get("ik", {}), f"{source}: [ik]"),
-        collision=_table(CollisionConfig, data.get("collision", {}), f"{source}: [collision]"),
-        timing=_table(TimingConfig, data.get("timing", {}), f"{source}: [timing]"),
+        limits=typed_table(LimitsConfig, data.get("limits", {}), f"{source}: [limits]"),
+        ik=typed_table(IKConfig, data.get("ik", {}), f"{source}: [ik]"),
+        collision=typed_table(CollisionConfig, data.get("collision", {}), f"{source}: [collision]"),
+        timing=typed_table(TimingConfig, data.get("timing", {}), f"{source}: [timing]"),
         base_dir=base_dir,
     )
     lim, t = cfg.limits, cfg.timing
@@ -248,13 +212,7 @@ def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path 
 def load_robot_config(path: str | Path) -> RobotConfig:
     """Read a robot TOML file (see config/robots/panda.toml)."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: robot config not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return robot_config_from_dict(data, str(path), path.resolve().parent)
+    return robot_config_from_dict(load_toml(path, "robot config"), str(path), path.resolve().parent)
 
 
 def default_robot_path() -> Path:
