@@ -136,6 +136,14 @@ class ArmDriver:
     def request_feedback(self) -> None:
         self._need().request_feedback()
 
+    def begin_compliant(self) -> None:
+        """Teaching mode: no stiffness, a person moves the arm; commands are refused meanwhile."""
+        self.enabled = False
+        self._need().begin_compliant()
+
+    def sample_compliant(self) -> None:
+        self._need().sample_compliant()
+
     def read_state(self) -> ArmState:
         proto = self._need()
         now = time.monotonic()

@@ -104,6 +104,14 @@ class DriveProtocol(ABC):
     def close(self) -> None:
         """Stop heartbeats and listeners; the bus itself belongs to the caller."""
 
+    @abstractmethod
+    def begin_compliant(self) -> None:
+        """Let a person move the joints by hand (no stiffness): for teaching."""
+
+    @abstractmethod
+    def sample_compliant(self) -> None:
+        """One teaching cycle: ask for positions without adding stiffness."""
+
     @classmethod
     @abstractmethod
     def cycle_frames(cls, config: DrivesConfig) -> list[tuple[int, bool]]:

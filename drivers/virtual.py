@@ -52,6 +52,11 @@ class VirtualDrives:
     def __getitem__(self, joint: str):
         return self._by_name[joint]
 
+    def move_joints(self, q) -> None:
+        """A person moves the arm (compliant drives): every joint to q [joint units]."""
+        for j, d, v in zip(self.config.joints, self.drives, q):
+            d.move_externally(j.to_motor(float(v)))
+
     def joint_positions(self) -> np.ndarray:
         """Every drive's actual position, in joint units."""
         return np.array([j.to_joint(d.dyn.position) for j, d in zip(self.config.joints, self.drives)])

@@ -32,6 +32,9 @@ EXAMPLES = {
                "  pbd execute traj.csv --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml --approach",
     "drives": "examples:\n  pbd drives status --drives config/drives/panda_mit.toml\n"
               "  pbd drives status --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml",
+    "teach": "examples:\n  pbd teach --from tracker export.csv --length-unit mm --angle-unit deg --out demos/ --name demo7\n"
+             "  pbd teach --from robot --drives my_arm.toml --bus socketcan --channel can0 --out demos/ --name demo8\n"
+             "  pbd teach --from robot --follow demos/demo1.csv --out taught/   # dry run: virtual drives moved along demo1",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -419,6 +422,74 @@ def cmd_drives(args) -> int:
     return 0 if not st.faults else 1
 
 
+# --- teach ----------------------------------------------------------------------------------------
+
+
+def cmd_teach(args) -> int:
+    from pbd.io.demo import read_demo, write_demo
+
+    task = _task(args.task)
+    out = Path(args.out)
+    if args.source == "tracker":
+        from pbd.teach.tracker import load_mapping, read_tracker_export
+
+        if not args.export:
+            raise InputError("--from tracker needs the export file: pbd teach --from tracker EXPORT.csv ...")
+        mapping = load_mapping(args.mapping, time_unit=args.time_unit, length_unit=args.length_unit,
+                               angle_unit=args.angle_unit)
+        demo = read_tracker_export(args.export, task, mapping, name=args.name)
+    else:
+        demo = _teach_from_robot(args, task)
+    csv_path, _ = write_demo(demo, out)
+    again = read_demo(csv_path, task)  # what was written passes the reader (pbd validate)
+    labelled = sum(bool(x) for x in (again.label or []))
+    _say(f"recorded {len(again)} samples over {again.t[-1]:.2f} s ({again.rate_hz:.0f} Hz, source {again.source}), "
+         f"{labelled} labelled -> {csv_path}")
+    return 0
+
+
+def _teach_from_robot(args, task):
+    import sys as _sys
+    from contextlib import nullcontext
+
+    from drivers.arm import ArmDriver
+    from drivers.bus import open_bus
+    from pbd.teach.robot import Annotator, Follower, QueueLines, record
+    from robot.config import load_default_robot, load_robot_config
+    from robot.kinematics import RobotModel
+
+    cfg = _drives_config(args)
+    robot = RobotModel(load_robot_config(args.robot) if args.robot else load_default_robot())
+    follower, lines = None, None
+    if args.follow:
+        if cfg.bus.interface != "virtual":
+            raise InputError("--follow moves virtual drives: it needs --bus virtual")
+        from drivers.virtual import VirtualDrives
+        from pbd.io.demo import read_demo
+
+        lines = QueueLines()
+        follower = Follower(read_demo(args.follow, task), robot, cfg.names, lines)
+        context = VirtualDrives(cfg, follower.start_positions())
+    else:
+        context = _virtual_drives(cfg, None) if cfg.bus.interface == "virtual" else nullcontext()
+        _say("teaching: move the arm by hand; type the new contact formation's label and Enter at each change, "
+             "q to finish")
+    with context as drives:
+        bus = open_bus(cfg.bus)
+        try:
+            with ArmDriver(cfg, bus) as arm:
+                annot = Annotator(lines if lines is not None else _sys.stdin)
+                if follower is not None:
+                    follower.start(drives)
+                rec = record(arm, robot, task, rate_hz=args.rate, annotator=annot, duration=args.duration,
+                             name=args.name or (Path(args.follow).stem + "_taught" if args.follow else "taught"))
+        finally:
+            bus.shutdown()
+    if rec.out_of_plane > 0.005:
+        _say(f"warning: the spindle left the task plane by {1e3 * rec.out_of_plane:.1f} mm")
+    return rec.demo
+
+
 # --- run -------------------------------------------------------------------------------------------
 
 
@@ -573,6 +644,27 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--bus", help="python-can interface (default from the drives config)")
     dr.add_argument("--channel", help="bus channel (default from the drives config)")
     dr.set_defaults(func=cmd_drives)
+
+    te = sub.add_parser("teach", help="record a demonstration: from a tracker export or from the robot",
+                        epilog=EXAMPLES["teach"], formatter_class=fmt)
+    te.add_argument("--from", dest="source", choices=["tracker", "robot"], required=True)
+    te.add_argument("export", nargs="?", help="the tracker's CSV export (--from tracker)")
+    te.add_argument("--out", required=True, help="directory for NAME.csv + NAME.json")
+    te.add_argument("--name", help="demonstration name (default: the export's stem, or 'taught')")
+    te.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    te.add_argument("--mapping", help="tracker: TOML with a [tracker] table (column names, units)")
+    te.add_argument("--time-unit", choices=["s", "ms", "us"], help="tracker: unit of the time column")
+    te.add_argument("--length-unit", choices=["m", "mm"], help="tracker: unit of the positions")
+    te.add_argument("--angle-unit", choices=["rad", "deg"], help="tracker: unit of the angle")
+    te.add_argument("--drives", help="robot: drives TOML (default: the embedded panda_cia402.toml)")
+    te.add_argument("--robot", help="robot: robot TOML (default: the embedded panda.toml)")
+    te.add_argument("--bus", help="robot: python-can interface (default from the drives config)")
+    te.add_argument("--channel", help="robot: bus channel")
+    te.add_argument("--rate", type=float, default=200.0, help="robot: joints read at this rate [Hz] (>= 100)")
+    te.add_argument("--duration", type=float, help="robot: stop after this many seconds")
+    te.add_argument("--follow", help="robot, virtual bus: move the virtual drives along this demonstration "
+                                     "(and type its labels), a dry run of teaching")
+    te.set_defaults(func=cmd_teach)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

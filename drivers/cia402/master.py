@@ -236,6 +236,14 @@ class CiA402Protocol(DriveProtocol):
     def quick_stop(self) -> None:
         self._write(CW_QUICK_STOP)
 
+    def begin_compliant(self) -> None:
+        # Power stage off (switch on disabled): no torque, the drive still reports its encoder.
+        # A real arm needs its brakes released and gravity compensated for this; see the README.
+        self._write(CW_DISABLE_VOLTAGE)
+
+    def sample_compliant(self) -> None:
+        self.network.sync.transmit()
+
     def disable(self) -> None:
         self._write(CW_DISABLE_VOLTAGE)
 

@@ -106,6 +106,15 @@ class MITProtocol(DriveProtocol):
         self._all(codec.DISABLE)
         self._last = None
 
+    def begin_compliant(self) -> None:
+        self._all(codec.ENABLE)
+        self.sample_compliant()
+
+    def sample_compliant(self) -> None:
+        # kp = kd = 0 and no torque: the motor is free; every command is answered with its state.
+        for j, f in zip(self.config.joints, self.feedback):
+            self.bus.send(self._frame(j.node_id, codec.pack_command(f.position, 0.0, 0.0, 0.0, 0.0, self.ranges)))
+
     def close(self) -> None:
         if self._notifier is not None:
             self._notifier.stop(0.2)

@@ -1,0 +1,1 @@
+"""Teaching: demonstrations recorded from a motion tracker's export or from the robot itself."""

@@ -1,0 +1,172 @@
+"""Kinesthetic teaching: the person moves the robot itself.
+
+The drives go compliant (MIT mode: kp = kd = 0 and no torque; CiA 402: power stage off), the
+joints are read at a fixed rate (>= 100 Hz), forward kinematics and the grasp's inverse give the
+spindle pose ``(y, z, theta)`` in the task frame, the gripper position gives ``delta``, and the
+operator marks contact-state changes by typing the new formation's label and Enter (an empty
+line keeps the previous label, ``q`` ends the recording). The result is a demonstration
+(pbd-demo/1, source "robot").
+
+For dry runs on virtual drives, ``Follower`` plays the part of the person: it moves the virtual
+joints along a demonstration's C-space path (through IK) and types its labels on time.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbd.errors import InputError
+from pbd.io.demo import Demonstration
+
+log = logging.getLogger(__name__)
+
+
+class Annotator:
+    """Operator annotations from a text stream (stdin): each line is a formation label that
+    applies from the moment it arrives; "q" (or the end of the stream) ends the recording."""
+
+    def __init__(self, stream, clock=time.monotonic):
+        self.events: list[tuple[float, str]] = []
+        self.finished = threading.Event()
+        self._clock = clock
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._read, args=(stream,), name="annotations", daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            text = line.strip()
+            if text == "q":
+                break
+            if text:
+                self.events.append((self._clock(), text))
+        self.finished.set()
+
+    def label_at(self, t: float) -> str:
+        label = ""
+        for when, text in self.events:
+            if when <= t:
+                label = text
+            else:
+                break
+        return label
+
+
+@dataclass
+class Recording:
+    demo: Demonstration
+    out_of_plane: float  # the largest distance of the spindle from the task plane [m]
+
+
+def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None = None,
+           duration: float | None = None, name: str = "taught", max_out_of_plane: float = 0.005) -> Recording:
+    """Record a demonstration from a connected ArmDriver whose joints are `robot`'s trajectory
+    joints (same names). Stops after `duration` [s] or when the annotator finishes."""
+    if rate_hz < 100.0:
+        raise InputError(f"teaching needs at least 100 Hz, got {rate_hz:g}")
+    idx = [arm.joints.index(j) for j in robot.joints]
+    period = 1.0 / rate_hz
+    arm.begin_compliant()
+    t0 = time.monotonic()
+    ts, Q, labels = [], [], []
+    k = 0
+    while True:
+        deadline = t0 + k * period
+        while (left := deadline - time.monotonic()) > 0:
+            time.sleep(min(left, 0.0005))
+        now = time.monotonic()
+        arm.sample_compliant()
+        st = arm.read_state()
+        if k > 2:
+            ts.append(now - t0)
+            Q.append(st.positions[idx])
+            labels.append(annotator.label_at(now) if annotator else "")
+        k += 1
+        if duration is not None and now - t0 >= duration:
+            break
+        if annotator is not None and annotator.finished.is_set():
+            break
+    if len(ts) < 2:
+        raise InputError("nothing recorded")
+    q, off = robot.cspace(np.array(Q))
+    worst = float(np.abs(off[:, 0]).max())
+    if worst > max_out_of_plane:
+        log.warning("the spindle left the task plane by %.1f mm while teaching", 1e3 * worst)
+    t = np.array(ts)
+    demo = Demonstration(name=name, t=t - t[0], q=q, wrench={}, label=labels if annotator else None, true_q=None,
+                         true_state=None, true_noise=None, rate_hz=rate_hz, source="robot",
+                         meta={"task": task.name, "robot": robot.config.model.name})
+    return Recording(demo, worst)
+
+
+class Follower:
+    """Moves virtual drives along a demonstration, as a person would, and types its labels.
+
+    demo: the demonstration to follow (its measured q); robot: the RobotModel (IK); names: the
+    drives' joint order; lines: where the labels are written (an object with put(str))."""
+
+    def __init__(self, demo: Demonstration, robot, names: list[str], lines=None, speed: float = 1.0):
+        from robot.retarget import solve_waypoints
+
+        self.demo, self.lines, self.speed = demo, lines, speed
+        self.drives = None
+        Q, _ = solve_waypoints(robot, demo.q)
+        self.columns = [robot.joints.index(n) for n in names]
+        self.Q = Q
+        self.done = threading.Event()
+        self._thread = None
+
+    def start_positions(self) -> np.ndarray:
+        return self.Q[0][self.columns]
+
+    def start(self, drives, delay: float = 0.1) -> None:
+        """Start moving `drives` (VirtualDrives) after `delay` [s]."""
+        self.drives = drives
+        self._thread = threading.Thread(target=self._run, args=(delay,), name="follower", daemon=True)
+        self._thread.start()
+
+    def _run(self, delay: float) -> None:
+        t = self.demo.t
+        labels = self.demo.label or [""] * len(t)
+        time.sleep(delay)
+        t0 = time.monotonic()
+        last = None
+        while True:
+            el = (time.monotonic() - t0) * self.speed
+            if el > t[-1]:
+                break
+            k = int(np.searchsorted(t, el, side="right") - 1)
+            f = (el - t[k]) / (t[k + 1] - t[k]) if k + 1 < len(t) else 0.0
+            q = self.Q[k] + f * (self.Q[min(k + 1, len(t) - 1)] - self.Q[k])
+            self.drives.move_joints(q[self.columns])
+            if self.lines is not None and labels[k] and labels[k] != last:
+                self.lines.put(labels[k] + "\n")
+                last = labels[k]
+            time.sleep(0.001)
+        self.drives.move_joints(self.Q[-1][self.columns])
+        if self.lines is not None:
+            self.lines.put("q\n")
+        self.done.set()
+
+
+class QueueLines:
+    """A line stream fed from a queue (the Follower's keypresses)."""
+
+    def __init__(self):
+        self.q: queue.Queue = queue.Queue()
+
+    def put(self, line: str) -> None:
+        self.q.put(line)
+
+    def __iter__(self):
+        while True:
+            line = self.q.get()
+            yield line
+            if line.strip() == "q":
+                return

@@ -1,0 +1,126 @@
+"""Teaching (issue 7): tracker exports with units checked, and kinesthetic teaching on the
+robot over the virtual bus, compared with the demonstration the virtual arm was moved along."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbd.cli import default_demos_dir, main
+from pbd.io.demo import read_demo
+from pbd.task.geometry import rotation
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _export(demo, task, path: Path, length=1e3, angle=180 / math.pi, time_scale=1e3, with_force=True):
+    q = demo.q
+    R = rotation(q[:, 2])
+    head = q[:, :2] + R @ task.head.origin - q[:, 3:4] * (R @ task.head.axis)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        cols = ["time", "body_y", "body_z", "body_theta", "head_y", "head_z", "label"]
+        if with_force:
+            cols.append("f_bottom_z")
+        w.writerow(cols)
+        for k in range(len(demo)):
+            row = [demo.t[k] * time_scale, q[k, 0] * length, q[k, 1] * length, q[k, 2] * angle,
+                   head[k, 0] * length, head[k, 1] * length, demo.label[k]]
+            if with_force:
+                row.append(demo.wrench["f_bottom_z"][k])
+            w.writerow(row)
+
+
+@pytest.fixture(scope="module")
+def demo1(task):
+    return read_demo(default_demos_dir() / "demo1.csv", task)
+
+
+def test_tracker_export_in_mm_deg_ms(tmp_path, task, demo1):
+    _export(demo1, task, tmp_path / "export.csv")
+    assert main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit", "mm",
+                 "--angle-unit", "deg", "--out", str(tmp_path / "demos"), "--name", "tracked"]) == 0
+    got = read_demo(tmp_path / "demos" / "tracked.csv", task)
+    assert got.source == "tracker" and got.rate_hz == pytest.approx(120.0)
+    assert np.allclose(got.q, demo1.q, atol=1e-9)
+    assert np.allclose(got.t, demo1.t - demo1.t[0], atol=1e-9)
+    assert got.label == demo1.label
+    assert np.allclose(got.wrench["f_bottom_z"], demo1.wrench["f_bottom_z"])
+    assert main(["validate", str(tmp_path / "demos")]) == 0
+
+
+@pytest.mark.parametrize("declared, match", [
+    (["--length-unit", "m", "--angle-unit", "deg"], r"column 'body_y': .* outside the task's range .*length unit m"),
+    (["--length-unit", "mm", "--angle-unit", "rad"], r"column 'body_theta': .* outside .*angle unit rad"),
+])
+def test_tracker_units_declared_wrongly(tmp_path, task, demo1, capsys, declared, match):
+    _export(demo1, task, tmp_path / "export.csv")
+    rc = main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", *declared,
+               "--out", str(tmp_path / "demos")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    import re
+
+    assert re.search(match, err[0]), err[0]
+    assert not (tmp_path / "demos").exists()
+
+
+def test_tracker_radians_declared_as_degrees(tmp_path, task, demo1, capsys):
+    """Small angles read as degrees stay inside the box; the head then lies beside the spindle."""
+    _export(demo1, task, tmp_path / "export.csv", angle=1.0)
+    rc = main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit", "mm",
+               "--angle-unit", "deg", "--out", str(tmp_path / "demos")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert "off the spindle axis" in err[0] and "angles really in deg" in err[0]
+
+
+def test_tracker_mapping_file_renames_columns(tmp_path, task, demo1):
+    _export(demo1, task, tmp_path / "export.csv", with_force=False)
+    text = (tmp_path / "export.csv").read_text().replace("body_theta", "rz", 1)
+    (tmp_path / "export.csv").write_text(text)
+    (tmp_path / "map.toml").write_text('[tracker]\nbody_theta = "rz"\ntime_unit = "ms"\nlength_unit = "mm"\n'
+                                       'angle_unit = "deg"\n')
+    assert main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--mapping", str(tmp_path / "map.toml"),
+                 "--out", str(tmp_path / "d")]) == 0
+    (tmp_path / "bad.toml").write_text('[tracker]\nangle_units = "deg"\n')
+    assert main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--mapping", str(tmp_path / "bad.toml"),
+                 "--out", str(tmp_path / "d")]) == 2
+
+
+def _nearest(points, path):
+    """Per point: distance in (y, z) [m], |theta| [rad] and |delta| [m] gaps to the nearest
+    point of the polyline `path` (metric y, z, 0.1 theta, delta), by projection on every segment."""
+    w = np.array([1.0, 1.0, 0.1, 1.0])
+    a, b = path[:-1] * w, path[1:] * w
+    p = points[:, None, :] * w
+    d = b - a
+    t = np.clip(((p - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-30), 0, 1)
+    near = a + t[..., None] * d
+    k = np.linalg.norm(p - near, axis=-1).argmin(axis=1)
+    best = near[np.arange(len(points)), k] / w
+    gap = np.abs(points - best)
+    return np.hypot(gap[:, 0], gap[:, 1]), gap[:, 2], gap[:, 3]
+
+
+@pytest.mark.slow
+def test_teaching_on_the_robot_reproduces_the_demonstration(tmp_path, task, demo1):
+    """Virtual CiA 402 drives moved along demo1 (through IK), read compliantly at 200 Hz."""
+    assert main(["teach", "--from", "robot", "--follow", str(default_demos_dir() / "demo1.csv"),
+                 "--drives", str(ROOT / "config" / "drives" / "panda_cia402.toml"), "--out", str(tmp_path)]) == 0
+    assert main(["validate", str(tmp_path)]) == 0
+    got = read_demo(tmp_path / "demo1_taught.csv", task)
+    assert got.source == "robot" and got.rate_hz >= 100
+    dpos, dang, ddelta = _nearest(got.q, demo1.q)
+    assert dpos.max() <= 0.5e-3 and math.degrees(dang.max()) <= 0.2 and ddelta.max() <= 0.5e-3
+    # It covers the whole demonstration, start to end.
+    assert np.linalg.norm(got.q[0, :2] - demo1.q[0, :2]) < 1e-3
+    assert np.linalg.norm(got.q[-1, :2] - demo1.q[-1, :2]) < 1e-3
+    # The operator's keypresses came in the demonstration's order.
+    seq = [lab for k, lab in enumerate(got.label) if lab and (k == 0 or got.label[k - 1] != lab)]
+    want = [lab for k, lab in enumerate(demo1.label) if lab and (k == 0 or demo1.label[k - 1] != lab)]
+    assert seq == want
