@@ -35,6 +35,8 @@ EXAMPLES = {
     "teach": "examples:\n  pbd teach --from tracker export.csv --length-unit mm --angle-unit deg --out demos/ --name demo7\n"
              "  pbd teach --from robot --drives my_arm.toml --bus socketcan --channel can0 --out demos/ --name demo8\n"
              "  pbd teach --from robot --follow demos/demo1.csv --out taught/   # dry run: virtual drives moved along demo1",
+    "preview": "examples:\n  pbd preview traj.csv --html preview.html   # a self-contained page, works offline\n"
+               "  pbd preview traj.csv                     # a live meshcat server: open the printed URL",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -490,6 +492,60 @@ def _teach_from_robot(args, task):
     return rec.demo
 
 
+# --- preview --------------------------------------------------------------------------------------
+
+
+def preview_trajectory(task, traj_path: Path, html: Path | None, plan_path: Path | None = None,
+                       robot_path: str | None = None):
+    """Build the meshcat scene for a trajectory; write the static page to html (if given).
+    Returns (visualizer, frames)."""
+    import meshcat
+
+    from pbd.io.trajectory import read_trajectory
+    from pbd.plan.planner import read_plan
+    from robot.config import load_default_robot, load_robot_config
+    from robot.kinematics import RobotModel
+    from robot.preview import DEMO_COLOR, DERIVED_COLOR, build_scene
+
+    traj = read_trajectory(traj_path)
+    source = robot_path or traj.meta.get("robot_config")
+    cfg = load_robot_config(source) if source and Path(source).is_file() else load_default_robot()
+    robot = RobotModel(cfg)
+    if traj.joints != robot.joints:
+        raise InputError(f"{traj_path}: joints {traj.joints} are not the robot's {robot.joints}")
+    paths = {}
+    plan_file = plan_path or (Path(traj.meta["source_plan"]) if traj.meta.get("source_plan") else None)
+    if plan_file is not None and Path(plan_file).is_file():
+        plan = read_plan(plan_file)
+        paths["derived"] = (plan["command"][:, :2], DERIVED_COLOR)
+        for i, seg in enumerate(plan.get("segments", [])):
+            pts = np.asarray(seg.get("demonstrated", []), dtype=float)
+            if pts.ndim == 2 and len(pts) > 1 and np.all(np.isfinite(pts)):
+                paths[f"demonstrated_{i}"] = (pts[:, :2], DEMO_COLOR)
+    vis = meshcat.Visualizer()
+    frames = build_scene(vis, robot, task, traj.positions, traj.rate_hz, paths)
+    if html is not None:
+        html.parent.mkdir(parents=True, exist_ok=True)
+        html.write_text(vis.static_html())
+    return vis, frames
+
+
+def cmd_preview(args) -> int:
+    task = _task(args.task)
+    html = Path(args.html) if args.html else None
+    vis, frames = preview_trajectory(task, Path(args.trajectory), html, Path(args.plan) if args.plan else None,
+                                     args.robot)
+    if html is not None:
+        _say(f"preview: {frames} animation frames -> {html} (self-contained, works offline)")
+        return 0
+    _say(f"preview: {frames} animation frames at {vis.url()} (Ctrl-C to stop the server)")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        return 0
+
+
 # --- run -------------------------------------------------------------------------------------------
 
 
@@ -556,8 +612,11 @@ def cmd_run(args) -> int:
     _say(f"7. execute (virtual CiA 402 drives, {drives.protocol.rate_hz:g} Hz): {sm['stop_reason']}, "
          f"{sm['cycles']} cycles, max following error {max(sm['max_following_error']):.4f} rad, jitter p99 "
          f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")
+    _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
+    _say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
     _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model {out / 'model.json'}, "
          f"plan {out / 'plan.json'}, trajectory {out / 'trajectory.csv'}, execution logs {out / 'execute'}/")
+    _say(f"preview page: {out / 'preview.html'}")
     ok = ok and sm["stop_reason"] == "completed"
     return 0 if ok and same else 1
 
@@ -665,6 +724,15 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("--follow", help="robot, virtual bus: move the virtual drives along this demonstration "
                                      "(and type its labels), a dry run of teaching")
     te.set_defaults(func=cmd_teach)
+
+    pv = sub.add_parser("preview", help="look before the motion: the robot, holder and spindle animated in meshcat",
+                        epilog=EXAMPLES["preview"], formatter_class=fmt)
+    pv.add_argument("trajectory", help="trajectory from pbd retarget (pbd-trajectory/1)")
+    pv.add_argument("--html", help="write a self-contained HTML page instead of serving")
+    pv.add_argument("--plan", help="plan whose demonstrated and derived paths are drawn (default: the trajectory's)")
+    pv.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    pv.add_argument("--robot", help="robot TOML (default: the trajectory's, else the embedded panda.toml)")
+    pv.set_defaults(func=cmd_preview)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

@@ -68,3 +68,13 @@ def panda():
     from robot.kinematics import RobotModel
 
     return RobotModel(load_robot_config(ROOT / "config" / "robots" / "panda.toml"))
+
+
+@pytest.fixture(scope="session")
+def default_trajectory_file(default_plan_file, tmp_path_factory) -> Path:
+    """The default plan retargeted onto the default robot (pbd retarget): trajectory.csv."""
+    from pbd.cli import main
+
+    out = tmp_path_factory.mktemp("default_trajectory") / "trajectory.csv"
+    assert main(["retarget", str(default_plan_file), "--out", str(out)]) == 0
+    return out

@@ -255,20 +255,13 @@ def test_drive_command_timeout_and_master_heartbeat_loss():
 # --- full trajectories ----------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def default_trajectory(default_plan_file, tmp_path_factory):
-    out = tmp_path_factory.mktemp("exec") / "traj.csv"
-    assert main(["retarget", str(default_plan_file), "--out", str(out)]) == 0
-    return out
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("family", FAMILIES)
-def test_default_trajectory_executes_and_the_log_decodes(family, default_trajectory, tmp_path):
+def test_default_trajectory_executes_and_the_log_decodes(family, default_trajectory_file, tmp_path):
     from pbd.io.trajectory import read_trajectory
 
     cfg = config(family)
-    traj = read_trajectory(default_trajectory)
+    traj = read_trajectory(default_trajectory_file)
     ex, cap, rest, final = run(cfg, _at(traj, cfg), log_dir=tmp_path / "log")
     res = ex.result
     assert res.stop_reason == "completed" and res.at_rest
