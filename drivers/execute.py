@@ -53,10 +53,10 @@ def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load:
     log_dir.mkdir(parents=True, exist_ok=True)
     with (log_dir / "joints.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["t", *(f"{n}.cmd" for n in names), *(f"{n}.meas" for n in names)])
+        w.writerow(["t", *(f"{n}.cmd" for n in names), *(f"{n}.meas" for n in names), "lateness_us"])
         t0 = res.t[0] if len(res.t) else 0.0
-        for t, c, m in zip(res.t, res.commanded, res.measured):
-            w.writerow([f"{t - t0:.6f}", *(f"{v:.9g}" for v in c), *(f"{v:.9g}" for v in m)])
+        for t, c, m, late in zip(res.t, res.commanded, res.measured, res.lateness):
+            w.writerow([f"{t - t0:.6f}", *(f"{v:.9g}" for v in c), *(f"{v:.9g}" for v in m), f"{1e6 * late:.1f}"])
     summary = res.summary()
     summary["bus_load"]["planned"] = planned_load
     summary["joints"] = names

@@ -37,6 +37,7 @@ EXAMPLES = {
              "  pbd teach --from robot --follow demos/demo1.csv --out taught/   # dry run: virtual drives moved along demo1",
     "preview": "examples:\n  pbd preview traj.csv --html preview.html   # a self-contained page, works offline\n"
                "  pbd preview traj.csv                     # a live meshcat server: open the printed URL",
+    "report": "example:\n  pbd report pbd-run/      # pbd-run/report/report.html and report.md",
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -522,7 +523,11 @@ def preview_trajectory(task, traj_path: Path, html: Path | None, plan_path: Path
             pts = np.asarray(seg.get("demonstrated", []), dtype=float)
             if pts.ndim == 2 and len(pts) > 1 and np.all(np.isfinite(pts)):
                 paths[f"demonstrated_{i}"] = (pts[:, :2], DEMO_COLOR)
-    vis = meshcat.Visualizer()
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):  # meshcat prints its URL itself
+        vis = meshcat.Visualizer()
     frames = build_scene(vis, robot, task, traj.positions, traj.rate_hz, paths)
     if html is not None:
         html.parent.mkdir(parents=True, exist_ok=True)
@@ -544,6 +549,17 @@ def cmd_preview(args) -> int:
             time.sleep(1.0)
     except KeyboardInterrupt:
         return 0
+
+
+# --- report ---------------------------------------------------------------------------------------
+
+
+def cmd_report(args) -> int:
+    from pbd.run_report import write_report
+
+    page, md = write_report(Path(args.run), _task(args.task), Path(args.out) if args.out else None)
+    _say(f"report: {page} (and {md})")
+    return 0
 
 
 # --- run -------------------------------------------------------------------------------------------
@@ -614,8 +630,13 @@ def cmd_run(args) -> int:
          f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")
     _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
     _say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
+    from pbd.run_report import write_report
+
+    page, md = write_report(out, task)
+    _say(f"9. report: {page} (and {md})")
     _say(f"done in {time.perf_counter() - t0:.1f} s; demonstrations in {out / 'demos'}/, model {out / 'model.json'}, "
          f"plan {out / 'plan.json'}, trajectory {out / 'trajectory.csv'}, execution logs {out / 'execute'}/")
+    _say(f"report: {page}")
     _say(f"preview page: {out / 'preview.html'}")
     ok = ok and sm["stop_reason"] == "completed"
     return 0 if ok and same else 1
@@ -733,6 +754,13 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--task", help="task TOML (default: the embedded reference task)")
     pv.add_argument("--robot", help="robot TOML (default: the trajectory's, else the embedded panda.toml)")
     pv.set_defaults(func=cmd_preview)
+
+    rp = sub.add_parser("report", help="one HTML page (and Markdown) over a run: tables and pictures",
+                        epilog=EXAMPLES["report"], formatter_class=fmt)
+    rp.add_argument("run", nargs="?", default="pbd-run", help="run directory (default ./pbd-run)")
+    rp.add_argument("--out", help="output directory (default RUN/report)")
+    rp.add_argument("--task", help="task TOML (default: the embedded reference task)")
+    rp.set_defaults(func=cmd_report)
 
     r = sub.add_parser("run", help="the whole chain on the embedded default", epilog=EXAMPLES["run"],
                        formatter_class=fmt)

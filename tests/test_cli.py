@@ -126,6 +126,17 @@ def test_run_on_the_embedded_default(tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     assert "identical to the embedded ones" in res.stdout
     assert len(list((tmp_path / "work" / "demos").glob("*.csv"))) == 6
+    work = tmp_path / "work"
+    last = res.stdout.strip().splitlines()[-2:]
+    assert last == [f"report: {work / 'report' / 'report.html'}", f"preview page: {work / 'preview.html'}"]
+    page = (work / "report" / "report.html").read_text()
+    assert page.count("<table>") >= 2 and page.count("data:image/png;base64,") == 4
+    md = (work / "report" / "report.md").read_text()
+    for name in ("segments", "configurations", "joints", "jitter"):
+        assert f"]({name}.png)" in md and (work / "report" / f"{name}.png").stat().st_size > 10_000
+    assert (work / "preview.html").stat().st_size > 100_000
+    summary = json.loads((work / "execute" / "summary.json").read_text())
+    assert summary["stop_reason"] == "completed"
 
 
 def test_simulate_second_geometry_writes_valid_files(tmp_path):
