@@ -9,7 +9,6 @@ bus load, stop reason).
 from __future__ import annotations
 
 import csv
-import gc
 import json
 import logging
 from contextlib import ExitStack
@@ -95,9 +94,9 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             n_approach = len(move)
             positions = np.vstack([move, positions])
             flags = np.concatenate([np.zeros(n_approach, dtype=bool), flags])
-        gc.collect()  # not while streaming (the streamer keeps the collector off)
-        arm.enable()
         streamer = Streamer(arm, config, hook=hook)
+        streamer.prepare()  # garbage collection, realtime scheduling, memory locking: not while enabled
+        arm.enable()
         if signals:
             with streamer.signal_handlers():
                 res = streamer.run(positions, flags)

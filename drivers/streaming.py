@@ -93,6 +93,18 @@ class StreamResult:
         }
 
 
+def _lock_memory() -> bool:
+    """mlockall(MCL_CURRENT | MCL_FUTURE): no page faults in the loop (Linux; needs the right)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.mlockall(1 | 2) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 class Streamer:
     """Streams joint positions (cycles, joints) [joint units] at the config's rate to an
     enabled ArmDriver. hook(k, streamer), if given, runs at the start of every cycle (tests use
@@ -107,6 +119,7 @@ class Streamer:
         self._bus = arm.bus
         self.errors_seen = 0
         self.lag = type(arm.protocol).feedback_lag_cycles if arm.protocol is not None else 1
+        self._policy = ""
 
     # -- stop requests ----------------------------------------------------------------------------
 
@@ -187,7 +200,9 @@ class Streamer:
         was_enabled, interval = gc.isenabled(), sys.getswitchinterval()
         gc.disable()
         sys.setswitchinterval(min(interval, 2e-4))
-        policy = self._realtime()
+        # prepare() (collection, realtime, memory lock) belongs before enable(): the drives time
+        # out while it runs; without it the loop runs with normal scheduling.
+        policy = self._policy or "normal (prepare() not called)"
         try:
             res = self._run(positions, contact)
             res.events.append(f"scheduling: {policy}")
@@ -195,9 +210,17 @@ class Streamer:
         finally:
             if policy.startswith("SCHED_FIFO"):
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            self._policy = ""
             sys.setswitchinterval(interval)
             if was_enabled:
                 gc.enable()
+
+    def prepare(self) -> str:
+        """Before the drives are enabled (it can take a while): collect garbage, and with
+        realtime_priority > 0 ask for SCHED_FIFO and lock the process's memory. Returns the policy."""
+        gc.collect()
+        self._policy = self._realtime()
+        return self._policy
 
     def _realtime(self) -> str:
         prio = self.config.stream.realtime_priority
@@ -208,7 +231,8 @@ class Streamer:
         except (AttributeError, PermissionError, OSError) as exc:
             log.warning("realtime priority %d refused (%s): streaming with normal scheduling", prio, exc)
             return f"normal (SCHED_FIFO {prio} refused: {exc})"
-        return f"SCHED_FIFO {prio}"
+        locked = _lock_memory()
+        return f"SCHED_FIFO {prio}" + (", memory locked" if locked else ", memory not locked")
 
     def _run(self, positions: np.ndarray, contact: np.ndarray | None) -> StreamResult:
         positions = np.asarray(positions, dtype=float)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import socket
 import subprocess
 import sys
@@ -51,6 +52,8 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=30.0)
     p.add_argument("--family", default="mit", choices=["mit", "cia402"])
     p.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority of the streaming thread (0: off)")
+    p.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
+                   help="give the streamer a core of its own (default on)")
     a = p.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from drivers.bus import BusConfig, cycle_load
@@ -75,7 +78,11 @@ def main() -> None:
     bridge = ("import gc, sys; gc.disable(); sys.setswitchinterval(2e-4); "
               "sys.argv = ['can_remote', '-i', 'virtual', '-c', 'bench', '-H', '127.0.0.1', '-p', '%d', '-v']; "
               "from can_remote.__main__ import main; main()" % port)
-    server = subprocess.Popen([sys.executable, "-c", bridge], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # With --pin, the bridge and the drives share the first core and the streamer has the last.
+    cores = sorted(os.sched_getaffinity(0))
+    pin = (lambda: os.sched_setaffinity(0, set(cores[:-1]))) if a.pin and len(cores) > 1 else None
+    server = subprocess.Popen([sys.executable, "-c", bridge], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              preexec_fn=pin)
     drives = None
     try:
         time.sleep(1.0)
@@ -90,7 +97,10 @@ def main() -> None:
         q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785, 0.02])
         drives = subprocess.Popen([sys.executable, "-m", "drivers.virtual", "--drives", str(src), "--interface", "remote",
                                    "--channel", url, *(["--fd"] if fd else []),
-                                   "--positions", ",".join(map(str, q0))], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                                   "--positions", ",".join(map(str, q0))], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                                  preexec_fn=pin)
+        if pin is not None:
+            os.sched_setaffinity(0, {cores[-1]})
         assert drives.stdout.readline().strip() == "ready"
         traj = motion(cfg.names, 500.0, a.seconds, q0)
         t0 = time.perf_counter()
