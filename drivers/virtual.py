@@ -148,7 +148,8 @@ def main(argv=None) -> int:
     gc.disable()
     sys.setswitchinterval(2e-4)
     with VirtualDrives(cfg, q):
-        print("ready", flush=True)
+        sys.stdout.write("ready\n")  # the parent process waits for this line
+        sys.stdout.flush()
         try:
             while True:
                 time.sleep(1.0)

@@ -38,11 +38,16 @@ Q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785, 0.02])
 
 
 def config(family: str, **stream):
+    """The shipped drives config on a fresh virtual channel.
+
+    The virtual drives share this interpreter with the streamer, so a stall of the process
+    (tens of milliseconds, now and then on a loaded machine) can look like a silent drive. Tests
+    of other behaviours therefore watch feedback over 25 cycles; the tests of missing feedback
+    itself keep the shipped 3 (pass feedback_timeout_cycles=3)."""
     cfg = load_drives_config(ROOT / "config" / "drives" / f"panda_{family}.toml")
     cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"))
-    if stream:
-        cfg = replace(cfg, stream=replace(cfg.stream, **stream))
-    return cfg
+    stream = {"feedback_timeout_cycles": 25, **stream}
+    return replace(cfg, stream=replace(cfg.stream, **stream))
 
 
 def motion(cfg, seconds: float = 1.6, amplitude: float = 0.3) -> JointTrajectory:
@@ -369,7 +374,7 @@ def at(cycle, action):
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_drive_stops_replying(family):
-    cfg = config(family)
+    cfg = config(family, feedback_timeout_cycles=3)
     vd_holder = {}
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint3"].inject(silent=True), vd_holder)
     assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint3")
@@ -427,7 +432,7 @@ def test_path_tolerance_watchdog():
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_delayed_replies(family):
-    cfg = config(family)
+    cfg = config(family, feedback_timeout_cycles=3)
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint6"].inject(delay=0.03), {})
     assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint6")
 
@@ -435,7 +440,7 @@ def test_delayed_replies(family):
 @pytest.mark.parametrize("family", FAMILIES)
 def test_dropped_frames(family):
     """One lost reply is tolerated; losing them for more than three cycles is not."""
-    cfg = config(family)
+    cfg = config(family, feedback_timeout_cycles=3)
 
     def brief(k, s, vd):
         if k == 100:
