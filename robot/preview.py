@@ -103,6 +103,6 @@ def build_scene(vis, robot, task, positions: np.ndarray, rate_hz: float, paths: 
     cam = np.eye(4)
     cam[:3, 3] = target
     vis["/Cameras/default"].set_transform(cam)
-    eye = np.array([0.5, -1.6, 0.5])
+    eye = np.array([0.7, -2.3, 0.7])
     vis["/Cameras/default/rotated/<object>"].set_property("position", [eye[0], eye[2], -eye[1]])
     return len(frames)
