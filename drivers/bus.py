@@ -22,7 +22,10 @@ from dataclasses import dataclass
 
 import can
 
+from drivers.errors import BusOpenError
+
 log = logging.getLogger(__name__)
+
 
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
@@ -47,7 +50,11 @@ def open_bus(cfg: BusConfig, **extra) -> can.BusABC:
     if cfg.fd:
         kwargs.update(fd=True, data_bitrate=cfg.data_bitrate)
     kwargs.update(extra)
-    return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
+    try:
+        return can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        hint = " (this kernel has no SocketCAN)" if cfg.interface == "socketcan" and getattr(exc, "errno", None) == 97 else ""
+        raise BusOpenError(f"cannot open the {cfg.interface} bus '{cfg.channel}'{hint}: {exc}") from None
 
 
 def fd_length(n: int) -> int:

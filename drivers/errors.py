@@ -9,6 +9,10 @@ class DriverError(PbdError):
     """Something at the drives or on the bus stopped the motion."""
 
 
+class BusOpenError(DriverError):
+    """The CAN interface could not be opened (no such interface or device, link down, no permission)."""
+
+
 class NotConnectedError(DriverError):
     """An arm or drive was used before connect() (or after close())."""
 

@@ -579,3 +579,11 @@ def test_embedded_drive_configs_are_the_repository_ones():
 
     for family in FAMILIES:
         assert default_drives_path(family).read_text() == (ROOT / "config" / "drives" / f"panda_{family}.toml").read_text()
+
+
+def test_a_bus_that_cannot_open_is_one_line(capsys):
+    """socketcan on a channel that does not exist (here the kernel has no SocketCAN at all)."""
+    rc = main(["drives", "status", "--bus", "socketcan", "--channel", "pbd-none0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1
+    assert "cannot open the socketcan bus 'pbd-none0'" in err[0]
