@@ -71,11 +71,10 @@ def check_trajectory(t: np.ndarray, positions: np.ndarray, config: DrivesConfig)
         k = int(np.flatnonzero(dt <= 0)[0]) + 1
         raise PreflightError("non-increasing time", sample=k, value=float(t[k]), limit=float(t[k - 1]))
     lo, hi = config.limits("lower"), config.limits("upper")
-    for arr, bound, what in ((positions, lo, "below the lower position limit"),):
-        b = np.argwhere(arr < bound - 1e-12)
-        if len(b):
-            k, j = b[0]
-            raise PreflightError(what, names[j], int(k), float(arr[k, j]), float(bound[j]))
+    b = np.argwhere(positions < lo - 1e-12)
+    if len(b):
+        k, j = b[0]
+        raise PreflightError("below the lower position limit", names[j], int(k), float(positions[k, j]), float(lo[j]))
     b = np.argwhere(positions > hi + 1e-12)
     if len(b):
         k, j = b[0]

@@ -412,7 +412,7 @@ def cmd_drives(args) -> int:
                 arm.request_feedback()
                 time.sleep(0.05)
                 st = arm.read_state()
-                status = [getattr(f, "status", "") for f in arm.protocol.feedback]
+                status = [f.status for f in arm.protocol.feedback]
         finally:
             bus.shutdown()
     _say(f"{cfg.protocol.family} drives on {cfg.bus.interface}:{cfg.bus.channel}")
@@ -453,7 +453,6 @@ def cmd_teach(args) -> int:
 
 def _teach_from_robot(args, task):
     import sys as _sys
-    from contextlib import nullcontext
 
     from drivers.arm import ArmDriver
     from drivers.bus import open_bus
@@ -474,7 +473,7 @@ def _teach_from_robot(args, task):
         follower = Follower(read_demo(args.follow, task), robot, cfg.names, lines)
         context = VirtualDrives(cfg, follower.start_positions())
     else:
-        context = _virtual_drives(cfg, None) if cfg.bus.interface == "virtual" else nullcontext()
+        context = _virtual_drives(cfg, None)
         _say("teaching: move the arm by hand; type the new contact formation's label and Enter at each change, "
              "q to finish")
     with context as drives:

@@ -85,11 +85,10 @@ def _accel_bounds(qs: np.ndarray, qss: np.ndarray, amax: np.ndarray):
 
 
 def max_velocity_curve(qs, qss, qsss, limits: JointLimits, accel_margin: float, sdot_cap: np.ndarray,
-                       jerk_share: float = 0.3, speed_margin: float = 1.0) -> np.ndarray:
+                       jerk_share: float = 0.3) -> np.ndarray:
     """The largest x = sdot^2 at each grid point that any feasible motion may have (N,), with
-    the acceleration limits scaled by accel_margin and the speed limits by speed_margin."""
-    v, a, j = limits.velocity * speed_margin, limits.acceleration * accel_margin, limits.jerk
-    sdot_cap = sdot_cap * speed_margin
+    the acceleration limits scaled by accel_margin."""
+    v, a, j = limits.velocity, limits.acceleration * accel_margin, limits.jerk
     with np.errstate(divide="ignore"):
         x_vel = np.min((v / np.abs(qs)) ** 2, axis=1)
         x_jerk = np.min((jerk_share * j / np.abs(qsss)) ** (2.0 / 3.0), axis=1)

@@ -84,7 +84,6 @@ class CiA402Protocol(DriveProtocol):
         self._last_emcy: dict[int, int] = {}
         self._heartbeat_seen = [0.0] * len(config.joints)
         self._heartbeat_task = None
-        self._lock = threading.Lock()
         self._prev_pos: list[tuple[float, float] | None] = [None] * len(config.joints)
 
     # -- set-up ------------------------------------------------------------------------------------
@@ -201,11 +200,11 @@ class CiA402Protocol(DriveProtocol):
     def _wait_state(self, want: str, timeout: float) -> None:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
-            if all(getattr(f, "status", None) == want for f in self.feedback):
+            if all(f.status == want for f in self.feedback):
                 return
             self.network.sync.transmit()
             time.sleep(0.005)
-        bad = [self.config.joints[i].name for i, f in enumerate(self.feedback) if getattr(f, "status", None) != want]
+        bad = [self.config.joints[i].name for i, f in enumerate(self.feedback) if f.status != want]
         raise DriverError(f"drives did not reach {want}: {', '.join(bad)}")
 
     def enable(self, positions: np.ndarray) -> None:

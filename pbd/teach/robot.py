@@ -35,7 +35,6 @@ class Annotator:
         self.events: list[tuple[float, str]] = []
         self.finished = threading.Event()
         self._clock = clock
-        self._queue: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._read, args=(stream,), name="annotations", daemon=True)
         self._thread.start()
 
