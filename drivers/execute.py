@@ -22,7 +22,7 @@ from drivers.arm import ArmDriver
 from drivers.bus import InstrumentedBus, open_bus
 from drivers.config import DrivesConfig
 from drivers.preflight import approach, check_bus_load, check_start, check_trajectory, joint_columns, resample
-from drivers.streaming import Streamer, StreamResult
+from drivers.streaming import Streamer, StreamResult, prepare_process
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +73,11 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
     if contact is not None:
         flags = np.asarray(contact, dtype=bool)
     with ExitStack() as stack:
-        raw = bus if bus is not None else stack.enter_context(_closing(open_bus(config.bus)))
+        if bus is None:
+            raw = open_bus(config.bus)
+            stack.callback(raw.shutdown)
+        else:
+            raw = bus
         listeners = list(listeners)
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
@@ -82,6 +86,7 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             listeners.append(writer)
         ibus = InstrumentedBus(raw, config.bus, listeners)
         stack.callback(ibus.shutdown)
+        policy = prepare_process(config)  # before any drive is connected: it can stall the process
         arm = stack.enter_context(ArmDriver(config, ibus))
         state = arm.read_state()
         n_approach = 0
@@ -94,8 +99,7 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             n_approach = len(move)
             positions = np.vstack([move, positions])
             flags = np.concatenate([np.zeros(n_approach, dtype=bool), flags])
-        streamer = Streamer(arm, config, hook=hook)
-        streamer.prepare()  # garbage collection, realtime scheduling, memory locking: not while enabled
+        streamer = Streamer(arm, config, hook=hook, policy=policy)
         arm.enable()
         if signals:
             with streamer.signal_handlers():
@@ -107,13 +111,3 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             write_logs(log_dir, res, config.names, planned_load)
     return Execution(res, positions, n_approach, log_dir)
 
-
-class _closing:
-    def __init__(self, bus):
-        self.bus = bus
-
-    def __enter__(self):
-        return self.bus
-
-    def __exit__(self, *exc):
-        self.bus.shutdown()

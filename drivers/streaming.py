@@ -105,12 +105,30 @@ def _lock_memory() -> bool:
         return False
 
 
+def prepare_process(config: DrivesConfig) -> str:
+    """What streaming needs of the process, done before connecting to the drives (it can stall
+    every thread for tens of milliseconds, which drives and heartbeat watchdogs would notice):
+    collect garbage, and with realtime_priority > 0 ask for SCHED_FIFO and lock the process's
+    memory. Returns the scheduling policy in words."""
+    gc.collect()
+    prio = config.stream.realtime_priority
+    if prio <= 0:
+        return "normal (realtime_priority = 0)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (AttributeError, PermissionError, OSError) as exc:
+        log.warning("realtime priority %d refused (%s): streaming with normal scheduling", prio, exc)
+        return f"normal (SCHED_FIFO {prio} refused: {exc})"
+    locked = _lock_memory()
+    return f"SCHED_FIFO {prio}" + (", memory locked" if locked else ", memory not locked")
+
+
 class Streamer:
     """Streams joint positions (cycles, joints) [joint units] at the config's rate to an
     enabled ArmDriver. hook(k, streamer), if given, runs at the start of every cycle (tests use
     it to inject faults at a chosen cycle)."""
 
-    def __init__(self, arm: ArmDriver, config: DrivesConfig, hook=None, bus_state=None):
+    def __init__(self, arm: ArmDriver, config: DrivesConfig, hook=None, policy: str = ""):
         self.arm, self.config = arm, config
         self.period = 1.0 / config.protocol.rate_hz
         self.hook = hook
@@ -119,7 +137,7 @@ class Streamer:
         self._bus = arm.bus
         self.errors_seen = 0
         self.lag = type(arm.protocol).feedback_lag_cycles if arm.protocol is not None else 1
-        self._policy = ""
+        self._policy = policy  # from prepare_process(), if the caller ran it
 
     # -- stop requests ----------------------------------------------------------------------------
 
@@ -200,9 +218,9 @@ class Streamer:
         was_enabled, interval = gc.isenabled(), sys.getswitchinterval()
         gc.disable()
         sys.setswitchinterval(min(interval, 2e-4))
-        # prepare() (collection, realtime, memory lock) belongs before enable(): the drives time
-        # out while it runs; without it the loop runs with normal scheduling.
-        policy = self._policy or "normal (prepare() not called)"
+        # prepare_process() (collection, realtime, memory lock) belongs before connecting: the
+        # drives' watchdogs notice while it runs; without it the loop runs with normal scheduling.
+        policy = self._policy or "normal (prepare_process() not called)"
         try:
             res = self._run(positions, contact)
             res.events.append(f"scheduling: {policy}")
@@ -210,29 +228,10 @@ class Streamer:
         finally:
             if policy.startswith("SCHED_FIFO"):
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            self._policy = ""
+            self._policy = ""  # the scheduling is undone: a next run needs prepare_process() again
             sys.setswitchinterval(interval)
             if was_enabled:
                 gc.enable()
-
-    def prepare(self) -> str:
-        """Before the drives are enabled (it can take a while): collect garbage, and with
-        realtime_priority > 0 ask for SCHED_FIFO and lock the process's memory. Returns the policy."""
-        gc.collect()
-        self._policy = self._realtime()
-        return self._policy
-
-    def _realtime(self) -> str:
-        prio = self.config.stream.realtime_priority
-        if prio <= 0:
-            return "normal (realtime_priority = 0)"
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (AttributeError, PermissionError, OSError) as exc:
-            log.warning("realtime priority %d refused (%s): streaming with normal scheduling", prio, exc)
-            return f"normal (SCHED_FIFO {prio} refused: {exc})"
-        locked = _lock_memory()
-        return f"SCHED_FIFO {prio}" + (", memory locked" if locked else ", memory not locked")
 
     def _run(self, positions: np.ndarray, contact: np.ndarray | None) -> StreamResult:
         positions = np.asarray(positions, dtype=float)
@@ -246,6 +245,12 @@ class Streamer:
         quick = False
         misses = consecutive = 0
         history = [positions[0]] * 4  # the last commanded setpoints, newest last
+
+        def ramp_from_history() -> StopRamp:
+            """A controlled stop from the last commanded position, velocity and acceleration."""
+            v = (history[-1] - history[-2]) / dt
+            a = (history[-1] - 2 * history[-2] + history[-3]) / dt ** 2
+            return StopRamp(history[-1], v, a, acc, jerk, dt)
         sent_at = None
         rest_count, at_rest = 0, False
         hold_cycles = 0
@@ -281,9 +286,7 @@ class Streamer:
                     why = f"protective stop: {consecutive} deadline misses in a row"
                 if why is not None:
                     reason, fault_cycle = why, k
-                    v = (history[-1] - history[-2]) / dt
-                    a = (history[-1] - 2 * history[-2] + history[-3]) / dt ** 2
-                    ramp = StopRamp(history[-1], v, a, acc, jerk, dt)
+                    ramp = ramp_from_history()
                     log.warning("stopping at cycle %d: %s", k, why)
             elif not quick:
                 with self._lock:
@@ -315,9 +318,7 @@ class Streamer:
                     sent_at = None
                     if reason is None:
                         reason, fault_cycle = f"send failure: {exc}", k
-                        v = (history[-1] - history[-2]) / dt
-                        a = (history[-1] - 2 * history[-2] + history[-3]) / dt ** 2
-                        ramp = StopRamp(history[-1], v, a, acc, jerk, dt)
+                        ramp = ramp_from_history()
                 history = history[1:] + [np.asarray(setpoint, dtype=float)]
             t_rec.append(now)
             sent_rec.append(sent)
