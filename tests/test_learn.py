@@ -17,14 +17,15 @@ from hypothesis import strategies as st
 from pbd.cli import default_demos_dir
 from pbd.errors import InputError
 from pbd.io.demo import read_demo
-from pbd.learn.autolabel import auto_labels, calibrate, move_support
+from pbd.learn.autolabel import auto_label_set, calibrate, move_support
 from pbd.learn.datasets import SurfaceData, build_datasets
 from pbd.learn.evaluation import parameter_errors
+from pbd.learn.evidence import Evidence, estimate_friction
 from pbd.learn.model import model_dict, read_model, write_model
 from pbd.learn.pipeline import learn
 from pbd.learn.regression import FitSettings, SurfaceModel, fit_surface
-from pbd.learn.segmentation import align_states, boundary_errors, labelling_accuracy, refine_labels
-from pbd.task.contacts import ContactCatalogue, parse_contact
+from pbd.learn.segmentation import align_states, boundary_errors, labelling_accuracy
+from pbd.task.contacts import ContactCatalogue, parse_contact, parse_formation
 
 
 @pytest.fixture(scope="module")
@@ -144,12 +145,38 @@ def test_rmse_near_sensor_noise(learned):
             assert f.rmse <= 1.5 * 5e-4, (k, f.rmse)
 
 
-def test_refined_labels_beat_operator_labels(task, demos):
-    errs = np.concatenate([boundary_errors(refine_labels(d, task), d.true_state) for d in demos])
+def test_refined_labels_beat_operator_labels(demos, learned):
+    errs = np.concatenate([boundary_errors(learned.labels[d.name], d.true_state) for d in demos])
     raw = np.concatenate([boundary_errors(d.label, d.true_state) for d in demos])
-    assert np.mean(errs <= 2) >= 0.85 and np.mean(raw <= 2) < 0.3
-    acc = np.mean([labelling_accuracy(refine_labels(d, task), d.true_state) for d in demos])
+    assert np.mean(errs <= 2) >= 0.9 and np.mean(raw <= 2) < 0.3
+    acc = np.mean([labelling_accuracy(learned.labels[d.name], d.true_state) for d in demos])
     assert acc >= 0.95
+
+
+def _with_friction(task, demo, mu):
+    """The demonstration with Coulomb friction at the bottom support: wherever a single
+    contact touches it (by the truth), a tangential force of mu times the normal force."""
+    ev = Evidence(task, demo)
+    fy, fz = demo.wrench["f_bottom_y"].copy(), demo.wrench["f_bottom_z"].copy()
+    for k, state in enumerate(demo.true_state):
+        mine = [c for c in parse_formation(state, task) if c.support == "bottom"] if state else []
+        if len(mine) == 1:
+            n, _ = ev.normal_and_point(mine[0], np.array([k]))
+            fn = fy[k] * n[0, 0] + fz[k] * n[0, 1]
+            sign = 1.0 if k % 200 < 100 else -1.0  # sliding one way, then the other
+            fy[k] += sign * mu * fn * -n[0, 1]
+            fz[k] += sign * mu * fn * n[0, 0]
+    return replace(demo, wrench={**demo.wrench, "f_bottom_y": fy, "f_bottom_z": fz})
+
+
+def test_friction_estimated_from_single_contacts(task, demos):
+    """Frictionless recordings (our simulator) give about zero; recordings with friction
+    give its coefficient, from the coarse operator labels."""
+    labels = {d.name: list(d.label) for d in demos}
+    assert estimate_friction(task, demos, labels, guard=0.35) < 0.01
+    rough = [_with_friction(task, d, 0.3) for d in demos]
+    assert estimate_friction(task, rough, labels, guard=0.35) == pytest.approx(0.3, abs=0.03)
+    assert estimate_friction(task, demos[:1], {"demo1": [""] * len(demos[0].q)}) is None
 
 
 def test_learning_never_reads_truth(task, demos):
@@ -187,9 +214,8 @@ def test_calibration_recovers_a_wrongly_mounted_holder(task, demos):
 
 
 def test_auto_labels_without_operator(task, demos):
-    cal = calibrate(task, demos)
-    acc = np.mean(np.concatenate([np.array(auto_labels(d, task, calibrated=cal)) == np.array(d.true_state)
-                                  for d in demos]))
+    labels, _ = auto_label_set(demos, task)
+    acc = np.mean(np.concatenate([np.array(labels[d.name]) == np.array(d.true_state) for d in demos]))
     assert acc >= 0.9
 
 

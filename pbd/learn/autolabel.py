@@ -14,6 +14,7 @@ slightly wrong). Never reads ``true_*``.
    penalty per contact.
    A flat edge resting on a face has both its vertices touching however the load is shared
    (the force cannot tell): the second vertex is added when it is within ``flat`` of the face.
+   The friction of the cones is learnt from a first labelling pass (:func:`auto_label_set`).
 3. **Smooth**: states shorter than a few samples are merged into their neighbour (flicker).
 """
 
@@ -21,13 +22,14 @@ from __future__ import annotations
 
 import itertools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares, nnls
 
 from pbd.io.demo import Demonstration
-from pbd.learn.evidence import Evidence, EvidenceSettings
+from pbd.learn.evidence import Evidence, EvidenceSettings, estimate_friction
 from pbd.task.clearance import polygon_pair
 from pbd.task.contacts import ContactCatalogue, formation_label
 from pbd.task.geometry import PARTS, Polygon, TaskGeometry, rotation
@@ -49,7 +51,7 @@ class AutoLabelSettings:
     flat: float = 0.9e-3
     min_run: int = 6
     calibration_samples: int = 400
-    evidence: EvidenceSettings = EvidenceSettings(friction=0.0)
+    evidence: EvidenceSettings = EvidenceSettings()
 
 
 def move_support(task: TaskGeometry, name: str, shift: np.ndarray, angle: float) -> TaskGeometry:
@@ -188,9 +190,22 @@ def auto_labels(demo: Demonstration, task: TaskGeometry, settings: AutoLabelSett
     return _smooth([formation_label(c) for c in chosen], cfg.min_run)
 
 
-def auto_label_set(demos: list[Demonstration], task: TaskGeometry,
-                   settings: AutoLabelSettings | None = None) -> tuple[dict[str, list[str]], TaskGeometry]:
-    """Calibrate once on all demonstrations, then label each; returns (labels, calibrated task)."""
+def auto_label_set(demos: list[Demonstration], task: TaskGeometry, settings: AutoLabelSettings | None = None,
+                   progress: Callable[[str], None] | None = None) -> tuple[dict[str, list[str]], TaskGeometry]:
+    """Calibrate once on all demonstrations, then label each; returns (labels, calibrated task).
+
+    Friction is learnt on the way: a first pass labels with the settings' friction, the
+    single-contact stretches of that pass show how much tangential force the contacts
+    carry (:func:`pbd.learn.evidence.estimate_friction`), and a second pass labels with it.
+    """
     cfg = settings or AutoLabelSettings()
     geo = calibrate(task, demos, cfg)
-    return {d.name: auto_labels(d, task, cfg, calibrated=geo) for d in demos}, geo
+    labels = {d.name: auto_labels(d, task, cfg, calibrated=geo) for d in demos}
+    mu = estimate_friction(geo, demos, labels, guard=cfg.min_run / max(min(d.rate_hz for d in demos), 1e-9))
+    if mu is not None and mu != cfg.evidence.friction:
+        cfg = replace(cfg, evidence=replace(cfg.evidence, friction=mu))
+        labels = {d.name: auto_labels(d, task, cfg, calibrated=geo) for d in demos}
+    if progress:
+        for d in demos:
+            progress(f"segmented {d.name}")
+    return labels, geo

@@ -14,6 +14,7 @@ The cost is a sum of squared residuals in noise units; lower is better.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -24,10 +25,14 @@ from pbd.io.demo import Demonstration
 from pbd.task.contacts import parse_formation
 from pbd.task.geometry import TaskGeometry
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class EvidenceSettings:
-    """friction: friction coefficient bounding tangential forces; min_force [N]: least normal
+    """friction: friction coefficient bounding tangential forces (estimate it from the
+    recordings with :func:`estimate_friction`; the default is a guess for when they cannot
+    tell); min_force [N]: least normal
     force of a contact that is part of a formation; geometry_sigma [m]: how far
     a touching contact's nominal phi may be from zero; moment_arm [m]: length that turns a
     moment into a force when comparing channels; geometry_cap: largest geometric cost per
@@ -68,8 +73,9 @@ class Evidence:
     def has_force(self) -> bool:
         return bool(self.wrench)
 
-    def _unit_wrenches(self, contact, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Friction-cone edge wrenches on the support, (len(k), 2, 3): [f_y, f_z, m_x]."""
+    def normal_and_point(self, contact, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Direction of the force the contact exerts on its support, (len(k), 2), and the
+        contact point in the task plane [m], (len(k), 2), at samples k (nominal geometry)."""
         task = self.task
         sup = task.support(contact.support)
         q = self.q[k]
@@ -82,6 +88,12 @@ class Evidence:
             c, s_ = np.cos(q[:, 2]), np.sin(q[:, 2])
             n = np.column_stack([c * m[0] - s_ * m[1], s_ * m[0] + c * m[1]])
             x = np.broadcast_to(sup.polygon.vertices[contact.vertex], (len(k), 2))
+        return n, x
+
+    def _unit_wrenches(self, contact, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Friction-cone edge wrenches on the support, (len(k), 2, 3): [f_y, f_z, m_x]."""
+        sup = self.task.support(contact.support)
+        n, x = self.normal_and_point(contact, k)
         t = np.column_stack([-n[:, 1], n[:, 0]])
         arm = x - sup.sensor_origin
         edges = []
@@ -135,3 +147,55 @@ class Evidence:
     def cost(self, state: str, start: int, stop: int) -> np.ndarray:
         """Cost of ``state`` for samples [start, stop) (cached by block)."""
         return self._cost(state, int(start), int(stop))
+
+
+def estimate_friction(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[str]],
+                      guard: float = 0.0, quantile: float = 0.9, min_load: float = 10.0,
+                      min_samples: int = 50) -> float | None:
+    """Friction coefficient shown by the recordings, or None where they cannot tell.
+
+    Uses the samples where a support touches the spindle with a single contact (by
+    ``labels``, at least ``guard`` [s] from any change of label, so that coarse
+    labels do not mix states) and is loaded by at least ``min_load`` noise units along the
+    contact normal: the ratio of tangential to normal force there is what friction
+    carried. Its ``quantile`` (sticking contacts carry less than the limit, sliding ones the
+    limit itself) is the estimate. Tangential force within twice the sensor's noise level is
+    not counted, so frictionless contacts give about zero rather than the noise's ratio.
+    """
+    ratios = []
+    for d in demos:
+        lab = labels.get(d.name)
+        if lab is None:
+            continue
+        ev = Evidence(task, d)
+        n, g = len(lab), int(round(guard * d.rate_hz))
+        change = np.flatnonzero([lab[k] != lab[k - 1] for k in range(1, n)]) + 1
+        near_change = np.zeros(n, dtype=bool)
+        for c in change:
+            near_change[max(0, c - g):c + g] = True
+        by_state: dict[str, list[int]] = {}
+        for k in np.flatnonzero(~near_change):
+            if lab[k]:
+                by_state.setdefault(lab[k], []).append(k)
+        for state, ks in by_state.items():
+            k = np.asarray(ks)
+            contacts = parse_formation(state, task)
+            for s in ev.wrench:
+                mine = [c for c in contacts if c.support == s]
+                if len(mine) != 1:
+                    continue
+                nrm, _ = ev.normal_and_point(mine[0], k)
+                f = ev.wrench[s][k, :2]
+                fn = np.sum(f * nrm, axis=1)
+                ft = np.abs(nrm[:, 0] * f[:, 1] - nrm[:, 1] * f[:, 0])
+                sigma = float(np.max(ev.scale[s][:2]))
+                ok = fn > min_load * sigma
+                # only the tangential force beyond what the sensor's noise explains
+                ratios.append(np.maximum(ft[ok] - 2.0 * sigma, 0.0) / fn[ok])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    if len(r) < min_samples:
+        log.warning("too few loaded single-contact samples (%d) to estimate friction", len(r))
+        return None
+    mu = float(np.quantile(r, quantile))
+    log.info("friction estimated from %d single-contact samples: %.3f", len(r), mu)
+    return mu

@@ -7,7 +7,7 @@ used only by :func:`evaluate` to report errors, never by :func:`learn`.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -16,8 +16,14 @@ from pbd.errors import InputError
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import DataSets, build_datasets
 from pbd.learn.evaluation import parameter_errors, truth_task
+from pbd.learn.evidence import estimate_friction
 from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent, fit_joint
-from pbd.learn.segmentation import boundary_errors, labelling_accuracy, refine_labels
+from pbd.learn.segmentation import (
+    RefineSettings,
+    boundary_errors,
+    labelling_accuracy,
+    refine_labels,
+)
 from pbd.task.geometry import TaskGeometry
 
 log = logging.getLogger(__name__)
@@ -50,19 +56,24 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
     if mode not in SEGMENTATIONS:
         raise InputError(f"segmentation must be one of {', '.join(SEGMENTATIONS)}, got {mode!r}")
     if mode == "auto":
-        from pbd.learn.autolabel import auto_labels, calibrate
+        from pbd.learn.autolabel import auto_label_set
 
-        calibrated = calibrate(task, demos)  # the holder's placement, from all demonstrations at once
+        # the holder's placement and the friction, from all demonstrations at once
+        return auto_label_set(demos, task, progress=progress)[0]
+    for d in demos:
+        if d.label is None or not any(d.label):
+            raise InputError(f"{d.name}: no 'label' column: use --segmentation auto")
+    if mode == "labels":
+        return {d.name: list(d.label) for d in demos}
+    refine = RefineSettings()
+    # how much tangential force the contacts carry, from the operator's labels away from
+    # their (coarse) change times; where they cannot tell, the default friction guess stands
+    mu = estimate_friction(task, demos, {d.name: list(d.label) for d in demos}, guard=refine.window)
+    if mu is not None:
+        refine = replace(refine, evidence=replace(refine.evidence, friction=mu))
     out = {}
     for d in demos:
-        if mode in ("refined", "labels") and (d.label is None or not any(d.label)):
-            raise InputError(f"{d.name}: no 'label' column: use --segmentation auto")
-        if mode == "labels":
-            out[d.name] = list(d.label)
-        elif mode == "refined":
-            out[d.name] = refine_labels(d, task)
-        else:
-            out[d.name] = auto_labels(d, task, calibrated=calibrated)
+        out[d.name] = refine_labels(d, task, refine)
         if progress:
             progress(f"segmented {d.name}")
     return out

@@ -29,7 +29,7 @@ class RefineSettings:
     new contacts strike a support there."""
 
     window: float = 0.35
-    impact_weight: float = 3.0
+    impact_weight: float = 8.0
     evidence: EvidenceSettings = EvidenceSettings()
 
 
