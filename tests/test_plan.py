@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import logging
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,8 +14,14 @@ from hypothesis import strategies as st
 from pbd.cli import default_demos_dir
 from pbd.io.demo import read_demo
 from pbd.learn.datasets import Segment, segments_of
-from pbd.plan.baselines import (drop_ineffective, kaiser_dillmann, most_consistent, remove_loops, resample,
-                                straight_line)
+from pbd.plan.baselines import (
+    drop_ineffective,
+    kaiser_dillmann,
+    most_consistent,
+    remove_loops,
+    resample,
+    straight_line,
+)
 from pbd.plan.csurface import CSurface
 from pbd.plan.taskgraph import NoSequenceError, best_sequence, transition_graph
 from pbd.task.contacts import assembled_formation, formation_label, parse_formation
@@ -160,8 +170,6 @@ def test_denoise_default_demonstrations(tmp_path, task):
 def test_denoise_config_and_determinism(tmp_path, task):
     """The paper's parameters come from config; a bad key is refused; the same seed gives
     the same plan, another seed another roadmap."""
-    from pathlib import Path
-
     from pbd.errors import ConfigError
     from pbd.learn.model import read_model, write_model
     from pbd.learn.pipeline import learn
@@ -186,3 +194,120 @@ def test_denoise_config_and_determinism(tmp_path, task):
     c = denoise(task, model, demos, res.labels, replace(other, seed=5))
     assert any(not np.array_equal(x.derived, y.derived) for x, y in zip(a.segments, c.segments)
                if x.method == "roadmap")
+
+
+# --- taking the tracker noise out, and keeping out of the supports --------------------------------
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), sigma=st.floats(1e-4, 2e-3))
+def test_noise_level_of_white_noise_on_a_smooth_path(seed, sigma):
+    from pbd.plan.smoothing import noise_level
+
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, 600)
+    y = 0.02 * np.sin(2 * np.pi * t) + rng.normal(0.0, sigma, len(t))
+    assert noise_level(y) == pytest.approx(sigma, rel=0.2)
+
+
+def test_smooth_track_removes_noise_keeps_jumps_and_drops_outliers():
+    """A slow path with tracker noise, one outlier and a jump in one coordinate (the head
+    springing out): the smoothed path is near the truth on both sides of the jump and its
+    length is the true length, not the noise's."""
+    from pbd.plan.smoothing import smooth_track
+
+    rng = np.random.default_rng(3)
+    n = 300
+    s = np.linspace(0.0, 1.0, n)
+    true = np.column_stack([0.5 + 0.01 * s, 0.2 + 0.005 * np.sin(3 * s), 0.1 * s, np.where(s < 0.5, 0.025, 0.015)])
+    meas = true + rng.normal(0.0, 5e-4, true.shape)
+    meas[100] += np.array([0.03, -0.02, 0.0, 0.0])  # a tracker glitch
+    sm = smooth_track(meas, keep_ends=False)
+    err = np.abs(sm - true)
+    assert err.max() < 1e-3 and np.median(err) < 2.5e-4
+    jump = int(np.argmax(np.abs(np.diff(sm[:, 3]))))
+    assert abs(jump - 149) <= 1 and sm[jump + 1, 3] < 0.0155 and sm[jump, 3] > 0.0245  # no ringing across it
+
+    def length(x):
+        return np.linalg.norm(np.diff(x, axis=0), axis=1).sum()
+
+    assert length(sm[:, :2]) < 1.25 * length(true[:, :2]) < 0.5 * length(meas[:, :2])
+    np.testing.assert_array_equal(smooth_track(meas)[[0, -1]], meas[[0, -1]])
+
+
+@pytest.fixture(scope="module")
+def default_planner(task):
+    from pbd.learn.model import read_model, write_model
+    from pbd.learn.pipeline import learn
+    from pbd.plan.planner import Planner
+
+    demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
+    logging.disable(logging.WARNING)
+    try:
+        res = learn(task, demos, "refined")
+    finally:
+        logging.disable(logging.NOTSET)
+    with tempfile.TemporaryDirectory() as tmp:  # the model as pbd denoise reads it
+        model = read_model(write_model(res, Path(tmp) / "m.json"), task)
+    return Planner(task, model, demos, res.labels)
+
+
+def test_push_out_of_a_touched_surface(task, default_planner):
+    """Points pushed 1 mm into the rebate floor where the demonstrations touched it come back
+    onto it; the same offset beyond the touched stretch of the floor, or at another
+    orientation (where the fit is not known), is left alone."""
+    from pbd.learn.evaluation import truth_task
+
+    pl = default_planner
+    floor, (lo, hi), _ = next(t for t in pl.touched_surfaces if t[0].contacts[0].label == "body.v1/bottom.e4")
+    seg = max((s for s in pl.segments if floor.contacts[0] in parse_formation(s.state, task)),
+              key=lambda s: s.stop - s.start)
+    pts = pl.smoothed(seg)[5:-5]
+    x, ok = CSurface(task, floor.contacts, floor.params).project(pts)
+    inside = x[ok] - np.array([0.0, 1e-3, 0.0, 0.0])  # body vertex 1 a millimetre into the floor
+    assert (floor.phi(inside)[:, 0] < -5e-4).all()
+    out = pl.push_out("free", inside)  # in free space the floor is an obstacle
+    u = floor.along(inside)[:, 0]
+    within = (u >= lo) & (u <= hi)
+    assert within.sum() >= 20 and (floor.phi(out[within])[:, 0] > -2e-4).all()
+    np.testing.assert_array_equal(out[~within], inside[~within])  # beyond where it was touched
+    truth = truth_task(task, pl.demos[seg.demo])
+    from pbd.task.clearance import clearance
+
+    assert clearance(truth, out[within]).max_depth.max() < 2e-4 < clearance(truth, inside[within]).max_depth.min()
+    far = inside.copy()
+    far[:, 2] += 1.0  # the same gap at a turn of a radian: the fit is not known there
+    np.testing.assert_array_equal(pl.push_out("free", far), far)
+
+
+def test_inconsistent_state_is_not_planned_on_its_surfaces(task, default_planner):
+    """A state whose fitted surfaces meet far from where it was demonstrated (four contacts,
+    visited once) is said so and follows its demonstrated path; a well-shown state is not."""
+    pl = default_planner
+    ok, why = pl.consistent_state("body.v0/bottom.e4")
+    assert ok and why == ""
+    bad = [s for s in pl.graph.nodes if s != "free" and pl.usable_state(s)[0] and not pl.consistent_state(s)[0]]
+    assert bad
+    for s in bad:
+        assert "from where it was demonstrated" in pl.consistent_state(s)[1]
+        seg = pl.graph.nodes[s]["segments"][0]
+        first, last = pl.ends(seg)
+        path, method, reason = pl.plan_on(s, first, last, pl.smoothed(seg))
+        assert method == "demonstrated" and "from where it was demonstrated" in reason
+        assert pl.roadmap(s) is None
+
+
+def test_roadmap_of_interior_chains_alone_crosses_between_demonstrations(task):
+    """No boundary demonstrated: the roadmap is the demonstrations' chains joined where they
+    meet, and a detour of one is cut short through another that went straight."""
+    from pbd.plan.roadmap import build_roadmap
+
+    surf, q = _detour_demo(task)
+    straight = np.linspace(q[0], q[-1], 60)
+    straight, ok = surf.project(straight)
+    assert ok.all()
+    rm = build_roadmap(task, surf, [q, straight], [], {}, rng=np.random.default_rng(0))
+    assert rm.info["n_free"] == 0 and rm.info["n_chains"] == 2
+    path = rm.shortest(q[0], q[-1])
+    assert path is not None and task.path_length(path) < 0.6 * task.path_length(q)
+    assert np.abs(surf.phi(path)).max() < 1e-9

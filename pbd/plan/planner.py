@@ -14,18 +14,26 @@ import json
 import logging
 import zlib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.spatial import cKDTree
 
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import Segment, segments_of
 from pbd.learn.model import CSpaceModel
 from pbd.plan.csurface import CSurface
 from pbd.plan.roadmap import Boundary, Roadmap, RoadmapSettings, build_roadmap
+from pbd.plan.smoothing import smooth_track
 from pbd.plan.taskgraph import best_sequence, transition_graph
-from pbd.task.contacts import FREE, assembled_formation, formation_label, parse_formation
+from pbd.task.contacts import (
+    FREE,
+    assembled_formation,
+    formation_label,
+    parse_contact,
+    parse_formation,
+)
 from pbd.task.geometry import TaskGeometry
 
 log = logging.getLogger(__name__)
@@ -37,12 +45,18 @@ FORMAT = "pbd-plan/1"
 class PlannerSettings:
     """usable_position [m]: a surface serves planning when three standard errors of its
     position where it was touched stay within this; min_points: and it has this many points;
-    smoothing: window [samples, odd] of the local fit that takes the tracker noise out of a
-    demonstrated path before it is used as it is."""
+    projection_reach [m]: how far (median over
+    a segment, in the C-space metric) projecting demonstrated points onto a state's fitted
+    surfaces may move them: further, and the fitted surfaces disagree with what was shown
+    there (well-known primitives can still meet far from where they were touched), so the
+    state is not planned on that surface; known_reach [m]: how far (C-space metric) from
+    where a primitive surface was touched its equation is trusted to say that a path goes
+    into the support."""
 
     usable_position: float = 1e-3
     min_points: int = 20
-    smoothing: int = 9
+    projection_reach: float = 3e-3
+    known_reach: float = 5e-3
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -94,10 +108,23 @@ class Planner:
         self.rmse = {k: float(s.rmse) for k, s in model.surfaces.items() if s.rmse is not None}
         self.roadmaps: dict[str, Roadmap | None] = {}
         self.reasons: dict[str, str] = {}
-
+        self.consistency: dict[str, tuple[bool, str]] = {}
+        self._smoothed: dict[str, np.ndarray] = {}
 
     def points(self, seg: Segment) -> np.ndarray:
         return self.demos[seg.demo].q[seg.start:seg.stop]
+
+    def smoothed(self, seg: Segment) -> np.ndarray:
+        """A segment's configurations with the tracker noise taken out (smoothed over the
+        whole demonstration, so that a short segment and its ends are as good as any)."""
+        if seg.demo not in self._smoothed:
+            self._smoothed[seg.demo] = smooth_track(self.demos[seg.demo].q, keep_ends=False)
+        return self._smoothed[seg.demo][seg.start:seg.stop]
+
+    def ends(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
+        """First and last configuration of a segment, smoothed (:meth:`smoothed`)."""
+        sm = self.smoothed(seg)
+        return sm[0], sm[-1]
 
     def usable_state(self, state: str) -> tuple[bool, str]:
         bad = [c.label for c in parse_formation(state, self.task) if not _usable(self.model, c.label, self.cfg)]
@@ -105,11 +132,36 @@ class Planner:
             return False, f"surface not usable for planning: {', '.join(bad)}"
         return True, ""
 
+    def projection_move(self, surf: CSurface, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Projection of points onto a surface: (points, converged, median distance moved [m])."""
+        x, ok = surf.project(pts)
+        moved = self.task.distance(x, pts)
+        return x, ok, float(np.median(moved[ok])) if ok.any() else np.inf
+
+    def consistent_state(self, state: str) -> tuple[bool, str]:
+        """Whether the state's fitted surfaces pass where it was demonstrated (within
+        ``projection_reach``), over all its demonstrated segments."""
+        if state in self.consistency:
+            return self.consistency[state]
+        if state not in self.graph.nodes:
+            return False, "not demonstrated"
+        surf = _surface(self.task, self.model, state)
+        pts = np.vstack([self.points(sg) for sg in self.graph.nodes[state]["segments"]])
+        _, _, moved = self.projection_move(surf, pts)
+        out = (True, "")
+        if moved > self.cfg.projection_reach:
+            out = (False, f"its fitted surfaces meet {1e3 * moved:.1f} mm (median) from where it was "
+                          f"demonstrated (more than {1e3 * self.cfg.projection_reach:.1f} mm)")
+        self.consistency[state] = out
+        return out
+
     def roadmap(self, state: str) -> Roadmap | None:
         if state in self.roadmaps:
             return self.roadmaps[state]
         rm = None
         ok, why = self.usable_state(state)
+        if ok:
+            ok, why = self.consistent_state(state)
         if ok:
             prims = parse_formation(state, self.task)
             boundaries = []
@@ -142,38 +194,82 @@ class Planner:
         self.reasons[state] = why
         return rm
 
-    def fallback(self, state: str, pts: np.ndarray) -> np.ndarray:
-        """The demonstrated path projected onto its C-surface (as it is where unusable), and
-        pushed back onto any demonstrated boundary it crosses: the teacher's noise must not
-        take the robot through a surface the teacher showed."""
-        # the tracker's noise along the surface is not removed by projecting onto it, and can
-        # reach into a support the demonstration never touched: smooth it first (local
-        # quadratic fit over about 70 ms, Savitzky-Golay), keeping the ends
-        smooth = pts.copy()
-        win = min(self.cfg.smoothing, len(pts) - (1 - len(pts) % 2))
-        if win >= 5:
-            smooth = savgol_filter(pts, win, 2, axis=0)
-            smooth[0], smooth[-1] = pts[0], pts[-1]
-        if not self.usable_state(state)[0]:
-            return smooth
-        surf = _surface(self.task, self.model, state)
-        x, ok = surf.project(smooth)
-        x = np.where(ok[:, None], x, smooth)
-        rm = self.roadmap(state)
-        for c, params, stretch in (rm.boundary_stretch if rm is not None else []):
-            one = CSurface(self.task, (c,), (params,))
-            u = one.along(x)[:, 0]
-            inside = (one.phi(x)[:, 0] < 0) & (u >= stretch[0]) & (u <= stretch[1])
-            if inside.any():
-                bound = CSurface(self.task, surf.contacts + (c,), surf.params + (params,))
-                y, ok2 = bound.project(x[inside])
-                x[np.flatnonzero(inside)[ok2]] = y[ok2]
+    @cached_property
+    def touched_surfaces(self) -> list[tuple[CSurface, tuple[float, float], cKDTree]]:
+        """Every usable primitive surface of the model alone, with the stretch of its edge
+        the demonstrations touched (along-edge coordinate [m]; 1st to 99th percentile,
+        narrowed by the roadmap's extent margin, since near a corner the neighbouring edge's
+        side may be free) and a k-d tree of the configurations where they touched it (C-space
+        metric): where a support is known to be."""
+        out = []
+        margin = self.cfg.roadmap.extent_margin
+        for label, ms in self.model.surfaces.items():
+            if not _usable(self.model, label, self.cfg):
+                continue
+            c = parse_contact(label, self.task)
+            pts = [self.points(sg) for sg in self.segments
+                   if sg.state != FREE and c in parse_formation(sg.state, self.task)]
+            if not pts:
+                continue
+            one = CSurface(self.task, (c,), (ms.params,))
+            pts = np.vstack(pts)
+            lo, hi = np.percentile(one.along(pts)[:, 0], [1.0, 99.0])
+            out.append((one, (float(lo) + margin, float(hi) - margin),
+                        cKDTree(pts * self.task.metric_weights)))
+        return out
+
+    def push_out(self, state: str, x: np.ndarray) -> np.ndarray:
+        """x (N, 4) with every point that is shallowly inside a touched surface (by more than
+        a tenth of a millimetre, less than ``projection_reach``, within the touched stretch
+        of its edge and within ``known_reach`` of where it was touched, since a fitted
+        equation is only known near its data) projected back onto it, and onto the state's
+        own surfaces if they are trusted: the teacher's noise or a path's shortcut must not
+        take the robot through a support the demonstrations showed."""
+        x = np.array(x, dtype=float)
+        own = set(parse_formation(state, self.task)) if state != FREE else set()
+        trusted = state != FREE and self.usable_state(state)[0] and self.consistent_state(state)[0]
+        surf = _surface(self.task, self.model, state) if trusted else None
+        for _ in range(2):  # a push out of one surface can go into another
+            moved = False
+            for one, (lo, hi), tree in self.touched_surfaces:
+                if one.contacts[0] in own:
+                    continue
+                phi = one.phi(x)[:, 0]
+                u = one.along(x)[:, 0]
+                inside = (phi < -1e-4) & (phi > -self.cfg.projection_reach) & (u >= lo) & (u <= hi)
+                if inside.any():
+                    near = tree.query(x[inside] * self.task.metric_weights,
+                                      distance_upper_bound=self.cfg.known_reach)[0]
+                    inside[np.flatnonzero(inside)[~np.isfinite(near)]] = False
+                if not inside.any():
+                    continue
+                target = one if surf is None else CSurface(self.task, surf.contacts + one.contacts,
+                                                           surf.params + one.params)
+                y, ok = target.project(x[inside])
+                x[np.flatnonzero(inside)[ok]] = y[ok]
+                moved = moved or bool(ok.any())
+            if not moved:
+                break
         return x
 
+    def fallback(self, state: str, smooth: np.ndarray) -> np.ndarray:
+        """The demonstrated path, its tracker noise smoothed out (:meth:`smoothed`: projecting
+        onto the surface does not remove the noise along it, which can reach into a support
+        the demonstration never touched), projected onto its C-surface (as it is where that
+        is not trusted), and pushed back out of any touched surface it crosses
+        (:meth:`push_out`)."""
+        if not (self.usable_state(state)[0] and self.consistent_state(state)[0]):
+            return self.push_out(state, smooth)
+        x, ok = _surface(self.task, self.model, state).project(smooth)
+        return self.push_out(state, np.where(ok[:, None], x, smooth))
+
     def plan_on(self, state: str, start: np.ndarray, goal: np.ndarray, demonstrated: np.ndarray) -> tuple[np.ndarray, str, str]:
-        """Path on a state's C-surface from start to goal: (path, method, reason)."""
+        """Path on a state's C-surface from start to goal: (path, method, reason).
+        demonstrated: the segment's smoothed configurations, the fallback."""
         rm = self.roadmap(state)
-        if rm is not None and rm.info["n_free"] > 0:
+        # without likely-free points the roadmap is still its interior chains joined where
+        # demonstrations of the state come close: a path may cross from one to another
+        if rm is not None and (rm.info["n_free"] > 0 or rm.info["n_chains"] > 1):
             surf = rm.surface
             (s, g), ok = surf.project(np.vstack([start, goal]))
             path = rm.shortest(s, g) if ok.all() else None
@@ -190,8 +286,12 @@ class Planner:
         target = state
         if neighbour is not None and parse_formation(state, self.task) < parse_formation(neighbour, self.task):
             target = neighbour
-        if target == FREE or not self.usable_state(target)[0]:
+        if target == FREE or not (self.usable_state(target)[0] and self.consistent_state(target)[0]):
+            target = state
+        if target == FREE or not (self.usable_state(target)[0] and self.consistent_state(target)[0]):
             return p
+        # no per-point reach test: the last sample of a state can already be across a fast
+        # change (the head springing out), and belongs on this state's surface all the same
         x, ok = _surface(self.task, self.model, target).project(p)
         return x[0] if ok[0] else p
 
@@ -205,11 +305,13 @@ class Planner:
                 pts = self.points(seg)
                 prev = segs[i - 1].state if i > 0 else None
                 nxt = segs[i + 1].state if i + 1 < len(segs) else None
-                start = self.via_point(pts[0], seg.state, prev)
-                goal = self.via_point(pts[-1], seg.state, nxt)
-                path, method, reason = self.plan_on(seg.state, start, goal, pts)
+                first, last = self.ends(seg)
+                start = self.via_point(first, seg.state, prev)
+                goal = self.via_point(last, seg.state, nxt)
+                path, method, reason = self.plan_on(seg.state, start, goal, self.smoothed(seg))
                 if method != "roadmap":
                     path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
+                path = self.push_out(seg.state, path)
                 out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop))
         return out
 
@@ -243,19 +345,18 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
             log.info("command: %s is reached from a different demonstration (%s) than it was left", b, pick[0])
         chosen.append((pick[0], pick[2]))
     used = [by_demo[d][j] for d, j in chosen]
-    ends = [pl.via_point(pl.points(used[0])[0], seq[0], None)]
+    ends = [pl.via_point(pl.ends(used[0])[0], seq[0], None)]
     for k in range(len(seq) - 1):
         nxt = used[k + 1]
-        ends.append(pl.via_point(pl.points(nxt)[0], seq[k + 1], seq[k]))
-    ends.append(pl.via_point(pl.points(used[-1])[-1], seq[-1], None))
+        ends.append(pl.via_point(pl.ends(nxt)[0], seq[k + 1], seq[k]))
+    ends.append(pl.via_point(pl.ends(used[-1])[1], seq[-1], None))
     parts, methods = [], []
     for k, state in enumerate(seq):
-        pts = pl.points(used[k])
-        path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], pts)
+        path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], pl.smoothed(used[k]))
         if method != "roadmap":
             log.info("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
             path = np.vstack([ends[k], path[1:-1], ends[k + 1]])
-        parts.append(path)
+        parts.append(pl.push_out(state, path))
         methods.append(method)
     command = np.vstack(parts)
     info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
@@ -284,7 +385,7 @@ def write_plan(plan: Plan, path: str | Path) -> Path:
 def settings_from_toml(path: str | Path) -> PlannerSettings:
     """Planner settings from a TOML file's ``[denoise]`` table (the paper's rules by default).
 
-    Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``smoothing`` [samples] and, in
+    Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``projection_reach`` [m], ``known_reach`` [m] and, in
     ``[denoise.roadmap]``, every field of RoadmapSettings (``samples``, ``md_factor``,
     ``eps_factor``, ``mcd_l_factor``, ``mcd_d`` [m], ``extent_margin`` [m], ``line_checks``,
     ``neighbours``). An unknown key is an error, not ignored.

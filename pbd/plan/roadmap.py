@@ -7,7 +7,9 @@ C-space for ``free``):
 1. boundary C-surfaces are the visited formations whose primitive sets strictly contain S's;
    their demonstrated points, projected onto them, are the clean boundary segments;
 2. the bounded region is where the boundary inequalities (each extra primitive's phi) show
-   a sign pattern that demonstrated points on S actually show, by at least eps;
+   a sign pattern that demonstrated points on S actually show, by at least eps (an
+   inequality that no demonstrated point clears by eps tells no side from the other: the
+   region is held to the band of it the demonstrated points showed);
 3. likely-free points: from a random clean boundary point R, a point Q on S at a random
    distance dst in (0, md] (a random tangent direction, then projected onto S), kept only
    inside the bounded region;
@@ -27,12 +29,12 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from scipy.signal import savgol_filter
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from pbd.plan.csurface import CSurface
+from pbd.plan.smoothing import smooth_track
 from pbd.task.geometry import TaskGeometry
 
 
@@ -86,11 +88,12 @@ class Roadmap:
     info: dict = field(default_factory=dict)
     extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
     boundary_stretch: list = field(default_factory=list)  # (contact, params, (lo, hi)) of boundary primitives
+    bands: dict = field(default_factory=dict)  # uninformative boundary inequality -> (lo, hi) of phi [m]
 
     def valid(self, q: np.ndarray) -> np.ndarray:
         """Inside a valid bounded subregion by at least eps, and each contact within the
         stretch of its edge that was touched (vectorised over q (N, 4))."""
-        return _valid(self.task, self.extra, self.patterns, q) & self.within_extent(q)
+        return _valid(self.task, self.extra, self.patterns, q, self.bands) & self.within_extent(q)
 
     def within_extent(self, q: np.ndarray) -> np.ndarray:
         if self.extent is None or not len(self.surface.contacts):
@@ -158,13 +161,26 @@ def _pattern(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray) -> np.ndarray:
+def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
+           bands: dict[int, tuple[float, float]] | None = None) -> np.ndarray:
+    """Inside a valid bounded subregion: every informative boundary inequality beyond eps
+    with a sign pattern the demonstrations show, and every uninformative one (``bands``:
+    index -> the range of phi [m] the demonstrated points showed) within its band."""
     pat = _pattern(task, extra, q)
     if pat.shape[1] == 0:
         return np.ones(len(pat), dtype=bool)
+    ok = np.ones(len(pat), dtype=bool)
+    if bands:
+        from pbd.task.contacts import surface_phi
+
+        for j, (lo, hi) in bands.items():
+            c, p, _ = extra[j]
+            phi = surface_phi(c.type, c.part, p, np.atleast_2d(q), task)
+            ok &= (phi >= lo) & (phi <= hi)
+        pat[:, list(bands)] = 1  # the band is the test for these
     strict = np.all(pat != 0, axis=1)
     member = np.array([tuple(r) in patterns for r in pat])
-    return strict & member
+    return ok & strict & member
 
 
 def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -222,14 +238,10 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
                 seen.add(c.label)
                 extra.append((c, p, cfg.eps_factor * rmse.get(c.label, 5e-4)))
     head_contact = any(c.part == "head" for c in surface.contacts)
-    # interior chains on S, the tracker's noise smoothed out first (a local quadratic fit)
+    # interior chains on S, the tracker's noise smoothed out first
     chains = []
     for pts in interior:
-        if len(pts) >= 9:
-            sm = savgol_filter(pts, 9, 2, axis=0)
-            sm[0], sm[-1] = pts[0], pts[-1]
-            pts = sm
-        x, ok = surface.project(pts)
+        x, ok = surface.project(smooth_track(pts))
         if ok.any():
             chains.append(x[ok])
     if not chains:
@@ -249,6 +261,14 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             u = np.concatenate([one.along(t)[:, 0] for t in pts])
             stretch.append((c, p, (u.min() - cfg.extent_margin, u.max() + cfg.extent_margin)))
     pat = _pattern(task, extra, inner)
+    # a boundary inequality no demonstrated point of S clears by eps tells nothing about which
+    # side of it is free: the region is held to the band of it that the demonstrations showed
+    bands = {}
+    for j, (c, p, _) in enumerate(extra):
+        if pat.shape[1] and not np.any(pat[:, j] != 0):
+            phi = CSurface(task, (c,), (p,)).phi(inner)[:, 0]
+            bands[j] = (float(phi.min()), float(phi.max()))
+            pat[:, j] = 1
     patterns = {tuple(r) for r in pat if np.all(r != 0)} if pat.shape[1] else {()}
     # likely-free points next to the clean boundary segments
     free_pts, mds = [], []
@@ -266,7 +286,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=not head_contact)
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
-            keep = ok & _valid(task, extra, patterns, q) & task.within_limits(q)
+            keep = ok & _valid(task, extra, patterns, q, bands) & task.within_limits(q)
             if extent is not None:
                 ue = surface.along(q)
                 keep &= np.all((ue >= extent[:, 0]) & (ue <= extent[:, 1]), axis=1)
@@ -283,7 +303,9 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
     kind = np.r_[np.zeros(len(inner), dtype=int), np.ones(len(free), dtype=int)]
     rm = Roadmap(task, surface, nodes, kind, None, extra, patterns, mcd_l,
                  {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
-                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0}, extent, stretch)
+                  "n_chains": len(chains),
+                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0,
+                  "banded": [extra[j][0].label for j in bands]}, extent, stretch, bands)
     # edges: D (chains and joins), L (free-free), K links (interior-free)
     rows, cols = [], []
     off = 0
