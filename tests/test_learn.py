@@ -214,9 +214,25 @@ def test_calibration_recovers_a_wrongly_mounted_holder(task, demos):
 
 
 def test_auto_labels_without_operator(task, demos):
-    labels, _ = auto_label_set(demos, task)
+    """From a holder mounted 4 mm and 1.5 degrees off, without the operator's labels."""
+    wrong = move_support(move_support(task, "bottom", np.array([0.003, -0.002]), np.deg2rad(1.5)),
+                         "top", np.array([-0.002, 0.003]), np.deg2rad(-1.0))
+    labels, _ = auto_label_set(demos, wrong)
     acc = np.mean(np.concatenate([np.array(labels[d.name]) == np.array(d.true_state) for d in demos]))
-    assert acc >= 0.9
+    assert acc >= 0.95
+
+
+def test_flush_edges_touch_at_both_ends(task):
+    """The body's base on the rebate floor: its two vertices are the ends of one flush pair
+    when upright, not when tilted by more than the angle; the head's top under the top face
+    with the rebate's corner on it is a flush pair of a vertex-edge and an edge-vertex contact."""
+    from pbd.learn.autolabel import _flush
+
+    v0, v1 = parse_contact("body.v0/bottom.e4", task), parse_contact("body.v1/bottom.e4", task)
+    assert _flush(task, v0, v1, 0.0, np.deg2rad(3.0)) and not _flush(task, v0, v1, np.deg2rad(5.0), np.deg2rad(3.0))
+    a, b = parse_contact("head.v3/top.e0", task), parse_contact("top.v1/head.e2", task)
+    assert _flush(task, a, b, 0.0, np.deg2rad(3.0))
+    assert not _flush(task, v0, parse_contact("bottom.v3/body.e1", task), 0.0, np.deg2rad(3.0))
 
 
 # --- the model file and the command -----------------------------------------------------------

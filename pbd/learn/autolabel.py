@@ -12,8 +12,8 @@ slightly wrong). Never reads ``true_*``.
    of its near contacts (under the calibrated geometry) that best explains its wrench
    (:mod:`pbd.learn.evidence`: friction cones, a least force per contact) with a small
    penalty per contact.
-   A flat edge resting on a face has both its vertices touching however the load is shared
-   (the force cannot tell): the second vertex is added when it is within ``flat`` of the face.
+   A part edge flush on a support edge touches at both ends of their overlap however the
+   load is shared (the force cannot tell): the other end is added when within ``flat``.
    The friction of the cones is learnt from a first labelling pass (:func:`auto_label_set`).
 3. **Smooth**: states shorter than a few samples are merged into their neighbour (flicker).
 """
@@ -41,14 +41,19 @@ log = logging.getLogger(__name__)
 class AutoLabelSettings:
     """load: wrench size (noise units) above which a support is loaded; near [m]: how far a
     vertex may be from an edge to be a candidate contact; penalty: cost per contact in a
-    formation; flat [m]: distance within which the second vertex of an edge lying on a face
-    counts as touching too; min_run: shortest state kept [samples]; calibration_samples: loaded samples
+    formation; flat [m]: distance within which the other end of a part edge lying flush on a
+    support edge counts as touching too; flush_angle [rad]: how far from antiparallel two
+    edges may be to count as flush; flush_gap [m]: how much further from the line than the
+    touching end the other end may be and still touch (None: the task's contact tolerance,
+    its definition of touching); min_run: shortest state kept [samples]; calibration_samples: loaded samples
     used per support for calibration."""
 
     load: float = 8.0
     near: float = 2.0e-3
     penalty: float = 4.0
     flat: float = 0.9e-3
+    flush_angle: float = np.deg2rad(3.0)
+    flush_gap: float | None = None
     min_run: int = 6
     calibration_samples: int = 400
     evidence: EvidenceSettings = EvidenceSettings()
@@ -139,6 +144,31 @@ def _smooth(labels: list[str], min_run: int) -> list[str]:
     return out
 
 
+def _edge_pairs(task: TaskGeometry, c) -> set[tuple[int, int]]:
+    """(part edge, support edge) pairs whose flush contact the contact c can be an end of:
+    a vertex ends its two incident edges."""
+    if c.type == "VE":
+        n = len(task.part_polygon(c.part).vertices)
+        return {((c.vertex - 1) % n, c.edge), (c.vertex, c.edge)}
+    m = len(task.support(c.support).polygon.vertices)
+    return {(c.edge, (c.vertex - 1) % m), (c.edge, c.vertex)}
+
+
+def _flush(task: TaskGeometry, a, b, theta: float, angle: float) -> bool:
+    """Whether contacts a and b can be the two ends of one part edge lying on one support
+    edge at orientation theta [rad]: same part and support, a common edge pair, and the two
+    edges antiparallel to within ``angle`` [rad]."""
+    if a.part != b.part or a.support != b.support:
+        return False
+    common = _edge_pairs(task, a) & _edge_pairs(task, b)
+    for pe, se in common:
+        m = rotation(theta) @ task.part_polygon(a.part).normals[pe]
+        n = task.support(a.support).polygon.normals[se]
+        if float(m @ n) <= -np.cos(angle):
+            return True
+    return False
+
+
 def _best_subset(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, cols_s: np.ndarray, w_k: np.ndarray,
                  k: int, scale: np.ndarray, cfg: AutoLabelSettings) -> tuple:
     """The contacts of one loaded support at sample k: the least-cost subset of its near
@@ -156,14 +186,21 @@ def _best_subset(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, cols_s
             _, res = nnls(cols.T, w_k - base)
             geom = sum(min((dist_k[i] / ev.cfg.geometry_sigma) ** 2, ev.cfg.geometry_cap) for i in subset)
             picked = list(contacts)
-            # a flat edge resting on a face touches with both its vertices, however the load
-            # is shared between them (the force cannot tell): complete such pairs by geometry
+            # a part edge lying flush on a support edge touches at both ends of their overlap
+            # (part vertices on the support edge, support vertices on the part edge), however
+            # the load is shared between them (the force cannot tell): complete such pairs
             for i in near:
                 c = cat.contacts[i]
-                if c not in picked and dist_k[i] <= cfg.flat and any(
-                        o.type == c.type and o.part == c.part and o.edge == c.edge and o.support == c.support
-                        for o in picked):
-                    picked.append(c)
+                if c in picked or dist_k[i] > cfg.flat:
+                    continue
+                gap = ev.task.contact_tolerance if cfg.flush_gap is None else cfg.flush_gap
+                for o in picked:
+                    # the gap of the other end relative to the touching one: the tracker's
+                    # position noise, common to both, cancels; what is left is the tilt
+                    if _flush(ev.task, c, o, ev.q[k, 2], cfg.flush_angle) and abs(
+                            c.phi(ev.task, ev.q[k:k + 1])[0] - o.phi(ev.task, ev.q[k:k + 1])[0]) <= gap:
+                        picked.append(c)
+                        break
             cost = res * res + geom + cfg.penalty * r
             if cost < best_cost:
                 best_cost, best = cost, tuple(sorted(picked))
