@@ -270,7 +270,7 @@ def cmd_denoise(args) -> int:
                          Path(args.config) if args.config else None)
     _say(f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}")
     for s in plan.segments:
-        ld, lv = task.path_length(s.demonstrated), task.path_length(s.derived)
+        ld, lv = task.path_length(s.shown), task.path_length(s.derived)
         _say(f"{s.demo:6s} {s.index:2d} {s.state[:60]:60s} {s.method:12s} {1e3 * ld:8.1f} {1e3 * lv:11.1f} "
              f"{lv / ld if ld > 0 else float('nan'):5.2f}")
     pen = float(clearance(task, plan.command).max_depth.max())
@@ -619,12 +619,19 @@ def cmd_run(args) -> int:
     from drivers.execute import execute, prepare
     from pbd.io.trajectory import read_trajectory
 
+    from dataclasses import replace
+
     drives = load_drives_config(default_drives_path("cia402"))
+    # the virtual drives share this interpreter with the streamer: a stall of the process on
+    # a loaded machine would look like a silent drive, so this demonstration run watches
+    # feedback over 25 cycles (0.1 s at 250 Hz) rather than the shipped 3 meant for hardware
+    drives = replace(drives, stream=replace(drives.stream, feedback_timeout_cycles=25))
     traj = read_trajectory(out / "trajectory.csv")
     with _virtual_drives(drives, prepare(traj, drives)[0][0]):
         run = execute(traj, drives, log_dir=out / "execute")
     sm = run.result.summary()
-    _say(f"7. execute (virtual CiA 402 drives, {drives.protocol.rate_hz:g} Hz): {sm['stop_reason']}, "
+    _say(f"7. execute (virtual CiA 402 drives in this process, {drives.protocol.rate_hz:g} Hz, feedback watched over "
+         f"{drives.stream.feedback_timeout_cycles} cycles): {sm['stop_reason']}, "
          f"{sm['cycles']} cycles, max following error {max(sm['max_following_error']):.4f} rad, jitter p99 "
          f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")
     _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")

@@ -63,7 +63,7 @@ def main() -> None:
         noisy = d.true_noise is not None and bool(d.true_noise[s.start:s.stop].any())
         if noisy and len(visits[s.state]) >= 3 and s.state != FREE:
             derived = task.path_length(s.derived)
-            ratios.append(derived / max(task.path_length(s.demonstrated), 1e-12))
+            ratios.append(derived / max(task.path_length(s.shown), 1e-12))
             shown = task.path_length(d.true_q[s.start:s.stop])  # what the teacher did, without sensor noise
             true_ratios.append(derived / max(shown, 1e-12))
             best = true_shortest(truth, s.state, s.derived[0], s.derived[-1], d.true_q[s.start:s.stop], rng)
@@ -77,7 +77,8 @@ def main() -> None:
           f"{sum(s.method == 'roadmap' for s in plan.segments)} by the roadmap")
     if ratios:
         print(f"seed {a.seed}: segments with injected noise in states visited by >= 3 demonstrations: "
-              f"{len(ratios)}, median derived/demonstrated length {np.median(ratios):.2f} (measured path), "
+              f"{len(ratios)}, median derived/demonstrated length {np.median(ratios):.2f} (demonstrated path, "
+              f"tracker noise smoothed out), "
               f"{np.median(true_ratios):.2f} (the teacher's true path); the straight line penetrates on "
               f"{straight_pen} of them")
         if removed:
@@ -85,6 +86,9 @@ def main() -> None:
                   f"{100 * np.median(removed):.0f} %, per segment {', '.join(f'{100 * r:.0f}' for r in removed)} %")
     cmd = plan.command
     pen = float(clearance(truth, cmd).max_depth.max())
+    # the command keeps the contacts of each state it passes, between the via points
+    keep = max((float(np.abs(c.phi(truth, part[1:-1])).max()) for part, st in zip(plan.info["parts"], plan.sequence)
+                if len(part) > 2 for c in parse_formation(st, truth)), default=0.0)
     first = next(k for k, st in enumerate(plan.sequence) if st != FREE)
     spans = []
     for d in demos:
@@ -94,7 +98,8 @@ def main() -> None:
     # the command's first contact: where it first reaches the first contact state's surface
     lengths = [task.path_length(x) for x in plan.info.get("parts", [])]
     contact_len = sum(lengths[first:]) if lengths else float("nan")
-    print(f"seed {a.seed}: command {len(cmd)} points, deepest penetration {1e3 * pen:.2f} mm; first contact to "
+    print(f"seed {a.seed}: command {len(cmd)} points, deepest penetration {1e3 * pen:.2f} mm, farthest from a "
+          f"contact of its state {1e3 * keep:.2f} mm; first contact to "
           f"assembled {1e3 * contact_len:.0f} mm vs median demonstration {1e3 * np.median(spans):.0f} mm "
           f"(ratio {contact_len / np.median(spans):.2f})")
 

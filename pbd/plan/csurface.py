@@ -71,18 +71,24 @@ class CSurface:
         if not self.contacts:
             return x, np.ones(len(q), dtype=bool)
         winv2 = 1.0 / self.task.metric_weights ** 2
+        active = np.arange(len(q))  # points still moving: converged ones are left alone
         for _ in range(iterations):
-            phi = self.phi(x)
-            jac = self.jacobian(x)
-            e = x - q
+            xa, qa = x[active], q[active]
+            phi = self.phi(xa)
+            jac = self.jacobian(xa)
             jw = jac * winv2[None, None, :]
             a = np.einsum("nij,nkj->nik", jw, jac)
-            rhs = np.einsum("nij,nj->ni", jac, e) - phi
-            lam = np.einsum("nij,nj->ni", np.linalg.pinv(a, rcond=1e-10), rhs)
-            x_new = q + np.einsum("nij,ni->nj", jw, lam)
-            step = np.max(np.abs(x_new - x), initial=0.0)
-            x = x_new
-            if step < tol:  # feasible and stationary: the offset is normal to the surface
+            rhs = np.einsum("nij,nj->ni", jac, xa - qa) - phi
+            # minimum-norm multipliers: pseudo-inverse of the symmetric a by its eigenvalues
+            w, v = np.linalg.eigh(a)
+            keep = w > 1e-10 * np.max(np.abs(w), axis=1, keepdims=True)
+            winv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+            lam = np.einsum("nij,nj,nkj,nk->ni", v, winv, v, rhs)
+            x_new = qa + np.einsum("nij,ni->nj", jw, lam)
+            step = np.max(np.abs(x_new - xa), axis=1)
+            x[active] = x_new
+            active = active[step >= tol]  # feasible and stationary: the offset is normal to the surface
+            if not len(active):
                 break
         x[:, 3] = np.clip(x[:, 3], 0.0, self.task.head.delta_max)
         return x, np.max(np.abs(self.phi(x)), axis=1, initial=0.0) < feasible

@@ -72,6 +72,13 @@ class PlanSegment:
     reason: str = ""
     start: int = 0  # samples [start, stop) of the demonstration
     stop: int = 0
+    smoothed: np.ndarray | None = None  # the demonstrated path with the tracker noise taken out
+
+    @property
+    def shown(self) -> np.ndarray:
+        """What the teacher did, as well as the recording tells: the smoothed path (the raw
+        one where there is none)."""
+        return self.demonstrated if self.smoothed is None else self.smoothed
 
 
 @dataclass
@@ -312,7 +319,8 @@ class Planner:
                 if method != "roadmap":
                     path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
                 path = self.push_out(seg.state, path)
-                out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop))
+                out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop,
+                                       self.smoothed(seg)))
         return out
 
 

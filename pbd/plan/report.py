@@ -4,6 +4,9 @@ Definitions (written into the report too):
 
 - **obstacle-free**: the path never penetrates a support by more than 0.5 mm, judged against
   the true geometry where the demonstrations carry it, else against the nominal one;
+- **demonstrated length**: of the demonstrated path with the tracker's noise taken out
+  (:func:`pbd.plan.smoothing.smooth_track`; white tracker noise alone makes a slow motion
+  look many times longer than the teacher moved), the raw length beside it;
 - **noise removed?** ``Yes``: the derived path is obstacle-free and at most 0.9 x the
   demonstrated length; ``No noise``: the demonstration carries ground truth, none of the
   segment was injected suboptimal motion, and the derived path is not that much shorter;
@@ -28,11 +31,14 @@ SHORTER = 0.9
 
 DEFINITIONS = (
     f"*obstacle-free*: no penetration of a support beyond {PENETRATION * 1e3:.1f} mm ({{judge}} geometry). "
+    "*demonstrated*: length of the demonstrated path with the tracker noise smoothed out (raw: as measured, "
+    "noise included). "
     f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length; "
     "No noise: ground truth says the segment had no injected suboptimal motion and the derived path is not "
     "that much shorter; No: otherwise. Baselines: raw demonstration; Kaiser & Dillmann (ineffective actions "
-    "under 1 mm dropped, loops closing within 1 mm cut); straight line between the segment's via-points; the "
-    "most consistent demonstration of the same state between the same neighbours (Tso & Liu).")
+    "under 1 mm dropped, loops closing within 1 mm cut, on the raw path); straight line between the segment's "
+    "via-points; the most consistent demonstration (smoothed) of the same state between the same neighbours "
+    "(Tso & Liu).")
 
 
 @dataclass
@@ -42,6 +48,7 @@ class Row:
     state: str
     method: str
     demonstrated: float
+    raw: float
     derived: float
     free: bool
     removed: str
@@ -76,10 +83,10 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
     groups: dict[tuple, list] = {}
     for s in plan.segments:
         groups.setdefault(key[(s.demo, s.index)], []).append(s)
-    best = {k: g[most_consistent([x.demonstrated for x in g], task)] for k, g in groups.items()}
+    best = {k: g[most_consistent([x.shown for x in g], task)] for k, g in groups.items()}
     out = []
     for s in plan.segments:
-        ld, lv = task.path_length(s.demonstrated), task.path_length(s.derived)
+        ld, lv = task.path_length(s.shown), task.path_length(s.derived)
         ok = free(s.derived)
         d = by_name[s.demo]
         noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())
@@ -91,9 +98,10 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
             removed = "No"
         kd = kaiser_dillmann(s.demonstrated, task, 1e-3, 1e-3)
         line = straight_line(s.derived[0], s.derived[-1], task)
-        mc = best[key[(s.demo, s.index)]].demonstrated
-        out.append(Row(s.demo, s.index, s.state, s.method, ld, lv, ok, removed, task.path_length(kd), free(kd),
-                       task.path_length(line), free(line), task.path_length(mc), free(mc), free(s.demonstrated)))
+        mc = best[key[(s.demo, s.index)]].shown
+        out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok, removed,
+                       task.path_length(kd), free(kd), task.path_length(line), free(line), task.path_length(mc),
+                       free(mc), free(s.demonstrated)))
     return out, judge
 
 
@@ -106,12 +114,12 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
     lines = ["# Noise removal", "", DEFINITIONS.format(judge=judge), "",
              f"Sequence: {' -> '.join(f'`{s}`' for s in plan.sequence)}; command "
              f"{task.path_length(plan.command) * 1e3:.1f} mm (C-space metric).", "",
-             "| demo | # | state | method | noise removed? | obstacle-free | demonstrated [mm] | derived [mm] | "
+             "| demo | # | state | method | noise removed? | obstacle-free | demonstrated [mm] | raw [mm] | derived [mm] | "
              "K&D [mm] (free) | straight [mm] (free) | most consistent [mm] (free) | raw free |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         lines.append(f"| {r.demo} | {r.index} | `{r.state}` | {r.method} | {r.removed} | {_yn(r.free)} | "
-                     f"{r.demonstrated * 1e3:.1f} | {r.derived * 1e3:.1f} | {r.kd * 1e3:.1f} ({_yn(r.kd_free)}) | "
+                     f"{r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | {r.kd * 1e3:.1f} ({_yn(r.kd_free)}) | "
                      f"{r.line * 1e3:.1f} ({_yn(r.line_free)}) | {r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}) | "
                      f"{_yn(r.raw_free)} |")
     n = len(rs)

@@ -26,14 +26,20 @@ PARTS = ("body", "head")
 
 def rotation(theta: np.ndarray | float) -> np.ndarray:
     """Rotation matrices R(theta) [..., 2, 2] for angles theta [rad]."""
+    theta = np.asarray(theta, dtype=float)
     c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    out = np.empty(theta.shape + (2, 2))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    return out
 
 
 def rotation_derivative(theta: np.ndarray | float) -> np.ndarray:
     """dR/dtheta [..., 2, 2] [1/rad]."""
+    theta = np.asarray(theta, dtype=float)
     c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([-s, -c], -1), np.stack([c, -s], -1)], -2)
+    out = np.empty(theta.shape + (2, 2))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = -s, -c, c, -s
+    return out
 
 
 @dataclass(frozen=True, eq=False)
