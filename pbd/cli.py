@@ -615,11 +615,11 @@ def cmd_run(args) -> int:
     _say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
          f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
          f"min clearance {1e3 * rep.min_clearance:.1f} mm -> {out / 'trajectory.csv'}")
+    from dataclasses import replace
+
     from drivers.config import default_drives_path, load_drives_config
     from drivers.execute import execute, prepare
     from pbd.io.trajectory import read_trajectory
-
-    from dataclasses import replace
 
     drives = load_drives_config(default_drives_path("cia402"))
     # the virtual drives share this interpreter with the streamer: a stall of the process on
