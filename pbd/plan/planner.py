@@ -56,7 +56,7 @@ class PlannerSettings:
     usable_position: float = 1e-3
     min_points: int = 20
     projection_reach: float = 3e-3
-    known_reach: float = 5e-3
+    known_reach: float = 1e-2
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -204,12 +204,11 @@ class Planner:
     @cached_property
     def touched_surfaces(self) -> list[tuple[CSurface, tuple[float, float], cKDTree]]:
         """Every usable primitive surface of the model alone, with the stretch of its edge
-        the demonstrations touched (along-edge coordinate [m]; 1st to 99th percentile,
-        narrowed by the roadmap's extent margin, since near a corner the neighbouring edge's
-        side may be free) and a k-d tree of the configurations where they touched it (C-space
+        the demonstrations touched (along-edge coordinate [m]; 1st to 99th percentile, so
+        that a few samples labelled across a corner do not carry it onto the neighbouring
+        edge's free side) and a k-d tree of the configurations where they touched it (C-space
         metric): where a support is known to be."""
         out = []
-        margin = self.cfg.roadmap.extent_margin
         for label, ms in self.model.surfaces.items():
             if not _usable(self.model, label, self.cfg):
                 continue
@@ -221,7 +220,7 @@ class Planner:
             one = CSurface(self.task, (c,), (ms.params,))
             pts = np.vstack(pts)
             lo, hi = np.percentile(one.along(pts)[:, 0], [1.0, 99.0])
-            out.append((one, (float(lo) + margin, float(hi) - margin),
+            out.append((one, (float(lo), float(hi)),
                         cKDTree(pts * self.task.metric_weights)))
         return out
 
