@@ -1,0 +1,61 @@
+"""Learning and denoising on recordings unlike the embedded default: another sample rate
+(97 Hz instead of 120 Hz) and rare tracker outliers, another seed. Nothing downstream of
+the reader may depend on the simulator's own habits.
+
+(Slow tracker drift is not covered: see the README's limitations.)"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbd.cli import simulate_set
+from pbd.learn.autolabel import auto_label_set, mounted_wrong
+from pbd.learn.evaluation import truth_task
+from pbd.learn.model import read_model, write_model
+from pbd.learn.pipeline import learn
+from pbd.plan.planner import denoise
+from pbd.sim.simulator import SimulatorConfig
+from pbd.task.clearance import clearance
+
+
+@pytest.fixture(scope="module")
+def recordings():
+    cfg = SimulatorConfig(rate_hz=97.0)
+    cfg = replace(cfg, sensors=replace(cfg.sensors, outlier_rate=0.002))
+    return simulate_set(None, 6, 7, cfg, 2, progress=lambda *a: None)
+
+
+@pytest.fixture(scope="module")
+def learned(task, recordings):
+    logging.disable(logging.WARNING)
+    try:
+        return learn(task, recordings, "refined")
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def test_segmentation_at_another_rate_with_outliers(task, recordings, learned):
+    seg = learned.evaluation["segmentation"]
+    assert seg["within_2_samples"] >= 0.85 and seg["sample_accuracy"] >= 0.95
+    labels, _ = auto_label_set(recordings, mounted_wrong(task, np.random.default_rng(3)))
+    acc = np.mean(np.concatenate([np.array(labels[d.name]) == np.array(d.true_state) for d in recordings]))
+    assert acc >= 0.93
+
+
+def test_denoising_at_another_rate_with_outliers(task, recordings, learned):
+    with tempfile.TemporaryDirectory() as tmp:
+        model = read_model(write_model(learned, Path(tmp) / "m.json"), task)
+    plan = denoise(task, model, recordings, learned.labels)
+    truth = truth_task(task, recordings[0])
+    pens = np.array([clearance(truth, s.derived).max_depth.max() for s in plan.segments])
+    assert np.mean(pens <= 5e-4) >= 0.95
+    assert clearance(truth, plan.command).max_depth.max() <= 6e-4
+    lengths = [task.path_length(s.derived) / max(task.path_length(s.shown), 1e-12)
+               for s in plan.segments if s.method == "roadmap"]
+    assert np.median(lengths) < 1.0
