@@ -169,41 +169,42 @@ def _flush(task: TaskGeometry, a, b, theta: float, angle: float) -> bool:
     return False
 
 
-def _best_subset(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, cols_s: np.ndarray, w_k: np.ndarray,
-                 k: int, scale: np.ndarray, cfg: AutoLabelSettings) -> tuple:
+def _best_subset(ev: Evidence, cat: ContactCatalogue, dist_k: np.ndarray, phi_k: np.ndarray, cones: dict,
+                 cols_s: np.ndarray, w_k: np.ndarray, k: int, row: int, cfg: AutoLabelSettings) -> tuple:
     """The contacts of one loaded support at sample k: the least-cost subset of its near
-    contacts (force fit, geometry, a price per contact), completed for flat edges."""
+    contacts (force fit, geometry, a price per contact), completed for flush edges.
+
+    dist_k, phi_k: every catalogue contact's distance and signed distance [m] at k; cones:
+    contact index -> its friction-cone wrenches (loaded samples, 2, 3) in noise units, of
+    which ``row`` is sample k's."""
     near = cols_s[dist_k[cols_s] <= cfg.near]
     if len(near) == 0:
         near = cols_s[np.argsort(dist_k[cols_s])[:1]]
     near = near[np.argsort(dist_k[near])[:5]]
+    gap = ev.task.contact_tolerance if cfg.flush_gap is None else cfg.flush_gap
     best_cost, best = np.inf, ()
     for r in range(1, len(near) + 1):
         for subset in itertools.combinations(near, r):
-            contacts = [cat.contacts[i] for i in subset]
-            cols = np.concatenate([ev._unit_wrenches(c, np.array([k]))[0][0] for c in contacts]) / scale
+            cols = np.concatenate([cones[i][row] for i in subset])
             base = ev.cfg.min_force * 0.5 * (cols[0::2] + cols[1::2]).sum(axis=0)
             _, res = nnls(cols.T, w_k - base)
             geom = sum(min((dist_k[i] / ev.cfg.geometry_sigma) ** 2, ev.cfg.geometry_cap) for i in subset)
-            picked = list(contacts)
+            picked = list(subset)
             # a part edge lying flush on a support edge touches at both ends of their overlap
             # (part vertices on the support edge, support vertices on the part edge), however
-            # the load is shared between them (the force cannot tell): complete such pairs
+            # the load is shared between them (the force cannot tell): complete such pairs.
+            # The other end's gap is taken relative to the touching end's: the tracker's
+            # position noise, common to both, cancels; what is left is the tilt
             for i in near:
-                c = cat.contacts[i]
-                if c in picked or dist_k[i] > cfg.flat:
+                if i in picked or dist_k[i] > cfg.flat:
                     continue
-                gap = ev.task.contact_tolerance if cfg.flush_gap is None else cfg.flush_gap
-                for o in picked:
-                    # the gap of the other end relative to the touching one: the tracker's
-                    # position noise, common to both, cancels; what is left is the tilt
-                    if _flush(ev.task, c, o, ev.q[k, 2], cfg.flush_angle) and abs(
-                            c.phi(ev.task, ev.q[k:k + 1])[0] - o.phi(ev.task, ev.q[k:k + 1])[0]) <= gap:
-                        picked.append(c)
-                        break
+                if any(abs(phi_k[i] - phi_k[o]) <= gap
+                       and _flush(ev.task, cat.contacts[i], cat.contacts[o], ev.q[k, 2], cfg.flush_angle)
+                       for o in picked):
+                    picked.append(i)
             cost = res * res + geom + cfg.penalty * r
             if cost < best_cost:
-                best_cost, best = cost, tuple(sorted(picked))
+                best_cost, best = cost, tuple(sorted(cat.contacts[i] for i in picked))
     return best
 
 
@@ -219,11 +220,22 @@ def auto_labels(demo: Demonstration, task: TaskGeometry, settings: AutoLabelSett
     chosen: list[list] = [[] for _ in range(len(demo.q))]
     for s in geo.supports:
         w = ev.scaled_wrench(s.name)
-        loaded = np.linalg.norm(w, axis=1) > cfg.load
+        ks = np.flatnonzero(np.linalg.norm(w, axis=1) > cfg.load)
+        if not len(ks):
+            continue
         cols_s = np.flatnonzero(sup_of == s.name)
         scale = ev.scale.get(s.name, np.ones(3))
-        for k in np.flatnonzero(loaded):
-            chosen[k] += _best_subset(ev, cat, dist[k], cols_s, w[k], k, scale, cfg)
+        # each candidate's cone wrenches and signed distance at every loaded sample, at once
+        cand = np.unique(np.concatenate([np.flatnonzero(row[cols_s] <= max(cfg.near, cfg.flat)) for row in dist[ks]]
+                                        + [np.argsort(row[cols_s])[:1] for row in dist[ks]]))
+        cand = cols_s[cand]
+        cones = {i: ev._unit_wrenches(cat.contacts[i], ks)[0] / scale for i in cand}
+        phi = {i: cat.contacts[i].phi(geo, demo.q[ks]) for i in cand}
+        for row, k in enumerate(ks):
+            phi_k = np.zeros(len(cat.contacts))
+            for i in cand:
+                phi_k[i] = phi[i][row]
+            chosen[k] += _best_subset(ev, cat, dist[k], phi_k, cones, cols_s, w[k], k, row, cfg)
     return _smooth([formation_label(c) for c in chosen], cfg.min_run)
 
 
