@@ -78,3 +78,16 @@ def default_trajectory_file(default_plan_file, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("default_trajectory") / "trajectory.csv"
     assert main(["retarget", str(default_plan_file), "--out", str(out)]) == 0
     return out
+
+
+def quiet_learn(task: TaskGeometry, demos: list, segmentation: str = "refined"):
+    """pbd.learn.pipeline.learn without its warnings about unidentified surfaces (expected)."""
+    import logging
+
+    from pbd.learn.pipeline import learn
+
+    logging.disable(logging.WARNING)
+    try:
+        return learn(task, demos, segmentation)
+    finally:
+        logging.disable(logging.NOTSET)

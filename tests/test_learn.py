@@ -11,6 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import quiet_learn
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -35,11 +36,7 @@ def demos(task):
 
 @pytest.fixture(scope="module")
 def learned(task, demos):
-    logging.disable(logging.WARNING)
-    try:
-        return learn(task, demos, "refined")
-    finally:
-        logging.disable(logging.NOTSET)
+    return quiet_learn(task, demos)
 
 
 def _x(params):

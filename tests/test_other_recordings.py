@@ -6,19 +6,18 @@ the reader may depend on the simulator's own habits.
 
 from __future__ import annotations
 
-import logging
 import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import quiet_learn
 
 from pbd.cli import simulate_set
 from pbd.learn.autolabel import auto_label_set, mounted_wrong
 from pbd.learn.evaluation import truth_task
 from pbd.learn.model import read_model, write_model
-from pbd.learn.pipeline import learn
 from pbd.plan.planner import denoise
 from pbd.sim.simulator import SimulatorConfig
 from pbd.task.clearance import clearance
@@ -33,11 +32,7 @@ def recordings():
 
 @pytest.fixture(scope="module")
 def learned(task, recordings):
-    logging.disable(logging.WARNING)
-    try:
-        return learn(task, recordings, "refined")
-    finally:
-        logging.disable(logging.NOTSET)
+    return quiet_learn(task, recordings)
 
 
 def test_segmentation_at_another_rate_with_outliers(task, recordings, learned):

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import logging
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import quiet_learn
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -238,15 +238,10 @@ def test_smooth_track_removes_noise_keeps_jumps_and_drops_outliers():
 @pytest.fixture(scope="module")
 def default_planner(task):
     from pbd.learn.model import read_model, write_model
-    from pbd.learn.pipeline import learn
     from pbd.plan.planner import Planner
 
     demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
-    logging.disable(logging.WARNING)
-    try:
-        res = learn(task, demos, "refined")
-    finally:
-        logging.disable(logging.NOTSET)
+    res = quiet_learn(task, demos)
     with tempfile.TemporaryDirectory() as tmp:  # the model as pbd denoise reads it
         model = read_model(write_model(res, Path(tmp) / "m.json"), task)
     return Planner(task, model, demos, res.labels)
