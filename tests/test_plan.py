@@ -80,6 +80,39 @@ def test_projection_lands_on_the_surface_and_is_closest(task, seed, which):
         assert np.linalg.norm(ji.T @ coef - off) <= 1e-8 + 1e-6 * np.linalg.norm(off)
 
 
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_projection_onto_nearly_redundant_fitted_surfaces_stays_local(task, seed):
+    """Body flat on the floor and head flat on the ceiling constrain the tilt twice. Fitted
+    equations are never exactly parallel: here each has its normal turned by up to 0.1 degree
+    about where it was touched and its offset moved by up to 0.05 mm (within ``feasible``), as a regression leaves
+    them. The projection must settle next to the point (not slide centimetres along the
+    support to where the tilted equations happen to meet) and meet every equation to within
+    their disagreement."""
+    rng = np.random.default_rng(seed)
+    cs = tuple(sorted(parse_formation("body.v0/bottom.e6+bottom.v6/body.e0+head.v3/top.e0+top.v1/head.e2", task)))
+    exact = CSurface(task, cs, tuple(c.truth_params(task) for c in cs))
+    start = np.column_stack([rng.uniform(0.53, 0.55, 10), np.full(10, 0.223), np.zeros(10), np.full(10, 0.025)])
+    on, ok = exact.project(start)
+    assert ok.all()
+    ref = on[0]
+    params = []
+    for c in cs:
+        p = dict(c.truth_params(task))
+        t = rng.uniform(-1.75e-3, 1.75e-3)  # [rad]
+        p["e"], p["f"] = np.cos(t) * p["e"] - np.sin(t) * p["f"], np.sin(t) * p["e"] + np.cos(t) * p["f"]
+        one = CSurface(task, (c,), (p,))
+        p["b"] += float(one.phi(ref[None])[0, 0]) + rng.uniform(-5e-5, 5e-5)  # turned about the touched place
+        params.append(p)
+    fitted = CSurface(task, cs, tuple(params))
+    q = on + rng.normal(scale=[3e-4, 3e-4, 3e-3, 3e-4], size=on.shape)
+    x, ok = fitted.project(q)
+    assert ok.all()
+    moved = np.abs(x - q).max(axis=0)
+    assert moved[0] < 1e-3 and moved[1] < 2e-3 and moved[3] < 2e-3, moved  # [m]: no slide along the support
+    assert np.abs(fitted.phi(x)).max() <= 1e-4
+
+
 def test_baselines(task):
     t = np.linspace(0, 1, 200)[:, None]
     a, b = np.array([0.5, 0.25, 0.1, 0.0]), np.array([0.56, 0.22, 0.0, 0.0])

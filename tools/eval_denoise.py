@@ -51,7 +51,7 @@ def main() -> None:
     visits = {}
     for s in plan.segments:
         visits.setdefault(s.state, set()).add(s.demo)
-    ratios, true_ratios, removed, straight_pen = [], [], [], 0
+    ratios, true_ratios, removed, ideal, straight_pen = [], [], [], [], 0
     rng = np.random.default_rng(0)
     for s in plan.segments:
         pen = float(clearance(truth, s.derived).max_depth.max())
@@ -69,6 +69,7 @@ def main() -> None:
             best = true_shortest(truth, s.state, s.derived[0], s.derived[-1], d.true_q[s.start:s.stop], rng)
             if np.isfinite(best) and shown > best:
                 removed.append((shown - derived) / (shown - best))
+                ideal.append(best / max(task.path_length(s.shown), 1e-12))
             line = straight_line(s.derived[0], s.derived[-1], task)
             straight_pen += float(clearance(truth, line).max_depth.max()) > 5e-4
     n = len(plan.segments)
@@ -83,18 +84,22 @@ def main() -> None:
               f"{straight_pen} of them")
         if removed:
             print(f"seed {a.seed}: excess length over the true shortest path removed: median "
-                  f"{100 * np.median(removed):.0f} %, per segment {', '.join(f'{100 * r:.0f}' for r in removed)} %")
+                  f"{100 * np.median(removed):.0f} %, per segment {', '.join(f'{100 * r:.0f}' for r in removed)} %; "
+                  f"the true shortest paths themselves are {np.median(ideal):.2f} (median) of the demonstrated "
+                  f"lengths, the best any method can reach")
     cmd = plan.command
     pen = float(clearance(truth, cmd).max_depth.max())
     # the command keeps the contacts of each state it passes, between the via points
     keep = max((float(np.abs(c.phi(truth, part[1:-1])).max()) for part, st in zip(plan.info["parts"], plan.sequence)
                 if len(part) > 2 for c in parse_formation(st, truth)), default=0.0)
     first = next(k for k, st in enumerate(plan.sequence) if st != FREE)
-    spans = []
+    spans, true_spans = [], []
     for d in demos:
         lab = res.labels[d.name]
         k0 = next(k for k, st in enumerate(lab) if st != FREE)
         spans.append(task.path_length(d.q[k0:]))
+        if d.true_q is not None:  # what the teacher did over that span, without tracker noise
+            true_spans.append(task.path_length(d.true_q[k0:]))
     # the command's first contact: where it first reaches the first contact state's surface
     lengths = [task.path_length(x) for x in plan.info.get("parts", [])]
     contact_len = sum(lengths[first:]) if lengths else float("nan")
@@ -102,6 +107,9 @@ def main() -> None:
           f"contact of its state {1e3 * keep:.2f} mm; first contact to "
           f"assembled {1e3 * contact_len:.0f} mm vs median demonstration {1e3 * np.median(spans):.0f} mm "
           f"(ratio {contact_len / np.median(spans):.2f})")
+    if true_spans:
+        print(f"seed {a.seed}: the teachers' true paths over the same span: median {1e3 * np.median(true_spans):.0f} mm "
+              f"(ratio {contact_len / np.median(true_spans):.2f})")
 
 
 if __name__ == "__main__":

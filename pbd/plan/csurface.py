@@ -12,6 +12,16 @@ import numpy as np
 from pbd.task.contacts import PrimitiveContact, surface_gradient, surface_phi
 from pbd.task.geometry import TaskGeometry
 
+# Constraint directions whose eigenvalue in J W^-2 J^T is below this fraction of the largest
+# are treated as redundant (gradients dependent to within about 1 %). A formation with two
+# flat contacts (body flat on the floor, head flat on the ceiling) constrains its tilt twice;
+# fitted equations are never exactly parallel, and satisfying both exactly would need steps
+# of centimetres along the small eigenvector (seen on the default demonstrations: 18 % of a
+# flat-flat state's points converged, moves up to 0.4 m; with this threshold all converge,
+# within 0.1 mm of every equation, moving 0.07 mm along the support). Genuine formations of
+# this task show ratios above 5e-2, such near-redundant ones below 1e-5.
+REDUNDANT_RCOND = 1e-4
+
 
 @dataclass(frozen=True)
 class CSurface:
@@ -61,7 +71,8 @@ class CSurface:
         """Closest points on the surface in the C-space metric, and whether each converged.
 
         Minimises |W (x - q)| subject to phi(x) = 0 by Gauss-Newton on the linearised
-        constraints (minimum-norm steps, so redundant contacts are fine), until the points
+        constraints (minimum-norm steps, so redundant and nearly redundant contacts are fine:
+        ``REDUNDANT_RCOND``), until the points
         stop moving. q: (N, 4). Fitted surfaces of a redundant formation (e.g. base flat on
         the floor and head flat on the ceiling) need not meet exactly: a point counts as
         converged when every |phi| is within ``feasible`` [m].
@@ -81,7 +92,7 @@ class CSurface:
             rhs = np.einsum("nij,nj->ni", jac, xa - qa) - phi
             # minimum-norm multipliers: pseudo-inverse of the symmetric a by its eigenvalues
             w, v = np.linalg.eigh(a)
-            keep = w > 1e-10 * np.max(np.abs(w), axis=1, keepdims=True)
+            keep = w > REDUNDANT_RCOND * np.max(np.abs(w), axis=1, keepdims=True)
             winv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
             lam = np.einsum("nij,nj,nkj,nk->ni", v, winv, v, rhs)
             x_new = qa + np.einsum("nij,ni->nj", jw, lam)
