@@ -363,6 +363,22 @@ def _drives_config(args):
     return replace(cfg, bus=bus)
 
 
+# The virtual drives share this interpreter with the streamer: a stall of the process on a
+# loaded machine looks like a silent drive, so a dry run watches feedback over at least this
+# many cycles (0.1 s at 250 Hz) rather than the shipped 3 meant for hardware.
+DRY_RUN_FEEDBACK_CYCLES = 25
+
+
+def _dry_run_watchdog(cfg):
+    """cfg, its feedback watchdog widened to DRY_RUN_FEEDBACK_CYCLES when the drives are the
+    simulated ones in this process (python-can's virtual bus); unchanged on hardware."""
+    from dataclasses import replace
+
+    if cfg.bus.interface != "virtual" or cfg.stream.feedback_timeout_cycles >= DRY_RUN_FEEDBACK_CYCLES:
+        return cfg
+    return replace(cfg, stream=replace(cfg.stream, feedback_timeout_cycles=DRY_RUN_FEEDBACK_CYCLES))
+
+
 def _virtual_drives(cfg, positions):
     """Simulated drives on the same virtual channel, when the bus is python-can's virtual one."""
     from contextlib import nullcontext
@@ -378,12 +394,13 @@ def cmd_execute(args) -> int:
     from drivers.execute import execute, prepare
     from pbd.io.trajectory import read_trajectory
 
-    cfg = _drives_config(args)
+    cfg = _dry_run_watchdog(_drives_config(args))
     traj = read_trajectory(args.trajectory)
     log_dir = Path(args.log) if args.log else None
     start = prepare(traj, cfg)[0][0]
     if cfg.bus.interface == "virtual":
-        _say(f"dry run: virtual {cfg.protocol.family} drives on python-can's virtual bus '{cfg.bus.channel}'")
+        _say(f"dry run: virtual {cfg.protocol.family} drives on python-can's virtual bus '{cfg.bus.channel}' "
+             f"in this process (feedback watched over {cfg.stream.feedback_timeout_cycles} cycles)")
     with _virtual_drives(cfg, start):
         run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach)
     s = run.result.summary()
@@ -615,17 +632,11 @@ def cmd_run(args) -> int:
     _say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
          f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
          f"min clearance {1e3 * rep.min_clearance:.1f} mm -> {out / 'trajectory.csv'}")
-    from dataclasses import replace
-
     from drivers.config import default_drives_path, load_drives_config
     from drivers.execute import execute, prepare
     from pbd.io.trajectory import read_trajectory
 
-    drives = load_drives_config(default_drives_path("cia402"))
-    # the virtual drives share this interpreter with the streamer: a stall of the process on
-    # a loaded machine would look like a silent drive, so this demonstration run watches
-    # feedback over 25 cycles (0.1 s at 250 Hz) rather than the shipped 3 meant for hardware
-    drives = replace(drives, stream=replace(drives.stream, feedback_timeout_cycles=25))
+    drives = _dry_run_watchdog(load_drives_config(default_drives_path("cia402")))
     traj = read_trajectory(out / "trajectory.csv")
     with _virtual_drives(drives, prepare(traj, drives)[0][0]):
         run = execute(traj, drives, log_dir=out / "execute")

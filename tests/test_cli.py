@@ -147,3 +147,18 @@ def test_simulate_second_geometry_writes_valid_files(tmp_path):
     res = pbd("validate", str(out), "--task", str(task))
     assert res.returncode == 0, res.stderr
     assert res.stdout.count("ok  ") == 2
+
+
+def test_dry_run_watchdog_widened_only_for_drives_in_this_process():
+    """The simulated drives share the interpreter with the streamer (a stall looks like a silent
+    drive); on hardware the shipped watchdog stands."""
+    from dataclasses import replace
+
+    from drivers.config import default_drives_path, load_drives_config
+    from pbd.cli import DRY_RUN_FEEDBACK_CYCLES, _dry_run_watchdog
+
+    shipped = load_drives_config(default_drives_path("cia402"))
+    assert shipped.bus.interface == "virtual" and shipped.stream.feedback_timeout_cycles < DRY_RUN_FEEDBACK_CYCLES
+    assert _dry_run_watchdog(shipped).stream.feedback_timeout_cycles == DRY_RUN_FEEDBACK_CYCLES
+    hardware = replace(shipped, bus=replace(shipped.bus, interface="socketcan", channel="can0"))
+    assert _dry_run_watchdog(hardware).stream == shipped.stream

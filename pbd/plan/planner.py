@@ -51,12 +51,14 @@ class PlannerSettings:
     there (well-known primitives can still meet far from where they were touched), so the
     state is not planned on that surface; known_reach [m]: how far (C-space metric) from
     where a primitive surface was touched its equation is trusted to say that a path goes
-    into the support."""
+    into the support; push_out_depth [m]: the deepest a path point may be inside such a
+    surface and be pushed back onto it (deeper, the equation is not believed there)."""
 
     usable_position: float = 1e-3
     min_points: int = 20
     projection_reach: float = 3e-3
     known_reach: float = 1e-2
+    push_out_depth: float = 3e-3
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -139,11 +141,12 @@ class Planner:
             return False, f"surface not usable for planning: {', '.join(bad)}"
         return True, ""
 
-    def projection_move(self, surf: CSurface, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Projection of points onto a surface: (points, converged, median distance moved [m])."""
+    def projection_move(self, surf: CSurface, pts: np.ndarray) -> float:
+        """Median distance [m] (C-space metric) that projecting points onto a surface moves
+        those that converge; inf if none does."""
         x, ok = surf.project(pts)
         moved = self.task.distance(x, pts)
-        return x, ok, float(np.median(moved[ok])) if ok.any() else np.inf
+        return float(np.median(moved[ok])) if ok.any() else np.inf
 
     def consistent_state(self, state: str) -> tuple[bool, str]:
         """Whether the state's fitted surfaces pass where it was demonstrated (within
@@ -154,13 +157,18 @@ class Planner:
             return False, "not demonstrated"
         surf = _surface(self.task, self.model, state)
         pts = np.vstack([self.points(sg) for sg in self.graph.nodes[state]["segments"]])
-        _, _, moved = self.projection_move(surf, pts)
+        moved = self.projection_move(surf, pts)
         out = (True, "")
         if moved > self.cfg.projection_reach:
             out = (False, f"its fitted surfaces meet {1e3 * moved:.1f} mm (median) from where it was "
                           f"demonstrated (more than {1e3 * self.cfg.projection_reach:.1f} mm)")
         self.consistency[state] = out
         return out
+
+    def trusted(self, state: str) -> bool:
+        """A contact state whose fitted surfaces serve planning: usable and consistent with
+        where it was demonstrated (free space is not a surface)."""
+        return state != FREE and self.usable_state(state)[0] and self.consistent_state(state)[0]
 
     def roadmap(self, state: str) -> Roadmap | None:
         if state in self.roadmaps:
@@ -226,15 +234,14 @@ class Planner:
 
     def push_out(self, state: str, x: np.ndarray) -> np.ndarray:
         """x (N, 4) with every point that is shallowly inside a touched surface (by more than
-        a tenth of a millimetre, less than ``projection_reach``, within the touched stretch
+        a tenth of a millimetre, less than ``push_out_depth``, within the touched stretch
         of its edge and within ``known_reach`` of where it was touched, since a fitted
         equation is only known near its data) projected back onto it, and onto the state's
         own surfaces if they are trusted: the teacher's noise or a path's shortcut must not
         take the robot through a support the demonstrations showed."""
         x = np.array(x, dtype=float)
         own = set(parse_formation(state, self.task)) if state != FREE else set()
-        trusted = state != FREE and self.usable_state(state)[0] and self.consistent_state(state)[0]
-        surf = _surface(self.task, self.model, state) if trusted else None
+        surf = _surface(self.task, self.model, state) if self.trusted(state) else None
         for _ in range(2):  # a push out of one surface can go into another
             moved = False
             for one, (lo, hi), tree in self.touched_surfaces:
@@ -242,7 +249,7 @@ class Planner:
                     continue
                 phi = one.phi(x)[:, 0]
                 u = one.along(x)[:, 0]
-                inside = (phi < -1e-4) & (phi > -self.cfg.projection_reach) & (u >= lo) & (u <= hi)
+                inside = (phi < -1e-4) & (phi > -self.cfg.push_out_depth) & (u >= lo) & (u <= hi)
                 if inside.any():
                     near = tree.query(x[inside] * self.task.metric_weights,
                                       distance_upper_bound=self.cfg.known_reach)[0]
@@ -262,12 +269,12 @@ class Planner:
         """The demonstrated path, its tracker noise smoothed out (:meth:`smoothed`: projecting
         onto the surface does not remove the noise along it, which can reach into a support
         the demonstration never touched), projected onto its C-surface (as it is where that
-        is not trusted), and pushed back out of any touched surface it crosses
-        (:meth:`push_out`)."""
-        if not (self.usable_state(state)[0] and self.consistent_state(state)[0]):
-            return self.push_out(state, smooth)
+        is not trusted). Its callers push it back out of any touched surface it crosses
+        (:meth:`push_out`) once its via points are in place."""
+        if not self.trusted(state):
+            return smooth
         x, ok = _surface(self.task, self.model, state).project(smooth)
-        return self.push_out(state, np.where(ok[:, None], x, smooth))
+        return np.where(ok[:, None], x, smooth)
 
     def plan_on(self, state: str, start: np.ndarray, goal: np.ndarray, demonstrated: np.ndarray) -> tuple[np.ndarray, str, str]:
         """Path on a state's C-surface from start to goal: (path, method, reason).
@@ -289,12 +296,11 @@ class Planner:
     def via_point(self, p: np.ndarray, state: str, neighbour: str | None) -> np.ndarray:
         """A segment's end, projected onto its surface and, where the neighbouring state is
         one of its boundaries, onto that boundary as well (where the contact changes)."""
-        target = state
+        targets = [state]
         if neighbour is not None and parse_formation(state, self.task) < parse_formation(neighbour, self.task):
-            target = neighbour
-        if target == FREE or not (self.usable_state(target)[0] and self.consistent_state(target)[0]):
-            target = state
-        if target == FREE or not (self.usable_state(target)[0] and self.consistent_state(target)[0]):
+            targets.insert(0, neighbour)
+        target = next((t for t in targets if self.trusted(t)), None)
+        if target is None:
             return p
         # no per-point reach test: the last sample of a state can already be across a fast
         # change (the head springing out), and belongs on this state's surface all the same
@@ -392,7 +398,8 @@ def write_plan(plan: Plan, path: str | Path) -> Path:
 def settings_from_toml(path: str | Path) -> PlannerSettings:
     """Planner settings from a TOML file's ``[denoise]`` table (the paper's rules by default).
 
-    Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``projection_reach`` [m], ``known_reach`` [m] and, in
+    Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``projection_reach`` [m], ``known_reach`` [m],
+    ``push_out_depth`` [m] and, in
     ``[denoise.roadmap]``, every field of RoadmapSettings (``samples``, ``md_factor``,
     ``eps_factor``, ``mcd_l_factor``, ``mcd_d`` [m], ``extent_margin`` [m], ``line_checks``,
     ``neighbours``). An unknown key is an error, not ignored.

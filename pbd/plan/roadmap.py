@@ -87,7 +87,6 @@ class Roadmap:
     mcd_l: float
     info: dict = field(default_factory=dict)
     extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
-    boundary_stretch: list = field(default_factory=list)  # (contact, params, (lo, hi)) of boundary primitives
     bands: dict = field(default_factory=dict)  # uninformative boundary inequality -> (lo, hi) of phi [m]
 
     def valid(self, q: np.ndarray) -> np.ndarray:
@@ -253,13 +252,6 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
         extent = np.column_stack([u.min(axis=0) - cfg.extent_margin, u.max(axis=0) + cfg.extent_margin])
     else:
         extent = None
-    stretch = []
-    for c, p, _ in extra:
-        one = CSurface(task, (c,), (p,))
-        pts = [cl for b in boundaries if c in b.surface.contacts for cl in b.clean]
-        if pts:
-            u = np.concatenate([one.along(t)[:, 0] for t in pts])
-            stretch.append((c, p, (u.min() - cfg.extent_margin, u.max() + cfg.extent_margin)))
     pat = _pattern(task, extra, inner)
     # a boundary inequality no demonstrated point of S clears by eps tells nothing about which
     # side of it is free: the region is held to the band of it that the demonstrations showed
@@ -305,7 +297,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
                  {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
                   "n_chains": len(chains),
                   "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0,
-                  "banded": [extra[j][0].label for j in bands]}, extent, stretch, bands)
+                  "banded": [extra[j][0].label for j in bands]}, extent, bands)
     # edges: D (chains and joins), L (free-free), K links (interior-free)
     rows, cols = [], []
     off = 0
