@@ -64,6 +64,9 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
         if d.label is None or not any(d.label):
             raise InputError(f"{d.name}: no 'label' column: use --segmentation auto")
     if mode == "labels":
+        if progress:
+            for d in demos:
+                progress(f"segmented {d.name} (operator labels as given)")
         return {d.name: list(d.label) for d in demos}
     refine = RefineSettings()
     # how much tangential force the contacts carry, from the operator's labels away from
