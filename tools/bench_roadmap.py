@@ -30,7 +30,7 @@ def main() -> None:
     near = q[55] + np.column_stack([np.full(40, -0.003), np.zeros(40), np.linspace(-0.1, 0.1, 40), np.zeros(40)])
     b, _ = bsurf.project(near)
     print(f"{'samples':>8s} {'free pts':>8s} {'edges':>8s} {'build [s]':>9s} {'us / (N log N)':>15s}")
-    for n in (100, 300, 1000, 3000, 10000):
+    for n in (700, 2000, 7000, 20000, 70000):  # about 1e2 .. 1e4 of them are kept as likely-free
         t0 = time.perf_counter()
         rm = build_roadmap(task, surf, [q], [Boundary("corner", bsurf, [b])], {"body.v0/bottom.e5": 1e-4},
                            RoadmapSettings(samples=n), np.random.default_rng(0))
