@@ -193,12 +193,13 @@ class Planner:
                             clean.append(x[conv])
                     if clean:
                         boundaries.append(Boundary(other, surf, clean))
-            interior = [self.points(s) for s in self.graph.nodes[state]["segments"]]
+            # smoothed over each whole demonstration, as the fallback and the via points are
+            interior = [self.smoothed(s) for s in self.graph.nodes[state]["segments"]]
             try:
                 # one random stream per state: the same plan whatever order states are visited in
                 rng = np.random.default_rng([self.cfg.seed, zlib.crc32(state.encode())])
                 rm = build_roadmap(self.task, _surface(self.task, self.model, state), interior, boundaries,
-                                   self.rmse, self.cfg.roadmap, rng)
+                                   self.rmse, self.cfg.roadmap, rng, smoothed=True)
                 if not boundaries:
                     why = "no boundary C-surface demonstrated: no likely-free region"
                 elif rm.info["n_free"] == 0:

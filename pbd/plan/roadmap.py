@@ -219,11 +219,12 @@ def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator
 
 def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarray], boundaries: list[Boundary],
                   rmse: dict[str, float], settings: RoadmapSettings | None = None,
-                  rng: np.random.Generator | None = None) -> Roadmap:
+                  rng: np.random.Generator | None = None, smoothed: bool = False) -> Roadmap:
     """Build the roadmap of one C-surface from its interior chains and boundary segments.
 
-    interior: the demonstrated points of each visit of the formation (measured); rmse: the
-    RMSE [m] of each primitive surface (label -> m), for eps.
+    interior: the demonstrated points of each visit of the formation (measured, or with the
+    tracker noise already taken out if ``smoothed``); rmse: the RMSE [m] of each primitive
+    surface (label -> m), for eps.
     """
     cfg = settings or RoadmapSettings()
     rng = rng or np.random.default_rng(0)
@@ -240,7 +241,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
     # interior chains on S, the tracker's noise smoothed out first
     chains = []
     for pts in interior:
-        x, ok = surface.project(smooth_track(pts))
+        x, ok = surface.project(pts if smoothed else smooth_track(pts))
         if ok.any():
             chains.append(x[ok])
     if not chains:
