@@ -43,11 +43,20 @@ def config(family: str, **stream):
     The virtual drives share this interpreter with the streamer, so a stall of the process
     (tens of milliseconds, now and then on a loaded machine) can look like a silent drive. Tests
     of other behaviours therefore watch feedback over 25 cycles; the tests of missing feedback
-    itself keep the shipped 3 (pass feedback_timeout_cycles=3)."""
+    itself keep the shipped 3 (:func:`feedback_config`)."""
     cfg = load_drives_config(ROOT / "config" / "drives" / f"panda_{family}.toml")
     cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"))
     stream = {"feedback_timeout_cycles": 25, **stream}
     return replace(cfg, stream=replace(cfg.stream, **stream))
+
+
+def feedback_config(family: str):
+    """For the tests of missing feedback: the shipped 3 cycles, at 100 Hz rather than 250 Hz.
+    What is tested is counted in cycles; the longer cycle keeps a stall of this process
+    (the drives' threads share it) from looking like three silent cycles, which at 250 Hz a
+    12 ms stall on a loaded 2-core machine did."""
+    cfg = config(family, feedback_timeout_cycles=3)
+    return replace(cfg, protocol=replace(cfg.protocol, rate_hz=100.0))
 
 
 def motion(cfg, seconds: float = 1.6, amplitude: float = 0.3) -> JointTrajectory:
@@ -374,7 +383,7 @@ def at(cycle, action):
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_drive_stops_replying(family):
-    cfg = config(family, feedback_timeout_cycles=3)
+    cfg = feedback_config(family)
     vd_holder = {}
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint3"].inject(silent=True), vd_holder)
     assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint3")
@@ -432,15 +441,16 @@ def test_path_tolerance_watchdog():
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_delayed_replies(family):
-    cfg = config(family, feedback_timeout_cycles=3)
-    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint6"].inject(delay=0.03), {})
+    cfg = feedback_config(family)
+    # replies late by six cycles
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint6"].inject(delay=6 / cfg.protocol.rate_hz), {})
     assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint6")
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_dropped_frames(family):
     """One lost reply is tolerated; losing them for more than three cycles is not."""
-    cfg = config(family, feedback_timeout_cycles=3)
+    cfg = feedback_config(family)
 
     def brief(k, s, vd):
         if k == 100:
