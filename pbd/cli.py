@@ -364,19 +364,26 @@ def _drives_config(args):
 
 
 # The virtual drives share this interpreter with the streamer: a stall of the process on a
-# loaded machine looks like a silent drive, so a dry run watches feedback over at least this
-# many cycles (0.1 s at 250 Hz) rather than the shipped 3 meant for hardware.
+# loaded machine looks like a silent drive, a missing setpoint or a lost heartbeat, so a dry
+# run watches feedback over at least this many cycles (0.1 s at 250 Hz) rather than the
+# shipped 3 meant for hardware, and its watchdogs wait at least these times [s].
 DRY_RUN_FEEDBACK_CYCLES = 25
+DRY_RUN_COMMAND_TIMEOUT = 0.2
+DRY_RUN_HEARTBEAT_TIMEOUT = 0.4
 
 
 def _dry_run_watchdog(cfg):
-    """cfg, its feedback watchdog widened to DRY_RUN_FEEDBACK_CYCLES when the drives are the
-    simulated ones in this process (python-can's virtual bus); unchanged on hardware."""
+    """cfg, its watchdogs widened (DRY_RUN_*) when the drives are the simulated ones in this
+    process (python-can's virtual bus); unchanged on hardware."""
     from dataclasses import replace
 
-    if cfg.bus.interface != "virtual" or cfg.stream.feedback_timeout_cycles >= DRY_RUN_FEEDBACK_CYCLES:
+    if cfg.bus.interface != "virtual":
         return cfg
-    return replace(cfg, stream=replace(cfg.stream, feedback_timeout_cycles=DRY_RUN_FEEDBACK_CYCLES))
+    s, p = cfg.stream, cfg.protocol
+    return replace(cfg, stream=replace(s, feedback_timeout_cycles=max(s.feedback_timeout_cycles,
+                                                                      DRY_RUN_FEEDBACK_CYCLES)),
+                   protocol=replace(p, command_timeout=max(p.command_timeout, DRY_RUN_COMMAND_TIMEOUT),
+                                    heartbeat_timeout=max(p.heartbeat_timeout, DRY_RUN_HEARTBEAT_TIMEOUT)))
 
 
 def _virtual_drives(cfg, positions):
@@ -400,7 +407,8 @@ def cmd_execute(args) -> int:
     start = prepare(traj, cfg)[0][0]
     if cfg.bus.interface == "virtual":
         _say(f"dry run: virtual {cfg.protocol.family} drives on python-can's virtual bus '{cfg.bus.channel}' "
-             f"in this process (feedback watched over {cfg.stream.feedback_timeout_cycles} cycles)")
+             f"in this process (feedback watched over {cfg.stream.feedback_timeout_cycles} cycles, setpoints over "
+             f"{cfg.protocol.command_timeout:g} s, heartbeats over {cfg.protocol.heartbeat_timeout:g} s)")
     with _virtual_drives(cfg, start):
         run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach)
     s = run.result.summary()

@@ -155,10 +155,13 @@ def test_dry_run_watchdog_widened_only_for_drives_in_this_process():
     from dataclasses import replace
 
     from drivers.config import default_drives_path, load_drives_config
-    from pbd.cli import DRY_RUN_FEEDBACK_CYCLES, _dry_run_watchdog
+    from pbd.cli import DRY_RUN_COMMAND_TIMEOUT, DRY_RUN_FEEDBACK_CYCLES, DRY_RUN_HEARTBEAT_TIMEOUT, _dry_run_watchdog
 
     shipped = load_drives_config(default_drives_path("cia402"))
     assert shipped.bus.interface == "virtual" and shipped.stream.feedback_timeout_cycles < DRY_RUN_FEEDBACK_CYCLES
-    assert _dry_run_watchdog(shipped).stream.feedback_timeout_cycles == DRY_RUN_FEEDBACK_CYCLES
+    dry = _dry_run_watchdog(shipped)
+    assert dry.stream.feedback_timeout_cycles == DRY_RUN_FEEDBACK_CYCLES
+    assert dry.protocol.command_timeout == DRY_RUN_COMMAND_TIMEOUT > shipped.protocol.command_timeout
+    assert dry.protocol.heartbeat_timeout == DRY_RUN_HEARTBEAT_TIMEOUT > shipped.protocol.heartbeat_timeout
     hardware = replace(shipped, bus=replace(shipped.bus, interface="socketcan", channel="can0"))
-    assert _dry_run_watchdog(hardware).stream == shipped.stream
+    assert _dry_run_watchdog(hardware) == hardware

@@ -41,22 +41,32 @@ def config(family: str, **stream):
     """The shipped drives config on a fresh virtual channel.
 
     The virtual drives share this interpreter with the streamer, so a stall of the process
-    (tens of milliseconds, now and then on a loaded machine) can look like a silent drive. Tests
-    of other behaviours therefore watch feedback over 25 cycles; the tests of missing feedback
-    itself keep the shipped 3 (:func:`feedback_config`)."""
+    (tens of milliseconds, now and then on a loaded machine) can look like a silent drive, a
+    missing setpoint or a lost heartbeat. Tests therefore watch feedback over 25 cycles (the
+    tests of missing feedback itself keep the shipped 3, :func:`feedback_config`), and the
+    drives' and the master's own watchdogs wait 0.2 s for a setpoint and 0.4 s for a heartbeat
+    (0.05 s and 0.1 s shipped); what those watchdogs do is tested against these values."""
     cfg = load_drives_config(ROOT / "config" / "drives" / f"panda_{family}.toml")
-    cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"))
+    cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"),
+                  protocol=replace(cfg.protocol, command_timeout=max(cfg.protocol.command_timeout, 0.2),
+                                   heartbeat_timeout=max(cfg.protocol.heartbeat_timeout, 0.4)))
     stream = {"feedback_timeout_cycles": 25, **stream}
     return replace(cfg, stream=replace(cfg.stream, **stream))
 
 
-def feedback_config(family: str):
-    """For the tests of missing feedback: the shipped 3 cycles, at 100 Hz rather than 250 Hz.
-    What is tested is counted in cycles; the longer cycle keeps a stall of this process
-    (the drives' threads share it) from looking like three silent cycles, which at 250 Hz a
-    12 ms stall on a loaded 2-core machine did."""
+def feedback_config(family: str, rate_hz: float = 100.0):
+    """For the tests of missing feedback: the shipped 3 cycles, with the shipped protocol
+    slowed down to ``rate_hz`` (every time constant stretched alike, so the same number of
+    cycles). What is tested is counted in cycles; the longer cycle keeps a stall of this
+    process (the drives' threads share it) from looking like three silent cycles, which at
+    250 Hz a 12 ms stall on a loaded 2-core machine did."""
     cfg = config(family, feedback_timeout_cycles=3)
-    return replace(cfg, protocol=replace(cfg.protocol, rate_hz=100.0))
+    p = cfg.protocol
+    k = p.rate_hz / rate_hz
+    return replace(cfg, protocol=replace(p, rate_hz=rate_hz, heartbeat_period=k * p.heartbeat_period,
+                                         heartbeat_timeout=k * p.heartbeat_timeout,
+                                         command_timeout=k * p.command_timeout,
+                                         following_error_time=k * p.following_error_time))
 
 
 def motion(cfg, seconds: float = 1.6, amplitude: float = 0.3) -> JointTrajectory:
