@@ -242,7 +242,9 @@ def test_noise_level_of_white_noise_on_a_smooth_path(seed, sigma):
     rng = np.random.default_rng(seed)
     t = np.linspace(0.0, 1.0, 600)
     y = 0.02 * np.sin(2 * np.pi * t) + rng.normal(0.0, sigma, len(t))
-    assert noise_level(y) == pytest.approx(sigma, rel=0.2)
+    # the estimate's own spread: 5.7 % standard deviation over 20000 seeds (mean 1.000 sigma);
+    # six of them, so that the test fails on a biased estimator, not on an unlucky seed
+    assert noise_level(y) == pytest.approx(sigma, rel=6 * 0.057)
 
 
 def test_smooth_track_removes_noise_keeps_jumps_and_drops_outliers():
