@@ -72,9 +72,10 @@ class CSurface:
 
         Minimises |W (x - q)| subject to phi(x) = 0 by Gauss-Newton on the linearised
         constraints (minimum-norm steps, so redundant and nearly redundant contacts are fine:
-        ``REDUNDANT_RCOND``), until the points stop moving. q: (N, 4). Fitted surfaces of a redundant formation (e.g. base flat on
-        the floor and head flat on the ceiling) need not meet exactly: a point counts as
-        converged when every |phi| is within ``feasible`` [m].
+        ``REDUNDANT_RCOND``), until the points stop moving. q: (N, 4). Fitted surfaces of a
+        redundant formation (e.g. base flat on the floor and head flat on the ceiling) need
+        not meet exactly: a point counts as converged when every |phi| is within
+        ``feasible`` [m].
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         x = q.copy()
