@@ -24,6 +24,29 @@ from drivers.config import DrivesConfig
 from drivers.protocol import device_factory
 
 
+# Simulated drives in the streamer's own process share its interpreter: a stall of the process
+# on a loaded machine looks like a silent drive, a missing setpoint or a lost heartbeat. Runs
+# against them watch feedback over at least this many cycles (0.1 s at 250 Hz) rather than the
+# shipped 3 meant for hardware, and their watchdogs wait at least these times [s].
+IN_PROCESS_FEEDBACK_CYCLES = 25
+IN_PROCESS_COMMAND_TIMEOUT = 0.2
+IN_PROCESS_HEARTBEAT_TIMEOUT = 0.4
+
+
+def in_process_watchdogs(config: DrivesConfig) -> DrivesConfig:
+    """config, its watchdogs widened (IN_PROCESS_*) when its bus is python-can's virtual one,
+    where the drives are simulated in this process; unchanged on hardware."""
+    from dataclasses import replace
+
+    if config.bus.interface != "virtual":
+        return config
+    s, p = config.stream, config.protocol
+    return replace(config,
+                   stream=replace(s, feedback_timeout_cycles=max(s.feedback_timeout_cycles, IN_PROCESS_FEEDBACK_CYCLES)),
+                   protocol=replace(p, command_timeout=max(p.command_timeout, IN_PROCESS_COMMAND_TIMEOUT),
+                                    heartbeat_timeout=max(p.heartbeat_timeout, IN_PROCESS_HEARTBEAT_TIMEOUT)))
+
+
 class VirtualDrives:
     """positions: joint values the drives start at (joint units); bus: a bus for the drives'
     side (default: a new bus on config.bus, e.g. the same virtual channel as the master)."""

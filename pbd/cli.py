@@ -363,27 +363,12 @@ def _drives_config(args):
     return replace(cfg, bus=bus)
 
 
-# The virtual drives share this interpreter with the streamer: a stall of the process on a
-# loaded machine looks like a silent drive, a missing setpoint or a lost heartbeat, so a dry
-# run watches feedback over at least this many cycles (0.1 s at 250 Hz) rather than the
-# shipped 3 meant for hardware, and its watchdogs wait at least these times [s].
-DRY_RUN_FEEDBACK_CYCLES = 25
-DRY_RUN_COMMAND_TIMEOUT = 0.2
-DRY_RUN_HEARTBEAT_TIMEOUT = 0.4
-
-
 def _dry_run_watchdog(cfg):
-    """cfg, its watchdogs widened (DRY_RUN_*) when the drives are the simulated ones in this
-    process (python-can's virtual bus); unchanged on hardware."""
-    from dataclasses import replace
+    """cfg, its watchdogs widened where the drives are simulated in this process
+    (:func:`drivers.virtual.in_process_watchdogs`); unchanged on hardware."""
+    from drivers.virtual import in_process_watchdogs
 
-    if cfg.bus.interface != "virtual":
-        return cfg
-    s, p = cfg.stream, cfg.protocol
-    return replace(cfg, stream=replace(s, feedback_timeout_cycles=max(s.feedback_timeout_cycles,
-                                                                      DRY_RUN_FEEDBACK_CYCLES)),
-                   protocol=replace(p, command_timeout=max(p.command_timeout, DRY_RUN_COMMAND_TIMEOUT),
-                                    heartbeat_timeout=max(p.heartbeat_timeout, DRY_RUN_HEARTBEAT_TIMEOUT)))
+    return in_process_watchdogs(cfg)
 
 
 def _virtual_drives(cfg, positions):

@@ -27,7 +27,7 @@ from drivers.errors import BusLoadError, NotConnectedError, NotEnabledError, Pre
 from drivers.execute import execute
 from drivers.mit import codec
 from drivers.preflight import check_trajectory
-from drivers.virtual import FaultyBus, VirtualDrives
+from drivers.virtual import FaultyBus, VirtualDrives, in_process_watchdogs
 from pbd.cli import main
 from pbd.errors import LimitViolation
 from pbd.io.trajectory import JointTrajectory, write_trajectory
@@ -42,15 +42,12 @@ def config(family: str, **stream):
 
     The virtual drives share this interpreter with the streamer, so a stall of the process
     (tens of milliseconds, now and then on a loaded machine) can look like a silent drive, a
-    missing setpoint or a lost heartbeat. Tests therefore watch feedback over 25 cycles (the
-    tests of missing feedback itself keep the shipped 3, :func:`feedback_config`), and the
-    drives' and the master's own watchdogs wait 0.2 s for a setpoint and 0.4 s for a heartbeat
-    (0.05 s and 0.1 s shipped); what those watchdogs do is tested against these values."""
+    missing setpoint or a lost heartbeat. Tests therefore run with the watchdogs of a dry run
+    (:func:`drivers.virtual.in_process_watchdogs`: feedback over 25 cycles, 0.2 s for a
+    setpoint, 0.4 s for a heartbeat; the tests of missing feedback itself keep the shipped 3
+    cycles, :func:`feedback_config`); what those watchdogs do is tested against these values."""
     cfg = load_drives_config(ROOT / "config" / "drives" / f"panda_{family}.toml")
-    cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"),
-                  protocol=replace(cfg.protocol, command_timeout=max(cfg.protocol.command_timeout, 0.2),
-                                   heartbeat_timeout=max(cfg.protocol.heartbeat_timeout, 0.4)))
-    stream = {"feedback_timeout_cycles": 25, **stream}
+    cfg = in_process_watchdogs(replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}")))
     return replace(cfg, stream=replace(cfg.stream, **stream))
 
 
