@@ -273,12 +273,15 @@ def cmd_denoise(args) -> int:
         ld, lv = task.path_length(s.shown), task.path_length(s.derived)
         _say(f"{s.demo:6s} {s.index:2d} {s.state[:60]:60s} {s.method:12s} {1e3 * ld:8.1f} {1e3 * lv:11.1f} "
              f"{lv / ld if ld > 0 else float('nan'):5.2f}")
+    for r in plan.refused:
+        _say(f"{r.demo:6s} {r.index:2d} {r.state[:60]:60s} REFUSED: {r.reason}")
     pen = float(clearance(task, plan.command).max_depth.max())
     _say(f"sequence: {' -> '.join(plan.sequence)}")
     _say(f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space metric), "
          f"methods {', '.join(plan.command_methods)}; deepest penetration of the nominal geometry "
          f"{1e3 * pen:.2f} mm")
-    _say(f"denoised {len(plan.segments)} segments in {time.perf_counter() - t0:.1f} s -> {args.out}; "
+    refused = f" ({len(plan.refused)} refused: label contradicted by the data)" if plan.refused else ""
+    _say(f"denoised {len(plan.segments)} segments{refused} in {time.perf_counter() - t0:.1f} s -> {args.out}; "
          f"report (with baselines) -> {report}")
     return 0
 

@@ -48,6 +48,15 @@ def test_best_sequence_prefers_cheap_then_frequent():
         best_sequence(g, "nowhere", cost.get)
 
 
+def test_transition_graph_passes_no_transition_through_a_refused_segment():
+    segs = _segs("a", ["free", "x", "y", "goal"]) + _segs("b", ["free", "x", "goal"])
+    g = transition_graph(segs, refused={segs[2]})  # a's visit of y: its label is contradicted
+    assert "y" not in g
+    assert g.edges["x", "goal"]["examples"] == [("b", 1, 2)]  # b's, not a bridge over a's y
+    assert g.nodes["x"]["visits"] == 2 and g.edges["free", "x"]["examples"] == [("a", 0, 1), ("b", 0, 1)]
+    assert best_sequence(g, "goal", lambda s: 1.0) == ["free", "x", "goal"]
+
+
 def test_transition_graph_of_the_default_demos(task):
     demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
     segs = [s for d in demos for s in segments_of(d.name, d.label)]
@@ -272,6 +281,15 @@ def test_smooth_track_removes_noise_keeps_jumps_and_drops_outliers():
     np.testing.assert_array_equal(smooth_track(meas)[[0, -1]], meas[[0, -1]])
 
 
+def _labels_of(pl, demo: str) -> list[str]:
+    """Per-sample labels of one demonstration, from a planner's segments."""
+    out = [""] * len(pl.demos[demo].q)
+    for seg in pl.segments:
+        if seg.demo == demo:
+            out[seg.start:seg.stop] = [seg.state] * len(seg)
+    return out
+
+
 @pytest.fixture(scope="module")
 def default_planner(task):
     from pbd.learn.model import read_model, write_model
@@ -313,9 +331,16 @@ def test_push_out_of_a_touched_surface(task, default_planner):
 
 
 def test_inconsistent_state_is_not_planned_on_its_surfaces(task, default_planner):
-    """A state whose fitted surfaces meet far from where it was demonstrated (four contacts,
-    visited once) is said so and follows its demonstrated path; a well-shown state is not."""
-    pl = default_planner
+    """A state whose fitted surfaces meet far from where it was demonstrated is said so and
+    follows its demonstrated path; a well-shown state is not. (The embedded default's one
+    such state is a mislabelled visit, which is refused first; with refusals off it is
+    planned and must be caught here.)"""
+    from pbd.plan.planner import Planner, PlannerSettings
+
+    pl = Planner(task, default_planner.model, list(default_planner.demos.values()),
+                 {d: _labels_of(default_planner, d) for d in default_planner.demos},
+                 PlannerSettings(label_contradiction=np.inf))
+    assert not pl.refused
     ok, why = pl.consistent_state("body.v0/bottom.e4")
     assert ok and why == ""
     bad = [s for s in pl.graph.nodes if s != "free" and pl.usable_state(s)[0] and not pl.consistent_state(s)[0]]
@@ -343,3 +368,36 @@ def test_roadmap_of_interior_chains_alone_crosses_between_demonstrations(task):
     path = rm.shortest(q[0], q[-1])
     assert path is not None and task.path_length(path) < 0.6 * task.path_length(q)
     assert np.abs(surf.phi(path)).max() < 1e-9
+
+
+def test_a_segment_whose_label_the_data_contradict_is_refused(task, default_planner):
+    """A visit of the seat floor relabelled as the other base vertex on it (about 20 mm away
+    at the entry tilt) is refused, named and left out of the task graph and of the plan; the
+    segments the embedded default's refinement gets right are all kept, and any it refuses is
+    wrong by ground truth (evaluation only)."""
+    from pbd.plan.planner import Planner, denoise
+    from pbd.plan.report import markdown
+
+    pl = default_planner
+    for seg in pl.refused:  # the embedded default: a refused label is a wrong one
+        truth = np.asarray(pl.demos[seg.demo].true_state[seg.start:seg.stop])
+        assert np.mean(truth != seg.state) > 0.5, seg
+    demos = list(pl.demos.values())
+    labels = {d.name: _labels_of(pl, d.name) for d in demos}
+    victim = max((s for s in pl.segments if s.state == "body.v0/bottom.e4" and s not in pl.refused), key=len)
+    labels[victim.demo][victim.start:victim.stop] = ["body.v1/bottom.e4"] * len(victim)
+    bad = Planner(task, pl.model, demos, labels)
+    (wrong,) = [s for s in bad.refused if s.start == victim.start and s.demo == victim.demo]
+    assert "body.v1/bottom.e4" in bad.refused[wrong] and "contradicts" in bad.refused[wrong]
+    assert set(bad.refused) - {wrong} == set(pl.refused)  # nothing else changes its verdict
+    assert wrong not in bad.graph.nodes["body.v1/bottom.e4"]["segments"]
+    before = [s for s in bad.segments if s.demo == victim.demo and s.stop == victim.start]
+    after = [s for s in bad.segments if s.demo == victim.demo and s.start == victim.stop]
+    if before and after and bad.graph.has_edge(before[0].state, after[0].state):
+        assert all(e[0] != victim.demo for e in bad.graph.edges[before[0].state, after[0].state]["examples"])
+    plan = denoise(task, pl.model, demos, labels)
+    assert not any(s.demo == victim.demo and s.start == victim.start for s in plan.segments)
+    (r,) = [r for r in plan.refused if r.start == victim.start and r.demo == victim.demo]
+    assert r.state == "body.v1/bottom.e4" and r.index == [s for s in bad.segments if s.demo == victim.demo].index(wrong)
+    report = markdown(task, plan, demos)
+    assert "## Refused segments" in report and f"{victim.demo} #{r.index}" in report

@@ -76,6 +76,11 @@ def main() -> None:
     print(f"seed {a.seed}: denoise took {elapsed:.1f} s; {free_ok}/{n} derived segments obstacle-free "
           f"(<= 0.5 mm in the true geometry), {on_ok}/{n} within 1.5 mm of their true C-surfaces; "
           f"{sum(s.method == 'roadmap' for s in plan.segments)} by the roadmap")
+    for r in plan.refused:  # is a refused segment's label really wrong? (ground truth, evaluation only)
+        wrong = np.mean(np.asarray(by_name[r.demo].true_state[r.start:r.stop]) != r.state) \
+            if by_name[r.demo].true_state is not None else float("nan")
+        print(f"seed {a.seed}: refused {r.demo} #{r.index} (samples {r.start}-{r.stop}) {r.state}: {r.reason}; "
+              f"its label is wrong on {100 * wrong:.0f} % of its samples (ground truth)")
     if ratios:
         print(f"seed {a.seed}: segments with injected noise in states visited by >= 3 demonstrations: "
               f"{len(ratios)}, median derived/demonstrated length {np.median(ratios):.2f} (demonstrated path, "

@@ -52,13 +52,18 @@ class PlannerSettings:
     state is not planned on that surface; known_reach [m]: how far (C-space metric) from
     where a primitive surface was touched its equation is trusted to say that a path goes
     into the support; push_out_depth [m]: the deepest a path point may be inside such a
-    surface and be pushed back onto it (deeper, the equation is not believed there)."""
+    surface and be pushed back onto it (deeper, the equation is not believed there);
+    label_contradiction [m]: a segment whose points (smoothed) lie further than this, median,
+    from the usable fitted surface of one of its labelled contacts contradicts its label (the
+    contact was not there: a missed state, a wrong edge): it is refused, neither planned nor
+    passed through at the task level."""
 
     usable_position: float = 1e-3
     min_points: int = 20
     projection_reach: float = 3e-3
     known_reach: float = 1e-2
     push_out_depth: float = 3e-3
+    label_contradiction: float = 3e-3
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -83,6 +88,18 @@ class PlanSegment:
         return self.demonstrated if self.smoothed is None else self.smoothed
 
 
+@dataclass(frozen=True)
+class RefusedSegment:
+    """A demonstrated segment whose label the data contradict: not denoised."""
+
+    state: str
+    demo: str
+    index: int
+    start: int  # samples [start, stop) of the demonstration
+    stop: int
+    reason: str
+
+
 @dataclass
 class Plan:
     sequence: list[str]
@@ -90,6 +107,7 @@ class Plan:
     command: np.ndarray
     command_methods: list[str]
     info: dict = field(default_factory=dict)
+    refused: list[RefusedSegment] = field(default_factory=list)
 
 
 def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:
@@ -113,12 +131,20 @@ class Planner:
         self.cfg = settings or PlannerSettings()
         self.demos = {d.name: d for d in demos}
         self.segments: list[Segment] = [s for d in demos for s in segments_of(d.name, labels[d.name])]
-        self.graph = transition_graph(self.segments)
+        self._smoothed: dict[str, np.ndarray] = {}
+        self.refused: dict[Segment, str] = {}
+        for seg in self.segments:
+            why = self.contradiction(seg)
+            if why:
+                self.refused[seg] = why
+                log.warning("%s samples %d-%d, labelled %s: %s; segment not planned", seg.demo, seg.start,
+                            seg.stop, seg.state, why)
+        self.planned = [s for s in self.segments if s not in self.refused]
+        self.graph = transition_graph(self.segments, self.refused)
         self.rmse = {k: float(s.rmse) for k, s in model.surfaces.items() if s.rmse is not None}
         self.roadmaps: dict[str, Roadmap | None] = {}
         self.reasons: dict[str, str] = {}
         self.consistency: dict[str, tuple[bool, str]] = {}
-        self._smoothed: dict[str, np.ndarray] = {}
 
     def points(self, seg: Segment) -> np.ndarray:
         return self.demos[seg.demo].q[seg.start:seg.stop]
@@ -134,6 +160,24 @@ class Planner:
         """First and last configuration of a segment, smoothed (:meth:`smoothed`)."""
         sm = self.smoothed(seg)
         return sm[0], sm[-1]
+
+    def contradiction(self, seg: Segment) -> str:
+        """Why the data contradict a segment's label ('' if they do not): one of its labelled
+        contacts, with a usable fitted surface, is further than ``label_contradiction`` (median
+        over the segment) from where the segment was. A contact whose surface is not usable
+        cannot be judged and is taken as labelled."""
+        if seg.state == FREE:
+            return ""
+        sm = self.smoothed(seg)
+        for c in sorted(parse_formation(seg.state, self.task)):
+            if not _usable(self.model, c.label, self.cfg):
+                continue
+            one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
+            away = float(np.median(np.abs(one.phi(sm)[:, 0])))
+            if away > self.cfg.label_contradiction:
+                return (f"contact {c.label} is {1e3 * away:.1f} mm (median) from its fitted surface "
+                        f"(more than {1e3 * self.cfg.label_contradiction:.1f} mm): the label contradicts the data")
+        return ""
 
     def usable_state(self, state: str) -> tuple[bool, str]:
         bad = [c.label for c in parse_formation(state, self.task) if not _usable(self.model, c.label, self.cfg)]
@@ -222,7 +266,7 @@ class Planner:
             if not _usable(self.model, label, self.cfg):
                 continue
             c = parse_contact(label, self.task)
-            pts = [self.points(sg) for sg in self.segments
+            pts = [self.points(sg) for sg in self.planned
                    if sg.state != FREE and c in parse_formation(sg.state, self.task)]
             if not pts:
                 continue
@@ -315,6 +359,8 @@ class Planner:
             by_demo.setdefault(seg.demo, []).append(seg)
         for demo, segs in by_demo.items():
             for i, seg in enumerate(segs):
+                if seg in self.refused:
+                    continue
                 pts = self.points(seg)
                 prev = segs[i - 1].state if i > 0 else None
                 nxt = segs[i + 1].state if i + 1 < len(segs) else None
@@ -375,7 +421,9 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     command = np.vstack(parts)
     info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
             "reasons": pl.reasons, "parts": parts}
-    return Plan(seq, segs, command, methods, info)
+    index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
+    refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
+    return Plan(seq, segs, command, methods, info, refused)
 
 
 def plan_dict(plan: Plan) -> dict:
@@ -386,6 +434,7 @@ def plan_dict(plan: Plan) -> dict:
                       "derived": s.derived.tolist(), "method": s.method, "reason": s.reason} for s in plan.segments],
         "command": plan.command.tolist(),
         "command_methods": plan.command_methods,
+        "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "reason": r.reason} for r in plan.refused],
     }
 
 
@@ -400,7 +449,7 @@ def settings_from_toml(path: str | Path) -> PlannerSettings:
     """Planner settings from a TOML file's ``[denoise]`` table (the paper's rules by default).
 
     Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``projection_reach`` [m], ``known_reach`` [m],
-    ``push_out_depth`` [m] and, in
+    ``push_out_depth`` [m], ``label_contradiction`` [m] and, in
     ``[denoise.roadmap]``, every field of RoadmapSettings (``samples``, ``md_factor``,
     ``eps_factor``, ``mcd_l_factor``, ``mcd_d`` [m], ``extent_margin`` [m], ``line_checks``,
     ``neighbours``). An unknown key is an error, not ignored.

@@ -72,14 +72,10 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         return bool(clearance(geo, path).max_depth.max() <= PENETRATION)
 
     # neighbours of each segment, for the most consistent demonstration of the same state pair
-    seq: dict[str, list] = {}
-    for s in plan.segments:
-        seq.setdefault(s.demo, []).append(s)
-    key = {}
-    for demo, segs in seq.items():
-        for i, s in enumerate(segs):
-            key[(demo, s.index)] = (segs[i - 1].state if i else None, s.state,
-                                    segs[i + 1].state if i + 1 < len(segs) else None)
+    # (a refused segment is nobody's neighbour: what happened there is not known)
+    at = {(s.demo, s.index): s.state for s in plan.segments}
+    key = {(s.demo, s.index): (at.get((s.demo, s.index - 1)), s.state, at.get((s.demo, s.index + 1)))
+           for s in plan.segments}
     groups: dict[tuple, list] = {}
     for s in plan.segments:
         groups.setdefault(key[(s.demo, s.index)], []).append(s)
@@ -122,6 +118,11 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
                      f"{r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | {r.kd * 1e3:.1f} ({_yn(r.kd_free)}) | "
                      f"{r.line * 1e3:.1f} ({_yn(r.line_free)}) | {r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}) | "
                      f"{_yn(r.raw_free)} |")
+    if plan.refused:
+        lines += ["", "## Refused segments", "",
+                  "Segments whose label the data contradict are neither denoised nor passed through at the "
+                  "task level:", ""]
+        lines += [f"- {r.demo} #{r.index} (samples {r.start}-{r.stop}) `{r.state}`: {r.reason}" for r in plan.refused]
     n = len(rs)
     lines += ["", "## Summary", "",
               f"- {sum(r.free for r in rs)}/{n} derived segments obstacle-free; {sum(r.removed == 'Yes' for r in rs)} "
@@ -130,5 +131,6 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
               f"- straight-line baseline obstacle-free on {sum(r.line_free for r in rs)}/{n}; Kaiser & Dillmann on "
               f"{sum(r.kd_free for r in rs)}/{n}; raw demonstrations on {sum(r.raw_free for r in rs)}/{n}",
               f"- median derived/demonstrated length {np.median([r.derived / max(r.demonstrated, 1e-12) for r in rs]):.2f}",
+              f"- {len(plan.refused)} segment(s) refused (label contradicted by the data)",
               ""]
     return "\n".join(lines)

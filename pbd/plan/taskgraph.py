@@ -9,7 +9,7 @@ demonstrated states win.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 
 import networkx as nx
 
@@ -29,12 +29,14 @@ class NoSequenceError(PbdError):
         super().__init__(f"no demonstrated sequence of contact states leads from {start!r} to {goal!r}")
 
 
-def transition_graph(segments: Iterable[Segment]) -> nx.DiGraph:
+def transition_graph(segments: Iterable[Segment], refused: Collection[Segment] = ()) -> nx.DiGraph:
     """Directed graph of formations from the demonstrations' segments (in order per demo).
 
     Node attributes: ``visits`` (number of segments), ``demos`` (set of names), ``segments``
     (list of Segment). Edge attributes: ``count`` and ``examples`` ((demo, from-segment
-    index, to-segment index) in that demo's list).
+    index, to-segment index) in that demo's list, ``refused`` ones included).
+    ``refused``: segments whose label the data contradict: not visits, and no transition
+    passes through them (what really happened there is not known).
     """
     g = nx.DiGraph()
     by_demo: dict[str, list[Segment]] = {}
@@ -43,13 +45,15 @@ def transition_graph(segments: Iterable[Segment]) -> nx.DiGraph:
     for demo, segs in by_demo.items():
         segs.sort(key=lambda s: s.start)
         for i, s in enumerate(segs):
+            if s in refused:
+                continue
             if s.state not in g:
                 g.add_node(s.state, visits=0, demos=set(), segments=[])
             node = g.nodes[s.state]
             node["visits"] += 1
             node["demos"].add(demo)
             node["segments"].append(s)
-            if i > 0:
+            if i > 0 and segs[i - 1] not in refused:
                 a = segs[i - 1].state
                 if g.has_edge(a, s.state):
                     g.edges[a, s.state]["count"] += 1
