@@ -209,6 +209,12 @@ def test_denoise_default_demonstrations(tmp_path, task):
     assert np.all(np.isfinite(cmd)) and cmd.shape[1] == 4
     report = (tmp_path / "plan.md").read_text()
     assert "| demo | # | state | method | noise removed? |" in report and "Kaiser & Dillmann" in report
+    # ground truth: every contact segment with injected motion has its true shortest path, and
+    # the derived path removed most of the teacher's excess over it (evaluation only)
+    rows = [r.split("|")[1:-1] for r in report.splitlines() if r.startswith("| demo") and "| # |" not in r]
+    excess = [float(r[-1].strip(" %")) for r in rows if r[-1].strip() != "-"]
+    assert len(excess) >= 8 and np.median(excess) >= 90
+    assert "excess over the true shortest path removed" in report
 
 
 def test_denoise_config_and_determinism(tmp_path, task):
@@ -401,3 +407,58 @@ def test_a_segment_whose_label_the_data_contradict_is_refused(task, default_plan
     assert r.state == "body.v1/bottom.e4" and r.index == [s for s in bad.segments if s.demo == victim.demo].index(wrong)
     report = markdown(task, plan, demos)
     assert "## Refused segments" in report and f"{victim.demo} #{r.index}" in report
+
+
+def test_roadmap_of_one_chain_cuts_its_own_back_and_forth(task):
+    """One demonstration, no boundary: where it comes back through itself the chain is joined
+    to itself, so the detour out and back is cut (never below the chord, on the surface)."""
+    from pbd.plan.roadmap import build_roadmap
+
+    surf, q = _detour_demo(task)
+    rm = build_roadmap(task, surf, [q], [], {}, rng=np.random.default_rng(0))
+    assert rm.info["n_free"] == 0 and rm.info["n_chains"] == 1 and rm.info["n_joins"] > 0
+    path = rm.shortest(q[0], q[-1])
+    chord = float(task.distance(q[:1], q[-1:])[0])
+    assert path is not None and chord - 1e-12 <= task.path_length(path) < 1.3 * chord < 0.5 * task.path_length(q)
+    assert np.abs(surf.phi(path)).max() < 1e-9
+    straight = rm.shortest(q[0], q[39])  # out to the far end: nothing to cut
+    assert task.path_length(straight) > 0.95 * task.path_length(q[:40])
+
+
+def test_true_shortest_oracle(task, default_planner):
+    """The evaluation oracle: along the seat floor, clear of the walls, the shortest path is
+    the straight slide (the chord); on a demonstrated segment whose straight line goes into a
+    support it finds a longer path, no longer than the teacher's own (noise-free) one."""
+    from pbd.learn.evaluation import truth_task
+    from pbd.plan.baselines import straight_line
+    from pbd.plan.oracle import true_shortest
+    from pbd.sim.features import task_features
+    from pbd.task.clearance import clearance
+
+    y0 = task_features(task).q_assembled[0]
+    (contact,) = tuple(parse_formation("body.v0/bottom.e4", task))
+    floor = CSurface(task, (contact,), (contact.truth_params(task),))
+    # upright, the head compressed 10 mm: the body slides freely over most of the seat
+    ends, ok = floor.project(np.array([[y0 - 0.002, 0.22, 0.0, 0.01], [y0 + 0.003, 0.22, 0.0, 0.01]]))
+    assert ok.all() and clearance(task, np.linspace(ends[0], ends[1], 30)).max_depth.max() == 0.0
+    chord = float(task.distance(ends[:1], ends[1:])[0])
+    along = true_shortest(task, "body.v0/bottom.e4", ends[0], ends[1], np.linspace(ends[0], ends[1], 20),
+                          np.random.default_rng(0))
+    assert chord <= along < 1.05 * chord
+    pl = default_planner
+    checked = 0
+    for seg in pl.planned:
+        d = pl.demos[seg.demo]
+        taught = d.true_q[seg.start:seg.stop]
+        if seg.state == "free" or len(seg) < 30 or np.any(np.asarray(d.true_state[seg.start:seg.stop]) != seg.state):
+            continue
+        truth = truth_task(task, d)
+        if clearance(truth, straight_line(taught[0], taught[-1], task)).max_depth.max() < 1e-3:
+            continue
+        length = true_shortest(truth, seg.state, taught[0], taught[-1], taught, np.random.default_rng(0))
+        chord = float(task.distance(taught[:1], taught[-1:])[0])
+        assert 1.001 * chord < length <= 1.02 * task.path_length(taught), seg
+        checked += 1
+        if checked == 3:
+            break
+    assert checked

@@ -51,7 +51,7 @@ def main() -> None:
     visits = {}
     for s in plan.segments:
         visits.setdefault(s.state, set()).add(s.demo)
-    ratios, true_ratios, removed, ideal, straight_pen = [], [], [], [], 0
+    ratios, true_ratios, removed, ideal, chords, straight_pen = [], [], [], [], [], 0
     rng = np.random.default_rng(0)
     for s in plan.segments:
         pen = float(clearance(truth, s.derived).max_depth.max())
@@ -64,6 +64,8 @@ def main() -> None:
         if noisy and len(visits[s.state]) >= 3 and s.state != FREE:
             derived = task.path_length(s.derived)
             ratios.append(derived / max(task.path_length(s.shown), 1e-12))
+            # no path between the segment's via points is shorter than the chord joining them
+            chords.append(float(task.distance(s.derived[:1], s.derived[-1:])[0]) / max(task.path_length(s.shown), 1e-12))
             shown = task.path_length(d.true_q[s.start:s.stop])  # what the teacher did, without sensor noise
             true_ratios.append(derived / max(shown, 1e-12))
             best = true_shortest(truth, s.state, s.derived[0], s.derived[-1], d.true_q[s.start:s.stop], rng)
@@ -87,11 +89,14 @@ def main() -> None:
               f"tracker noise smoothed out), "
               f"{np.median(true_ratios):.2f} (the teacher's true path); the straight line penetrates on "
               f"{straight_pen} of them")
+        print(f"seed {a.seed}: per segment derived/demonstrated {', '.join(f'{r:.2f}' for r in ratios)}; the chord "
+              f"between each segment's via points, shorter than any path between them: "
+              f"{', '.join(f'{c:.2f}' for c in chords)} (median {np.median(chords):.2f})")
         if removed:
             print(f"seed {a.seed}: excess length over the true shortest path removed: median "
                   f"{100 * np.median(removed):.0f} %, per segment {', '.join(f'{100 * r:.0f}' for r in removed)} %; "
-                  f"the true shortest paths themselves are {np.median(ideal):.2f} (median) of the demonstrated "
-                  f"lengths, the best any method can reach")
+                  f"the true shortest paths (the oracle's) are {np.median(ideal):.2f} (median) of the demonstrated "
+                  f"lengths")
     cmd = plan.command
     pen = float(clearance(truth, cmd).max_depth.max())
     # the command keeps the contacts of each state it passes, between the via points

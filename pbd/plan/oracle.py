@@ -30,7 +30,15 @@ def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.n
                   rng: np.random.Generator, samples: int = 3000, spread: float = 0.01,
                   neighbours: int = 12, checks: int = 6) -> float:
     """Length [m, C-space metric] of the shortest truly free path on the true C-surface from
-    start to goal (inf if none is found). around: configurations the search is spread about."""
+    start to goal (inf if none is found). around: configurations the search is spread about;
+    samples: random configurations spread ``spread`` [m, metric] about them; neighbours: edges
+    tried per node; checks: interior points of an edge that must be free.
+
+    Lazy: the straight edges are checked only when a shortest path uses them, and the search
+    is repeated without those found blocked, until a path's edges are all free. It finds the
+    same path as checking every edge first (an unchecked edge is never longer than it is), at
+    a fraction of the clearance tests.
+    """
     contacts = tuple(sorted(parse_formation(state, truth)))
     surf = CSurface(truth, contacts, tuple(c.truth_params(truth) for c in contacts))
     w = truth.metric_weights
@@ -39,23 +47,48 @@ def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.n
     cand = seeds + rng.normal(size=seeds.shape) * spread / w
     cand[:, 3] = np.clip(cand[:, 3], 0, truth.head.delta_max)
     pts, ok = surf.project(np.vstack([base, cand]))
-    keep = ok & _free(truth, pts)
-    keep[:2] = True  # start and goal are the endpoints whatever their clearance
-    nodes = pts[keep]
+    ok[:2] = True  # start and goal are the endpoints whatever their clearance
+    nodes = pts[ok]
     nodes[0], nodes[1] = surf.project(start)[0][0], surf.project(goal)[0][0]
+    n = len(nodes)
     tree = cKDTree(nodes * w)
-    k = min(neighbours + 1, len(nodes))
+    k = min(neighbours + 1, n)
     dd, ii = tree.query(nodes * w, k=k)
-    src = np.repeat(np.arange(len(nodes)), k - 1)
+    src = np.repeat(np.arange(n), k - 1)
     dst = ii[:, 1:].ravel()
-    good = np.isfinite(dd[:, 1:].ravel()) & (dst < len(nodes))
+    good = np.isfinite(dd[:, 1:].ravel()) & (dst < n)
     pairs = np.unique(np.sort(np.column_stack([src[good], dst[good]]), axis=1), axis=0)
-    ok = np.ones(len(pairs), dtype=bool)
-    for t in np.linspace(0, 1, checks + 2)[1:-1]:
-        mid, conv = surf.project(nodes[pairs[:, 0]] + t * (nodes[pairs[:, 1]] - nodes[pairs[:, 0]]))
-        ok &= conv & _free(truth, mid)
-    pairs = pairs[ok]
-    d = np.maximum(truth.distance(nodes[pairs[:, 0]], nodes[pairs[:, 1]]), 1e-12)
-    g = coo_matrix((np.r_[d, d], (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]])),
-                   shape=(len(nodes), len(nodes))).tocsr()
-    return float(dijkstra(g, directed=False, indices=0)[1])
+    length = np.maximum(truth.distance(nodes[pairs[:, 0]], nodes[pairs[:, 1]]), 1e-12)
+    keys = pairs[:, 0] * n + pairs[:, 1]  # sorted, as the pairs are: an edge's index by bisection
+    alive = np.ones(len(pairs), dtype=bool)  # edges not (yet) found blocked
+    checked = np.zeros(len(pairs), dtype=bool)
+    node_checked = np.zeros(n, dtype=bool)
+    node_checked[:2] = True
+    t = np.linspace(0, 1, checks + 2)[1:-1, None, None]
+    while True:
+        p, d = pairs[alive], length[alive]
+        g = coo_matrix((np.r_[d, d], (np.r_[p[:, 0], p[:, 1]], np.r_[p[:, 1], p[:, 0]])), shape=(n, n)).tocsr()
+        dist, pred = dijkstra(g, directed=False, indices=0, return_predecessors=True)
+        if not np.isfinite(dist[1]):
+            return float("inf")
+        route = [1]
+        while route[-1] != 0:
+            route.append(int(pred[route[-1]]))
+        u, v = np.array(route[1:]), np.array(route[:-1])
+        edges = np.searchsorted(keys, np.minimum(u, v) * n + np.maximum(u, v))
+        todo = edges[~checked[edges]]
+        if not len(todo):
+            return float(dist[1])
+        # the route's unchecked nodes and edges in one go
+        at = np.array(route)[~node_checked[route]]
+        a, b = nodes[pairs[todo, 0]], nodes[pairs[todo, 1]]
+        mid, conv = surf.project((a + t * (b - a)).reshape(-1, 4))
+        free = _free(truth, np.vstack([nodes[at], mid]))
+        node_free = free[:len(at)]
+        edge_free = (conv & free[len(at):]).reshape(checks, -1).all(axis=0)
+        checked[todo] = True
+        alive[todo[~edge_free]] = False
+        node_checked[at] = True
+        blocked = at[~node_free]
+        if len(blocked):  # a node inside a support: none of its edges can be used
+            alive[np.isin(pairs[:, 0], blocked) | np.isin(pairs[:, 1], blocked)] = False

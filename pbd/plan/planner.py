@@ -326,8 +326,9 @@ class Planner:
         demonstrated: the segment's smoothed configurations, the fallback."""
         rm = self.roadmap(state)
         # without likely-free points the roadmap is still its interior chains joined where
-        # demonstrations of the state come close: a path may cross from one to another
-        if rm is not None and (rm.info["n_free"] > 0 or rm.info["n_chains"] > 1):
+        # demonstrations of the state come close (or one comes back near itself): a path may
+        # cross from one to another, or cut a loop short
+        if rm is not None and (rm.info["n_free"] > 0 or rm.info["n_joins"] > 0):
             surf = rm.surface
             (s, g), ok = surf.project(np.vstack([start, goal]))
             path = rm.shortest(s, g) if ok.all() else None

@@ -8,13 +8,19 @@ Definitions (written into the report too):
   (:func:`pbd.plan.smoothing.smooth_track`; white tracker noise alone makes a slow motion
   look many times longer than the teacher moved), the raw length beside it;
 - **noise removed?** ``Yes``: the derived path is obstacle-free and at most 0.9 x the
-  demonstrated length; ``No noise``: the demonstration carries ground truth, none of the
+  demonstrated length, or (ground truth) removes at least half the excess length; ``No noise``: the demonstration carries ground truth, none of the
   segment was injected suboptimal motion, and the derived path is not that much shorter;
   ``No``: otherwise (noise was there, or cannot be ruled out, and was not removed).
+- **excess removed** (where the demonstrations carry ground truth, on contact segments with
+  injected suboptimal motion): (teacher's true length - derived) / (teacher's true length -
+  true shortest), the true shortest path on the true C-surface between the segment's via
+  points through truly free configurations (:func:`pbd.plan.oracle.true_shortest`), the
+  teacher's true length that of the noise-free ``true_*`` path. Evaluation only.
 """
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,23 +28,30 @@ import numpy as np
 from pbd.io.demo import Demonstration
 from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
+from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import Plan
 from pbd.task.clearance import clearance
+from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
 
 PENETRATION = 5e-4  # [m]
 SHORTER = 0.9
+EXCESS = 0.5  # share of the excess over the true shortest path that counts as removed
 
 DEFINITIONS = (
     f"*obstacle-free*: no penetration of a support beyond {PENETRATION * 1e3:.1f} mm ({{judge}} geometry). "
     "*demonstrated*: length of the demonstrated path with the tracker noise smoothed out (raw: as measured, "
     "noise included). "
-    f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length; "
+    f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length, or "
+    f"removing at least {100 * EXCESS:.0f} % of the excess length (ground truth, below); "
     "No noise: ground truth says the segment had no injected suboptimal motion and the derived path is not "
     "that much shorter; No: otherwise. Baselines: raw demonstration; Kaiser & Dillmann (ineffective actions "
     "under 1 mm dropped, loops closing within 1 mm cut, on the raw path); straight line between the segment's "
     "via-points; the most consistent demonstration (smoothed) of the same state between the same neighbours "
-    "(Tso & Liu).")
+    "(Tso & Liu). *excess removed* (ground truth, contact segments with injected suboptimal motion): "
+    "(teacher's true length - derived) / (teacher's true length - true shortest path on the true C-surface "
+    "between the same via-points); - where there is no ground truth, no injected motion, or no free path was "
+    "found.")
 
 
 @dataclass
@@ -59,6 +72,8 @@ class Row:
     consistent: float
     consistent_free: bool
     raw_free: bool
+    shortest: float | None = None  # true shortest path [m] (ground truth, noisy segments)
+    excess_removed: float | None = None  # share of the teacher's excess over it the derived path removed
 
 
 def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[list[Row], str]:
@@ -86,7 +101,16 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         ok = free(s.derived)
         d = by_name[s.demo]
         noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())
-        if ok and lv <= SHORTER * ld:
+        shortest = excess = None
+        if noisy and d.true_q is not None and d.truth_geometry and s.state != FREE:
+            taught = d.true_q[s.start:s.stop]
+            rng = np.random.default_rng([zlib.crc32(s.demo.encode()), s.index])  # the same figure every run
+            best_len = true_shortest(geo, s.state, s.derived[0], s.derived[-1], taught, rng)
+            if np.isfinite(best_len):
+                shortest = best_len
+                extra = task.path_length(taught) - best_len
+                excess = (task.path_length(taught) - lv) / extra if extra > 0 else None
+        if ok and (lv <= SHORTER * ld or (excess is not None and excess >= EXCESS)):
             removed = "Yes"
         elif noisy is False:
             removed = "No noise"
@@ -97,7 +121,7 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         mc = best[key[(s.demo, s.index)]].shown
         out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok, removed,
                        task.path_length(kd), free(kd), task.path_length(line), free(line), task.path_length(mc),
-                       free(mc), free(s.demonstrated)))
+                       free(mc), free(s.demonstrated), shortest, excess))
     return out, judge
 
 
@@ -111,13 +135,15 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
              f"Sequence: {' -> '.join(f'`{s}`' for s in plan.sequence)}; command "
              f"{task.path_length(plan.command) * 1e3:.1f} mm (C-space metric).", "",
              "| demo | # | state | method | noise removed? | obstacle-free | demonstrated [mm] | raw [mm] | derived [mm] | "
-             "K&D [mm] (free) | straight [mm] (free) | most consistent [mm] (free) | raw free |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "K&D [mm] (free) | straight [mm] (free) | most consistent [mm] (free) | raw free | "
+             "true shortest [mm] | excess removed |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         lines.append(f"| {r.demo} | {r.index} | `{r.state}` | {r.method} | {r.removed} | {_yn(r.free)} | "
                      f"{r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | {r.kd * 1e3:.1f} ({_yn(r.kd_free)}) | "
                      f"{r.line * 1e3:.1f} ({_yn(r.line_free)}) | {r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}) | "
-                     f"{_yn(r.raw_free)} |")
+                     f"{_yn(r.raw_free)} | {'-' if r.shortest is None else f'{r.shortest * 1e3:.1f}'} | "
+                     f"{'-' if r.excess_removed is None else f'{100 * r.excess_removed:.0f} %'} |")
     if plan.refused:
         lines += ["", "## Refused segments", "",
                   "Segments whose label the data contradict are neither denoised nor passed through at the "
@@ -132,5 +158,8 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
               f"{sum(r.kd_free for r in rs)}/{n}; raw demonstrations on {sum(r.raw_free for r in rs)}/{n}",
               f"- median derived/demonstrated length {np.median([r.derived / max(r.demonstrated, 1e-12) for r in rs]):.2f}",
               f"- {len(plan.refused)} segment(s) refused (label contradicted by the data)",
+              *([f"- excess over the true shortest path removed (ground truth, {len(ex)} contact segments with "
+                 f"injected suboptimal motion): median {100 * np.median(ex):.0f} %"]
+                if (ex := [r.excess_removed for r in rs if r.excess_removed is not None]) else []),
               ""]
     return "\n".join(lines)

@@ -14,7 +14,8 @@ C-space for ``free``):
    distance dst in (0, md] (a random tangent direction, then projected onto S), kept only
    inside the bounded region;
 4. interior chains: the demonstrated points of S's segments projected onto S, joined where
-   two chains come within mcd_d;
+   two chains come within mcd_d, and where one comes back within mcd_d of itself (a loop, a
+   back-and-forth, a hesitation: the teacher showed both ends free, as for two chains);
 5. graph K: likely-free pairs closer than mcd_l whose straight line stays in the bounded
    region (L), the interior chains (D), and interior-to-likely-free links within mcd_l;
    the derived path is the least-cost path in K (C-space metric).
@@ -309,13 +310,16 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
         off += len(c)
     tree = cKDTree(nodes * w)
     n_in = len(inner)
-    if mcd_d > 0 and len(chains) > 1:
+    rm.info["n_joins"] = 0
+    if mcd_d > 0:
         owner = np.concatenate([np.full(len(c), j) for j, c in enumerate(chains)])
         pairs = cKDTree(inner * w).query_pairs(mcd_d, output_type="ndarray")
-        pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]] if len(pairs) else pairs
+        if len(pairs):  # successive points of a chain are linked already
+            pairs = pairs[(owner[pairs[:, 0]] != owner[pairs[:, 1]]) | (np.abs(pairs[:, 0] - pairs[:, 1]) > 1)]
         if len(pairs):
             rows.append(pairs[:, 0])
             cols.append(pairs[:, 1])
+            rm.info["n_joins"] = int(len(pairs))
     if mcd_l > 0 and len(free):
         # each node to at most `neighbours` nearest within mcd_l: construction stays N log N
         # however densely the likely-free points are drawn
