@@ -189,7 +189,7 @@ def cmd_validate(args) -> int:
 # --- fit -------------------------------------------------------------------------------------------
 
 
-def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Path | None):
+def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Path | None, drift: bool = False):
     from pbd.learn.model import write_model
     from pbd.learn.pipeline import learn
     from pbd.learn.report import markdown, terminal_table
@@ -202,7 +202,9 @@ def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Pa
             done.append(msg)
             _progress(len(done), n, msg)
 
-    res = learn(task, demos, segmentation, joint, progress=progress)
+    from pbd.learn.drift import DriftSettings
+
+    res = learn(task, demos, segmentation, joint, progress=progress, drift=DriftSettings() if drift else None)
     unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
     if unidentified:
         log.warning("%d surfaces not identified (the report says why): %s", len(unidentified), ", ".join(unidentified))
@@ -228,7 +230,8 @@ def cmd_fit(args) -> int:
     if demos is None:
         return 2
     t0 = time.perf_counter()
-    res, table = fit_demos(task, demos, args.segmentation, not args.independent, Path(args.out), report)
+    res, table = fit_demos(task, demos, args.segmentation, not args.independent, Path(args.out), report,
+                           args.drift)
     _say(table)
     unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
     _say(f"fitted {len(res.fits)} primitive C-surfaces from {len(demos)} demonstrations in "
@@ -251,6 +254,11 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
     settings = settings_from_toml(config) if config is not None else None
     model = read_model(model_path, task)
     labels = segment(task, demos, model.segmentation)
+    if model.drift is not None:  # the model was fitted without the tracker's drift: plan without it too
+        from pbd.learn.drift import compensate, trusted
+
+        surfaces = {k: s.params for k, s in model.surfaces.items() if trusted(s.n_points, s.position_se)}
+        demos, _ = compensate(task, demos, labels, surfaces, model.drift)
     plan = denoise(task, model, demos, labels, settings)
     write_plan(plan, out)
     if report is not None:
@@ -692,6 +700,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refined: operator labels moved to the force signal (default); labels: as given; "
                         "auto: no labels, nominal geometry and force")
     f.add_argument("--independent", action="store_true", help="report independent per-surface fits, not the joint fit")
+    f.add_argument("--drift", action="store_true",
+                   help="estimate each recording's slow tracker drift from its contacts and fit without it "
+                        "(pbd denoise then takes the same drift out); see the README's limits")
     f.add_argument("--report", help="Markdown report (default: next to --out, .md)")
     f.set_defaults(func=cmd_fit)
 

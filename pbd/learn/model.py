@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pbd.errors import InputError
+from pbd.learn.drift import DriftSettings
 from pbd.learn.pipeline import LearnResult
 from pbd.task.contacts import FREE, parse_formation
 from pbd.task.geometry import TaskGeometry
@@ -44,6 +45,9 @@ def model_dict(res: LearnResult) -> dict:
                        "demos": demos, "n_points": int(len(pts))})
     out = {"format": FORMAT, "task": res.task.name, "segmentation": res.segmentation, "fit": res.method,
            "surfaces": surfaces, "states": states}
+    if res.drift is not None:  # later stages take the same drift out of the recordings
+        out["drift"] = {"settings": asdict(res.drift),
+                        "largest_mm": {k: float(1e3 * np.abs(o).max(initial=0.0)) for k, o in res.offsets.items()}}
     if res.evaluation:
         out["evaluation"] = json.loads(json.dumps(res.evaluation, default=float))
     return out
@@ -78,6 +82,7 @@ class CSpaceModel:
     surfaces: dict[str, ModelSurface]
     states: list[dict]
     segmentation: str = "refined"
+    drift: DriftSettings | None = None  # the drift estimation learning used (None: none)
 
     def surface(self, contact: str) -> ModelSurface:
         return self.surfaces[contact]
@@ -114,5 +119,11 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
             except InputError as exc:
                 raise InputError(f"{where}: {exc}") from None
         surfaces[ms.contact] = ms
+    drift = None
+    if data.get("drift") is not None:
+        try:
+            drift = DriftSettings(**data["drift"]["settings"])
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"{path}: drift: missing or bad settings ({exc})") from None
     return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
-                       str(data.get("segmentation", "refined")))
+                       str(data.get("segmentation", "refined")), drift)

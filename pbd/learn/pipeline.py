@@ -15,6 +15,7 @@ import numpy as np
 from pbd.errors import InputError
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import DataSets, build_datasets
+from pbd.learn.drift import DriftSettings, compensate, trusted
 from pbd.learn.evaluation import parameter_errors, truth_task
 from pbd.learn.evidence import estimate_friction
 from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent, fit_joint
@@ -44,6 +45,8 @@ class LearnResult:
     fits: dict[str, SurfaceFit]
     method: str
     evaluation: dict = field(default_factory=dict)
+    drift: DriftSettings | None = None  # tracker drift taken out (None: not estimated)
+    offsets: dict[str, np.ndarray] = field(default_factory=dict)  # demo -> (N, 2) drift [m]
 
 
 def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
@@ -83,8 +86,13 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
 
 
 def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "refined", joint: bool = True,
-          settings: FitSettings | None = None, progress: Callable[[str], None] | None = None) -> LearnResult:
-    """Segment, collect data sets and fit every primitive C-surface the demonstrations touch."""
+          settings: FitSettings | None = None, progress: Callable[[str], None] | None = None,
+          drift: DriftSettings | None = None) -> LearnResult:
+    """Segment, collect data sets and fit every primitive C-surface the demonstrations touch.
+
+    drift: also estimate each demonstration's slow tracker drift from its contacts
+    (:mod:`pbd.learn.drift`) and fit again without it, ``drift.rounds`` times (None: the
+    recordings are taken as they are)."""
     if not demos:
         raise InputError("no demonstrations to learn from")
     names = [d.name for d in demos]
@@ -98,11 +106,23 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     fits = fit_joint(ds.surfaces, task, indep, settings) if joint else indep
     if progress and joint:
         progress("joint fit done")
+    offsets: dict[str, np.ndarray] = {}
+    for _ in range(drift.rounds if drift is not None else 0):
+        # the drift of the original recordings against the latest fits, then fit again
+        surfaces = {label: f.params for label, f in fits.items() if trusted(f.n_points, f.position_se)}
+        fixed, offsets = compensate(task, demos, labels, surfaces, drift)
+        ds = build_datasets(task, fixed, labels)
+        indep = fit_independent(ds.surfaces, task, settings)
+        fits = fit_joint(ds.surfaces, task, indep, settings) if joint else indep
+        if progress:
+            progress(f"tracker drift taken out (largest {1e3 * max(np.abs(o).max() for o in offsets.values()):.2f} mm), "
+                     "fitted again")
     for f in fits.values():
         if not f.identified:
             log.info("surface %s is not identified (%s): later stages use the demonstrated path there",
                      f.contact.label, f.reason)
-    res = LearnResult(task, segmentation, labels, ds, indep, fits, "joint" if joint else "independent")
+    res = LearnResult(task, segmentation, labels, ds, indep, fits, "joint" if joint else "independent",
+                      drift=drift, offsets=offsets)
     res.evaluation = evaluate(res, demos)
     return res
 

@@ -85,5 +85,10 @@ def markdown(res: LearnResult) -> str:
                    f"{p['e']:.4f} | {p['f']:.4f} | {truth} | {_f(r['dv'], '.2f')} | {_f(r['dn'], '.2f')} | "
                    f"{_f(r['db'], '.2f')} | {_f(r['dv_ind'], '.2f')} | {_f(r['rmse'], '.3f')} | {r['n']} ({r['out']}) | "
                    f"{r['demos']} | {r['states']} | {_f(r['pos'], '.2f')} | {ident} |")
+    if res.drift is not None:
+        out += ["", "## Tracker drift", "",
+                f"Estimated from the contacts (`pbd fit --drift`: knots every {res.drift.knot_spacing:g} s, "
+                f"axes {res.drift.axes}) and taken out before fitting; largest offset per demonstration:", ""]
+        out += [f"- {name}: {1e3 * float(np.abs(o).max(initial=0.0)):.2f} mm" for name, o in res.offsets.items()]
     out += ["", "## Summary", ""] + [f"- {line}" for line in summary_lines(res)] + [""]
     return "\n".join(out)
