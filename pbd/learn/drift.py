@@ -27,8 +27,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pbd.plan.csurface import CSurface
-from pbd.task.contacts import FREE, parse_formation
+from pbd.task.contacts import FREE, parse_contact, parse_formation, surface_gradient, surface_phi
 from pbd.task.geometry import TaskGeometry
 
 log = logging.getLogger(__name__)
@@ -94,22 +93,20 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
     offset = np.zeros((k, 2))
     if not rows_by_contact:
         return np.zeros((n, 2))
-    groups = []
-    for label, parts in rows_by_contact.items():
-        c = next(iter(parse_formation(label, task)))
-        groups.append((CSurface(task, (c,), (surfaces[label],)), np.concatenate(parts)))
+    groups = [(parse_contact(label, task), surfaces[label], np.concatenate(parts))
+              for label, parts in rows_by_contact.items()]
     # prior rows: random walk between successive knots, weak pull to zero
     step = cfg.walk * np.sqrt(cfg.knot_spacing)
     walk = (np.eye(k, k, 1) - np.eye(k))[:-1] / step
     pull = np.eye(k) / cfg.prior
     for _ in range(cfg.iterations):
         blocks, rhs = [], []
-        for surf, idx in groups:
+        for c, params, idx in groups:
             o = a[idx, None] * offset[lo[idx]] + (1 - a[idx, None]) * offset[hi[idx]]
             x = q[idx].copy()
             x[:, :2] -= o
-            r = surf.phi(x)[:, 0]
-            g = -surf.jacobian(x)[:, 0, :2]  # d phi / d offset
+            r = surface_phi(c.type, c.part, params, x, task)
+            g = -surface_gradient(c.type, c.part, params, x, task)[:, :2]  # d phi / d offset
             g = np.where(np.abs(g) >= cfg.min_gain, g, 0.0)
             g[:, [ax not in cfg.axes for ax in "yz"]] = 0.0
             w = np.minimum(1.0, 1.5 * cfg.noise / np.maximum(np.abs(r), 1e-12)) / cfg.noise  # Huber
