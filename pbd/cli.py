@@ -254,11 +254,6 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
     settings = settings_from_toml(config) if config is not None else None
     model = read_model(model_path, task)
     labels = segment(task, demos, model.segmentation)
-    if model.drift is not None:  # the model was fitted without the tracker's drift: plan without it too
-        from pbd.learn.drift import compensate, trusted
-
-        surfaces = {k: s.params for k, s in model.surfaces.items() if trusted(s.n_points, s.position_se)}
-        demos, _ = compensate(task, demos, labels, surfaces, model.drift)
     plan = denoise(task, model, demos, labels, settings)
     write_plan(plan, out)
     if report is not None:

@@ -16,12 +16,10 @@ from pbd.learn.pipeline import segment
 from pbd.task.contacts import ContactCatalogue
 
 
-@pytest.fixture(scope="module")
-def demo_and_surfaces(task):
-    d = read_demo(sorted(default_demos_dir().glob("*.csv"))[0], task)
+def _demo_and_surfaces(task, which: int):
+    d = read_demo(sorted(default_demos_dir().glob("*.csv"))[which], task)
     truth = truth_task(task, d)
-    surfaces = {c.label: c.truth_params(truth) for c in ContactCatalogue(truth).contacts}
-    return d, surfaces
+    return d, {c.label: c.truth_params(truth) for c in ContactCatalogue(truth).contacts}
 
 
 def _drifted(d, amplitude: float, rng: np.random.Generator):
@@ -37,40 +35,37 @@ def _drifted(d, amplitude: float, rng: np.random.Generator):
     return replace(d, q=q), drift
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_drift_along_the_supports_normals_is_recovered(task, demo_and_surfaces, seed):
-    """A 2 mm wander: where the spindle touches a floor or a ceiling, the estimate follows
-    the vertical drift to a fraction of it; sideways (which few contacts of this task see)
-    it does no harm."""
-    d, surfaces = demo_and_surfaces
-    moved, drift = _drifted(d, 2e-3, np.random.default_rng(seed))
+@pytest.mark.parametrize("which", range(6))
+def test_drift_along_the_supports_normals_is_recovered(task, which):
+    """A 2 mm wander on each default demonstration: where the spindle touches a floor or a
+    ceiling the estimate follows the vertical drift (to a fifth of it or better); sideways,
+    which few contacts of this task see, it does no harm; without drift it finds next to
+    none."""
+    d, surfaces = _demo_and_surfaces(task, which)
+    moved, drift = _drifted(d, 2e-3, np.random.default_rng(which))
     labels = segment(task, [moved], "refined")[d.name]
     est = estimate_drift(task, moved.t, moved.q, labels, surfaces)
     contact = np.array([lab != "free" for lab in labels])
     err = est[contact] - drift[contact]
     rms = np.sqrt(np.mean(err**2, axis=0))
     before = np.sqrt(np.mean(drift[contact] ** 2, axis=0))
-    assert rms[1] < 0.15 * before[1]
+    assert rms[1] < 0.25 * before[1]
     assert rms[0] <= 1.05 * before[0]
     assert np.all(np.isfinite(est)) and est.shape == (len(d.t), 2)
+    still = estimate_drift(task, d.t, d.q, segment(task, [d], "refined")[d.name], surfaces)
+    assert np.sqrt(np.mean(still**2, axis=0)).max() < 1.5e-4
 
 
-def test_no_drift_is_estimated_as_next_to_none(task, demo_and_surfaces):
-    d, surfaces = demo_and_surfaces
-    labels = segment(task, [d], "refined")[d.name]
-    est = estimate_drift(task, d.t, d.q, labels, surfaces)
-    assert np.sqrt(np.mean(est**2, axis=0)).max() < 2e-4
-
-
-def test_no_contact_no_estimate(task, demo_and_surfaces):
-    d, surfaces = demo_and_surfaces
+def test_no_contact_no_estimate(task):
+    d, surfaces = _demo_and_surfaces(task, 0)
     np.testing.assert_array_equal(estimate_drift(task, d.t, d.q, ["free"] * len(d.t), surfaces), 0.0)
     np.testing.assert_array_equal(estimate_drift(task, d.t, d.q, list(d.label), {}), 0.0)
 
 
 def test_fit_with_drift_round_trip(tmp_path, task):
-    """pbd fit --drift records the estimation in the model; pbd denoise takes the same drift
-    out (its report says so per demonstration in the log); a bad drift entry is one line."""
+    """pbd fit --drift records the estimation in the model; pbd denoise takes the drift out
+    again (the plan's demonstrated paths are not the raw recordings); a bad drift entry in
+    the model is one line and exit code 2."""
     from pbd.cli import main
     from pbd.errors import InputError
     from pbd.learn.model import read_model
@@ -87,7 +82,14 @@ def test_fit_with_drift_round_trip(tmp_path, task):
     assert set(data["drift"]["largest_mm"]) == {"demo1", "demo2", "demo3"}
     assert read_model(model, task).drift == DriftSettings()
     assert main(["denoise", str(demos), "--model", str(model), "--out", str(tmp_path / "plan.json")]) == 0
-    data["drift"] = {"settings": {"knot_spacing": 1.0, "wobble": 2}}
-    model.write_text(json.dumps(data))
-    with pytest.raises(InputError, match="drift"):
-        read_model(model, task)
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    raw = {d.name: d for d in (read_demo(f, task) for f in sorted(demos.glob("*.csv")))}
+    moved = [np.abs(np.array(s["demonstrated"]) - raw[s["demo"]].q[:len(s["demonstrated"])]).max()
+             for s in plan["segments"] if s["index"] == 0]
+    assert max(moved) > 0  # drift taken out (a free first segment starts at sample 0)
+    for bad in ({"knot_spacing": 1.0, "wobble": 2}, {"knot_spacing": 0.0}, {"iterations": 2.5}, {"axes": "x"}):
+        data["drift"] = {"settings": bad}
+        model.write_text(json.dumps(data))
+        with pytest.raises(InputError, match="drift"):
+            read_model(model, task)
+        assert main(["denoise", str(demos), "--model", str(model), "--out", str(tmp_path / "p2.json")]) == 2

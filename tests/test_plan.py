@@ -390,17 +390,19 @@ def test_a_segment_whose_label_the_data_contradict_is_refused(task, default_plan
         assert np.mean(truth != seg.state) > 0.5, seg
     demos = list(pl.demos.values())
     labels = {d.name: _labels_of(pl, d.name) for d in demos}
-    victim = max((s for s in pl.segments if s.state == "body.v0/bottom.e4" and s not in pl.refused), key=len)
+    inner = [s for d in demos for s in pl.segments[1:-1] if s.demo == d.name]
+    victim = max((s for s in inner if s.state == "body.v0/bottom.e4" and s not in pl.refused), key=len)
     labels[victim.demo][victim.start:victim.stop] = ["body.v1/bottom.e4"] * len(victim)
     bad = Planner(task, pl.model, demos, labels)
     (wrong,) = [s for s in bad.refused if s.start == victim.start and s.demo == victim.demo]
     assert "body.v1/bottom.e4" in bad.refused[wrong] and "contradicts" in bad.refused[wrong]
     assert set(bad.refused) - {wrong} == set(pl.refused)  # nothing else changes its verdict
     assert wrong not in bad.graph.nodes["body.v1/bottom.e4"]["segments"]
-    before = [s for s in bad.segments if s.demo == victim.demo and s.stop == victim.start]
-    after = [s for s in bad.segments if s.demo == victim.demo and s.start == victim.stop]
-    if before and after and bad.graph.has_edge(before[0].state, after[0].state):
-        assert all(e[0] != victim.demo for e in bad.graph.edges[before[0].state, after[0].state]["examples"])
+    mine = [s for s in bad.segments if s.demo == victim.demo]
+    i = mine.index(wrong)
+    assert 0 < i < len(mine) - 1  # it has neighbours, and no transition leaves or enters it
+    examples = [e for _, _, data in bad.graph.edges(data=True) for e in data["examples"] if e[0] == victim.demo]
+    assert not any(e[1] in (i - 1, i) or e[2] in (i, i + 1) for e in examples)
     plan = denoise(task, pl.model, demos, labels)
     assert not any(s.demo == victim.demo and s.start == victim.start for s in plan.segments)
     (r,) = [r for r in plan.refused if r.start == victim.start and r.demo == victim.demo]
@@ -458,7 +460,27 @@ def test_true_shortest_oracle(task, default_planner):
         length = true_shortest(truth, seg.state, taught[0], taught[-1], taught, np.random.default_rng(0))
         chord = float(task.distance(taught[:1], taught[-1:])[0])
         assert 1.001 * chord < length <= 1.02 * task.path_length(taught), seg
+        # lazily checked edges find the path checking every edge first finds
+        kw = dict(samples=400)
+        assert true_shortest(truth, seg.state, taught[0], taught[-1], taught, np.random.default_rng(1), **kw) == \
+            true_shortest(truth, seg.state, taught[0], taught[-1], taught, np.random.default_rng(1), lazy=False, **kw)
         checked += 1
         if checked == 3:
             break
     assert checked
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_max_penetration_is_the_clearance_depth(task, seed):
+    """The bounding-box short cut gives the exact clearance's deepest penetration."""
+    from pbd.sim.features import task_features
+    from pbd.task.clearance import clearance, max_penetration
+
+    rng = np.random.default_rng(seed)
+    qa = task_features(task).q_assembled
+    q = qa + rng.normal(size=(200, 4)) * [0.02, 0.02, 0.4, 0.005]
+    q[:, 3] = np.clip(q[:, 3], 0, task.head.delta_max)
+    depth = max_penetration(task, q)
+    np.testing.assert_array_equal(depth, clearance(task, q).max_depth)
+    assert (depth > 0).any() and (depth == 0).any()

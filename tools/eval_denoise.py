@@ -68,7 +68,8 @@ def main() -> None:
             chords.append(float(task.distance(s.derived[:1], s.derived[-1:])[0]) / max(task.path_length(s.shown), 1e-12))
             shown = task.path_length(d.true_q[s.start:s.stop])  # what the teacher did, without sensor noise
             true_ratios.append(derived / max(shown, 1e-12))
-            best = true_shortest(truth, s.state, s.derived[0], s.derived[-1], d.true_q[s.start:s.stop], rng)
+            taught = d.true_q[s.start:s.stop]
+            best = true_shortest(truth, s.state, taught[0], taught[-1], taught, rng)  # between the teacher's ends
             if np.isfinite(best) and shown > best:
                 removed.append((shown - derived) / (shown - best))
                 ideal.append(best / max(task.path_length(s.shown), 1e-12))

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from pbd.learn.datasets import segments_of
 from pbd.task.contacts import FREE, parse_contact, parse_formation, surface_gradient, surface_phi
 from pbd.task.geometry import TaskGeometry
 
@@ -39,21 +40,39 @@ class DriftSettings:
     how far the drift may wander (random-walk prior on successive knots); prior [m]: scale
     of the weak pull towards no drift; noise [m]: tracker noise (scale of the Huber loss);
     trim [s]: samples this close to a change of state are not used (labels a few samples
-    off, contacts forming); min_gain: a contact tells an axis's drift only where its phi
-    changes by at least this per metre of offset along it (a floor says nothing about y,
-    a nearly level edge next to nothing: read through its small gain, a tenth of a
-    millimetre of model error would pass for millimetres of drift); iterations: Gauss-Newton
-    steps; rounds: fit / estimate rounds in learning."""
+    off, contacts forming); min_gain: a contact sample tells the drift only where, along each
+    axis, its phi changes by at least this per metre of offset or by less than
+    ``negligible`` (taken as nothing: a floor says nothing about y); a sample in between
+    is not used (a nearly level edge: read through its small gain, a tenth of a millimetre
+    of model error would pass for millimetres of drift); axes: which offsets are estimated;
+    iterations: Gauss-Newton steps; rounds: fit / estimate rounds in learning."""
 
     knot_spacing: float = 1.0
-    walk: float = 1.0e-3
+    walk: float = 5.0e-4
     prior: float = 5.0e-3
     noise: float = 5.0e-4
     trim: float = 0.03
     min_gain: float = 0.7
+    negligible: float = 0.1
     axes: str = "yz"
     iterations: int = 6
     rounds: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("knot_spacing", "walk", "prior", "noise"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"drift {name} must be a positive number, got {v!r}")
+        for name in ("trim", "min_gain", "negligible"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"drift {name} must be a non-negative number, got {v!r}")
+        for name in ("iterations", "rounds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"drift {name} must be a positive integer, got {v!r}")
+        if not isinstance(self.axes, str) or not self.axes or set(self.axes) - set("yz"):
+            raise ValueError(f"drift axes must be 'y', 'z' or 'yz', got {self.axes!r}")
 
 
 def _basis(t: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -81,15 +100,12 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
     rate = (n - 1) / max(t[-1] - t[0], 1e-9)
     trim = int(round(cfg.trim * rate))
     rows_by_contact: dict[str, list[np.ndarray]] = {}
-    start = 0
-    for i in range(1, n + 1):
-        if i == n or labels[i] != labels[start]:
-            if labels[start] and labels[start] != FREE and i - start > 2 * trim:
-                idx = np.arange(start + trim, i - trim)
-                for c in parse_formation(labels[start], task):
-                    if c.label in surfaces:
-                        rows_by_contact.setdefault(c.label, []).append(idx)
-            start = i
+    for seg in segments_of("", labels):
+        if seg.state != FREE and len(seg) > 2 * trim:
+            idx = np.arange(seg.start + trim, seg.stop - trim)
+            for c in parse_formation(seg.state, task):
+                if c.label in surfaces:
+                    rows_by_contact.setdefault(c.label, []).append(idx)
     offset = np.zeros((k, 2))
     if not rows_by_contact:
         return np.zeros((n, 2))
@@ -107,9 +123,14 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
             x[:, :2] -= o
             r = surface_phi(c.type, c.part, params, x, task)
             g = -surface_gradient(c.type, c.part, params, x, task)[:, :2]  # d phi / d offset
-            g = np.where(np.abs(g) >= cfg.min_gain, g, 0.0)
             g[:, [ax not in cfg.axes for ax in "yz"]] = 0.0
-            w = np.minimum(1.0, 1.5 * cfg.noise / np.maximum(np.abs(r), 1e-12)) / cfg.noise  # Huber
+            weak = np.abs(g) < cfg.negligible
+            ambiguous = ~weak & (np.abs(g) < cfg.min_gain)
+            g[weak] = 0.0
+            usable = ~ambiguous.any(axis=1) & (g != 0.0).any(axis=1)
+            # Huber: the square root of its IRLS weight on each row (quadratic within 1.5 noise)
+            w = np.sqrt(np.minimum(1.0, 1.5 * cfg.noise / np.maximum(np.abs(r), 1e-12))) / cfg.noise
+            w = np.where(usable, w, 0.0)
             m = np.zeros((len(idx), 2 * k))
             for j in range(2):
                 np.add.at(m, (np.arange(len(idx)), 2 * lo[idx] + j), a[idx] * g[:, j])

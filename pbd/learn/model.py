@@ -123,7 +123,7 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
     if data.get("drift") is not None:
         try:
             drift = DriftSettings(**data["drift"]["settings"])
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"{path}: drift: missing or bad settings ({exc})") from None
     return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
                        str(data.get("segmentation", "refined")), drift)

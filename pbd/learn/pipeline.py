@@ -115,8 +115,8 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
         indep = fit_independent(ds.surfaces, task, settings)
         fits = fit_joint(ds.surfaces, task, indep, settings) if joint else indep
         if progress:
-            progress(f"tracker drift taken out (largest {1e3 * max(np.abs(o).max() for o in offsets.values()):.2f} mm), "
-                     "fitted again")
+            largest = max((float(np.abs(o).max(initial=0.0)) for o in offsets.values()), default=0.0)
+            progress(f"tracker drift taken out (largest {1e3 * largest:.2f} mm), fitted again")
     for f in fits.values():
         if not f.identified:
             log.info("surface %s is not identified (%s): later stages use the demonstrated path there",

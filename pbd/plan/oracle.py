@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from pbd.plan.csurface import CSurface
-from pbd.task.clearance import clearance
+from pbd.task.clearance import max_penetration
 from pbd.task.contacts import parse_formation
 from pbd.task.geometry import TaskGeometry
 
@@ -23,21 +23,30 @@ FREE_DEPTH = 1e-6  # [m] penetration still counted as touching
 
 
 def _free(truth: TaskGeometry, q: np.ndarray) -> np.ndarray:
-    return clearance(truth, q).max_depth <= FREE_DEPTH
+    return max_penetration(truth, q) <= FREE_DEPTH
+
+
+def _edges_free(truth: TaskGeometry, surf: CSurface, a: np.ndarray, b: np.ndarray, checks: int) -> np.ndarray:
+    """Whether the straight edges a -> b (projected onto the surface at ``checks`` interior
+    points) stay truly free, (M,) booleans."""
+    t = np.linspace(0, 1, checks + 2)[1:-1, None, None]
+    mid, conv = surf.project((a + t * (b - a)).reshape(-1, 4))
+    return (conv & _free(truth, mid)).reshape(checks, -1).all(axis=0)
 
 
 def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.ndarray, around: np.ndarray,
                   rng: np.random.Generator, samples: int = 3000, spread: float = 0.01,
-                  neighbours: int = 12, checks: int = 6) -> float:
+                  neighbours: int = 12, checks: int = 6, lazy: bool = True) -> float:
     """Length [m, C-space metric] of the shortest truly free path on the true C-surface from
     start to goal (inf if none is found). around: configurations the search is spread about;
-    samples: random configurations spread ``spread`` [m, metric] about them; neighbours: edges
-    tried per node; checks: interior points of an edge that must be free.
+    samples: random configurations spread ``spread`` [m, metric] about them (kept where truly
+    free); neighbours: edges tried per node; checks: interior points of an edge that must be
+    free.
 
-    Lazy: the straight edges are checked only when a shortest path uses them, and the search
-    is repeated without those found blocked, until a path's edges are all free. It finds the
-    same path as checking every edge first (an unchecked edge is never longer than it is), at
-    a fraction of the clearance tests.
+    lazy: the straight edges are checked only when a shortest path uses them, and the search
+    is repeated without those found blocked until a path's edges are all free. That is the
+    path checking every edge first (``lazy=False``) finds, since an unchecked edge is never
+    longer than it is, at a fraction of the clearance tests.
     """
     contacts = tuple(sorted(parse_formation(state, truth)))
     surf = CSurface(truth, contacts, tuple(c.truth_params(truth) for c in contacts))
@@ -47,8 +56,9 @@ def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.n
     cand = seeds + rng.normal(size=seeds.shape) * spread / w
     cand[:, 3] = np.clip(cand[:, 3], 0, truth.head.delta_max)
     pts, ok = surf.project(np.vstack([base, cand]))
-    ok[:2] = True  # start and goal are the endpoints whatever their clearance
-    nodes = pts[ok]
+    keep = ok & _free(truth, pts)
+    keep[:2] = True  # start and goal are the endpoints whatever their clearance
+    nodes = pts[keep]
     nodes[0], nodes[1] = surf.project(start)[0][0], surf.project(goal)[0][0]
     n = len(nodes)
     tree = cKDTree(nodes * w)
@@ -57,14 +67,15 @@ def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.n
     src = np.repeat(np.arange(n), k - 1)
     dst = ii[:, 1:].ravel()
     good = np.isfinite(dd[:, 1:].ravel()) & (dst < n)
-    pairs = np.unique(np.sort(np.column_stack([src[good], dst[good]]), axis=1), axis=0)
+    a, b = src[good], dst[good]
+    keys = np.unique(np.minimum(a, b) * n + np.maximum(a, b))  # sorted: an edge's index by bisection
+    pairs = np.column_stack([keys // n, keys % n])
     length = np.maximum(truth.distance(nodes[pairs[:, 0]], nodes[pairs[:, 1]]), 1e-12)
-    keys = pairs[:, 0] * n + pairs[:, 1]  # sorted, as the pairs are: an edge's index by bisection
-    alive = np.ones(len(pairs), dtype=bool)  # edges not (yet) found blocked
     checked = np.zeros(len(pairs), dtype=bool)
-    node_checked = np.zeros(n, dtype=bool)
-    node_checked[:2] = True
-    t = np.linspace(0, 1, checks + 2)[1:-1, None, None]
+    alive = np.ones(len(pairs), dtype=bool)  # edges not (yet) found blocked
+    if not lazy:
+        alive = _edges_free(truth, surf, nodes[pairs[:, 0]], nodes[pairs[:, 1]], checks)
+        checked[:] = True
     while True:
         p, d = pairs[alive], length[alive]
         g = coo_matrix((np.r_[d, d], (np.r_[p[:, 0], p[:, 1]], np.r_[p[:, 1], p[:, 0]])), shape=(n, n)).tocsr()
@@ -79,16 +90,5 @@ def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.n
         todo = edges[~checked[edges]]
         if not len(todo):
             return float(dist[1])
-        # the route's unchecked nodes and edges in one go
-        at = np.array(route)[~node_checked[route]]
-        a, b = nodes[pairs[todo, 0]], nodes[pairs[todo, 1]]
-        mid, conv = surf.project((a + t * (b - a)).reshape(-1, 4))
-        free = _free(truth, np.vstack([nodes[at], mid]))
-        node_free = free[:len(at)]
-        edge_free = (conv & free[len(at):]).reshape(checks, -1).all(axis=0)
         checked[todo] = True
-        alive[todo[~edge_free]] = False
-        node_checked[at] = True
-        blocked = at[~node_free]
-        if len(blocked):  # a node inside a support: none of its edges can be used
-            alive[np.isin(pairs[:, 0], blocked) | np.isin(pairs[:, 1], blocked)] = False
+        alive[todo[~_edges_free(truth, surf, nodes[pairs[todo, 0]], nodes[pairs[todo, 1]], checks)]] = False

@@ -363,8 +363,9 @@ class Planner:
                 if seg in self.refused:
                     continue
                 pts = self.points(seg)
-                prev = segs[i - 1].state if i > 0 else None
-                nxt = segs[i + 1].state if i + 1 < len(segs) else None
+                # a refused neighbour's label is not believed: no contact to meet there
+                prev = segs[i - 1].state if i > 0 and segs[i - 1] not in self.refused else None
+                nxt = segs[i + 1].state if i + 1 < len(segs) and segs[i + 1] not in self.refused else None
                 first, last = self.ends(seg)
                 start = self.via_point(first, seg.state, prev)
                 goal = self.via_point(last, seg.state, nxt)
@@ -379,7 +380,17 @@ class Planner:
 
 def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], labels: dict[str, list[str]],
             settings: PlannerSettings | None = None) -> Plan:
-    """Denoise every segment, choose the best state sequence and chain the robot command."""
+    """Denoise every segment, choose the best state sequence and chain the robot command.
+
+    If the model was fitted without the tracker's drift (``pbd fit --drift``), each
+    demonstration's drift is estimated again against the model's usable surfaces and taken
+    out first: the plan's demonstrated paths are then the recordings without it."""
+    if model.drift is not None:
+        from pbd.learn.drift import compensate
+
+        cfg = settings or PlannerSettings()
+        surfaces = {k: s.params for k, s in model.surfaces.items() if _usable(model, k, cfg)}
+        demos, _ = compensate(task, demos, labels, surfaces, model.drift)
     pl = Planner(task, model, demos, labels, settings)
     segs = pl.denoise_all()
     lengths: dict[str, list[float]] = {}
@@ -435,7 +446,8 @@ def plan_dict(plan: Plan) -> dict:
                       "derived": s.derived.tolist(), "method": s.method, "reason": s.reason} for s in plan.segments],
         "command": plan.command.tolist(),
         "command_methods": plan.command_methods,
-        "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "reason": r.reason} for r in plan.refused],
+        "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "start": r.start, "stop": r.stop,
+                     "reason": r.reason} for r in plan.refused],
     }
 
 

@@ -8,13 +8,14 @@ Definitions (written into the report too):
   (:func:`pbd.plan.smoothing.smooth_track`; white tracker noise alone makes a slow motion
   look many times longer than the teacher moved), the raw length beside it;
 - **noise removed?** ``Yes``: the derived path is obstacle-free and at most 0.9 x the
-  demonstrated length, or (ground truth) removes at least half the excess length; ``No noise``: the demonstration carries ground truth, none of the
-  segment was injected suboptimal motion, and the derived path is not that much shorter;
-  ``No``: otherwise (noise was there, or cannot be ruled out, and was not removed).
+  demonstrated length, or (ground truth) removes at least half the excess length;
+  ``No noise``: the demonstration carries ground truth, none of the segment was injected
+  suboptimal motion, and the derived path is not that much shorter; ``No``: otherwise
+  (noise was there, or cannot be ruled out, and was not removed);
 - **excess removed** (where the demonstrations carry ground truth, on contact segments with
   injected suboptimal motion): (teacher's true length - derived) / (teacher's true length -
-  true shortest), the true shortest path on the true C-surface between the segment's via
-  points through truly free configurations (:func:`pbd.plan.oracle.true_shortest`), the
+  true shortest), the true shortest path on the true C-surface between the teacher's true
+  end configurations through truly free ones (:func:`pbd.plan.oracle.true_shortest`), the
   teacher's true length that of the noise-free ``true_*`` path. Evaluation only.
 """
 
@@ -50,7 +51,7 @@ DEFINITIONS = (
     "via-points; the most consistent demonstration (smoothed) of the same state between the same neighbours "
     "(Tso & Liu). *excess removed* (ground truth, contact segments with injected suboptimal motion): "
     "(teacher's true length - derived) / (teacher's true length - true shortest path on the true C-surface "
-    "between the same via-points); - where there is no ground truth, no injected motion, or no free path was "
+    "between the teacher's true ends); - where there is no ground truth, no injected motion, or no free path was "
     "found.")
 
 
@@ -105,7 +106,8 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         if noisy and d.true_q is not None and d.truth_geometry and s.state != FREE:
             taught = d.true_q[s.start:s.stop]
             rng = np.random.default_rng([zlib.crc32(s.demo.encode()), s.index])  # the same figure every run
-            best_len = true_shortest(geo, s.state, s.derived[0], s.derived[-1], taught, rng)
+            # between the teacher's own (true) ends, as the teacher's length is
+            best_len = true_shortest(geo, s.state, taught[0], taught[-1], taught, rng)
             if np.isfinite(best_len):
                 shortest = best_len
                 extra = task.path_length(taught) - best_len

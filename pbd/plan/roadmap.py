@@ -14,8 +14,9 @@ C-space for ``free``):
    distance dst in (0, md] (a random tangent direction, then projected onto S), kept only
    inside the bounded region;
 4. interior chains: the demonstrated points of S's segments projected onto S, joined where
-   two chains come within mcd_d, and where one comes back within mcd_d of itself (a loop, a
-   back-and-forth, a hesitation: the teacher showed both ends free, as for two chains);
+   two chains come within mcd_d, and where one comes back within mcd_d of itself after going
+   more than ``RETURN_FACTOR`` x mcd_d along itself (a loop, a back-and-forth, a
+   hesitation: the teacher showed both ends free, as for two chains);
 5. graph K: likely-free pairs closer than mcd_l whose straight line stays in the bounded
    region (L), the interior chains (D), and interior-to-likely-free links within mcd_l;
    the derived path is the least-cost path in K (C-space metric).
@@ -37,6 +38,11 @@ from scipy.spatial import cKDTree
 from pbd.plan.csurface import CSurface
 from pbd.plan.smoothing import smooth_track
 from pbd.task.geometry import TaskGeometry
+
+
+#: a chain comes back to itself where two of its points within mcd_d are more than this
+#: many mcd_d apart along it
+RETURN_FACTOR = 3.0
 
 
 @dataclass(frozen=True)
@@ -314,8 +320,12 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
     if mcd_d > 0:
         owner = np.concatenate([np.full(len(c), j) for j, c in enumerate(chains)])
         pairs = cKDTree(inner * w).query_pairs(mcd_d, output_type="ndarray")
-        if len(pairs):  # successive points of a chain are linked already
-            pairs = pairs[(owner[pairs[:, 0]] != owner[pairs[:, 1]]) | (np.abs(pairs[:, 0] - pairs[:, 1]) > 1)]
+        if len(pairs):
+            # within one chain, only where it comes back: the way along it between the two
+            # points is several times the join (its next few points are not a return)
+            arc = np.concatenate([np.r_[0.0, np.cumsum(task.distance(c[1:], c[:-1]))] for c in chains])
+            back = np.abs(arc[pairs[:, 0]] - arc[pairs[:, 1]]) > RETURN_FACTOR * mcd_d
+            pairs = pairs[(owner[pairs[:, 0]] != owner[pairs[:, 1]]) | back]
         if len(pairs):
             rows.append(pairs[:, 0])
             cols.append(pairs[:, 1])

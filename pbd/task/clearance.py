@@ -88,3 +88,21 @@ def clearance(task: TaskGeometry, q: np.ndarray) -> Clearance:
             di.append(d)
             de.append(p)
     return Clearance(tuple(pairs), np.stack(ov, -1), np.stack(di, -1), np.stack(de, -1))
+
+
+def max_penetration(task: TaskGeometry, q: np.ndarray) -> np.ndarray:
+    """Deepest penetration over all (part, support) pairs, (N,) [m]: what
+    ``clearance(task, q).max_depth`` gives, for many configurations faster (pairs whose
+    bounding boxes do not meet cannot overlap and are not tested)."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    out = np.zeros(len(q))
+    for part in PARTS:
+        verts = task.part_vertices(q, part)
+        lo, hi = verts.min(axis=1), verts.max(axis=1)
+        for s in task.supports:
+            sv = s.polygon.vertices
+            near = np.all((lo <= sv.max(axis=0)) & (hi >= sv.min(axis=0)), axis=1)
+            if near.any():
+                o, _, p = polygon_pair(verts[near], sv)
+                out[near] = np.maximum(out[near], np.where(o, p, 0.0))
+    return out
