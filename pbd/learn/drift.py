@@ -59,19 +59,13 @@ class DriftSettings:
     rounds: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("knot_spacing", "walk", "prior", "noise"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
-                raise ValueError(f"drift {name} must be a positive number, got {v!r}")
-        for name in ("trim", "min_gain", "negligible"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
-                raise ValueError(f"drift {name} must be a non-negative number, got {v!r}")
-        for name in ("iterations", "rounds"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"drift {name} must be a positive integer, got {v!r}")
-        if not isinstance(self.axes, str) or not self.axes or set(self.axes) - set("yz"):
+        # ranges (types are checked where settings are read: pbd.tomlconfig.typed_table)
+        bad = [k for k in ("knot_spacing", "walk", "prior", "noise") if not getattr(self, k) > 0]
+        bad += [k for k in ("trim", "min_gain", "negligible") if not getattr(self, k) >= 0]
+        bad += [k for k in ("iterations", "rounds") if not getattr(self, k) >= 1]
+        if bad:
+            raise ValueError(f"drift {', '.join(bad)} out of range (positive; trim, min_gain, negligible >= 0)")
+        if not self.axes or set(self.axes) - set("yz"):
             raise ValueError(f"drift axes must be 'y', 'z' or 'yz', got {self.axes!r}")
 
 

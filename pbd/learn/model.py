@@ -121,9 +121,14 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
         surfaces[ms.contact] = ms
     drift = None
     if data.get("drift") is not None:
+        from pbd.errors import ConfigError
+        from pbd.tomlconfig import typed_table
+
         try:
-            drift = DriftSettings(**data["drift"]["settings"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{path}: drift: missing or bad settings ({exc})") from None
+            drift = typed_table(DriftSettings, data["drift"]["settings"], f"{path}: drift.settings")
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"{path}: drift: missing settings ({exc})") from None
+        except (ConfigError, ValueError) as exc:
+            raise InputError(f"{path}: drift: {exc}" if isinstance(exc, ValueError) else str(exc)) from None
     return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
                        str(data.get("segmentation", "refined")), drift)
