@@ -215,6 +215,8 @@ def test_denoise_default_demonstrations(tmp_path, task):
     excess = [float(r[-1].strip(" %")) for r in rows if r[-1].strip() != "-"]
     assert len(excess) >= 8 and np.median(excess) >= 90
     assert "excess over the true shortest path removed" in report
+    # every baseline is judged by the same rule, in its own cell: "length (free, removed?)"
+    assert all(c.strip().endswith(("Yes)", "No)", "No noise)")) for r in rows for c in r[9:12])
 
 
 def test_denoise_config_and_determinism(tmp_path, task):

@@ -46,7 +46,8 @@ DEFINITIONS = (
     f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length, or "
     f"removing at least {100 * EXCESS:.0f} % of the excess length (ground truth, below); "
     "No noise: ground truth says the segment had no injected suboptimal motion and the derived path is not "
-    "that much shorter; No: otherwise. Baselines: raw demonstration; Kaiser & Dillmann (ineffective actions "
+    "that much shorter; No: otherwise. Baselines, each with its obstacle-freeness and noise removed? by the same "
+    "rule: raw demonstration; Kaiser & Dillmann (ineffective actions "
     "under 1 mm dropped, loops closing within 1 mm cut, on the raw path); straight line between the segment's "
     "via-points; the most consistent demonstration (smoothed) of the same state between the same neighbours "
     "(Tso & Liu). *excess removed* (ground truth, contact segments with injected suboptimal motion): "
@@ -75,6 +76,9 @@ class Row:
     raw_free: bool
     shortest: float | None = None  # true shortest path [m] (ground truth, noisy segments)
     excess_removed: float | None = None  # share of the teacher's excess over it the derived path removed
+    kd_removed: str = ""  # noise removed? for each baseline, by the same rule
+    line_removed: str = ""
+    consistent_removed: str = ""
 
 
 def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[list[Row], str]:
@@ -102,28 +106,32 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         ok = free(s.derived)
         d = by_name[s.demo]
         noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())
-        shortest = excess = None
+        shortest = taught_len = None
         if noisy and d.true_q is not None and d.truth_geometry and s.state != FREE:
             taught = d.true_q[s.start:s.stop]
             rng = np.random.default_rng([zlib.crc32(s.demo.encode()), s.index])  # the same figure every run
             # between the teacher's own (true) ends, as the teacher's length is
             best_len = true_shortest(geo, s.state, taught[0], taught[-1], taught, rng)
-            if np.isfinite(best_len):
-                shortest = best_len
-                extra = task.path_length(taught) - best_len
-                excess = (task.path_length(taught) - lv) / extra if extra > 0 else None
-        if ok and (lv <= SHORTER * ld or (excess is not None and excess >= EXCESS)):
-            removed = "Yes"
-        elif noisy is False:
-            removed = "No noise"
-        else:
-            removed = "No"
+            if np.isfinite(best_len) and task.path_length(taught) > best_len:
+                shortest, taught_len = best_len, task.path_length(taught)
+
+        def excess_of(length: float) -> float | None:
+            return None if shortest is None else (taught_len - length) / (taught_len - shortest)
+
+        def verdict(is_free: bool, length: float) -> str:
+            ex = excess_of(length)
+            if is_free and (length <= SHORTER * ld or (ex is not None and ex >= EXCESS)):
+                return "Yes"
+            return "No noise" if noisy is False else "No"
+
         kd = kaiser_dillmann(s.demonstrated, task, 1e-3, 1e-3)
         line = straight_line(s.derived[0], s.derived[-1], task)
         mc = best[key[(s.demo, s.index)]].shown
-        out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok, removed,
-                       task.path_length(kd), free(kd), task.path_length(line), free(line), task.path_length(mc),
-                       free(mc), free(s.demonstrated), shortest, excess))
+        lk, ll, lm = task.path_length(kd), task.path_length(line), task.path_length(mc)
+        fk, fl, fm = free(kd), free(line), free(mc)
+        out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok,
+                       verdict(ok, lv), lk, fk, ll, fl, lm, fm, free(s.demonstrated), shortest, excess_of(lv),
+                       verdict(fk, lk), verdict(fl, ll), verdict(fm, lm)))
     return out, judge
 
 
@@ -137,13 +145,15 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
              f"Sequence: {' -> '.join(f'`{s}`' for s in plan.sequence)}; command "
              f"{task.path_length(plan.command) * 1e3:.1f} mm (C-space metric).", "",
              "| demo | # | state | method | noise removed? | obstacle-free | demonstrated [mm] | raw [mm] | derived [mm] | "
-             "K&D [mm] (free) | straight [mm] (free) | most consistent [mm] (free) | raw free | "
-             "true shortest [mm] | excess removed |",
+             "K&D [mm] (free, removed?) | straight [mm] (free, removed?) | most consistent [mm] (free, removed?) | "
+             "raw free | true shortest [mm] | excess removed |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         lines.append(f"| {r.demo} | {r.index} | `{r.state}` | {r.method} | {r.removed} | {_yn(r.free)} | "
-                     f"{r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | {r.kd * 1e3:.1f} ({_yn(r.kd_free)}) | "
-                     f"{r.line * 1e3:.1f} ({_yn(r.line_free)}) | {r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}) | "
+                     f"{r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | "
+                     f"{r.kd * 1e3:.1f} ({_yn(r.kd_free)}, {r.kd_removed}) | "
+                     f"{r.line * 1e3:.1f} ({_yn(r.line_free)}, {r.line_removed}) | "
+                     f"{r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}, {r.consistent_removed}) | "
                      f"{_yn(r.raw_free)} | {'-' if r.shortest is None else f'{r.shortest * 1e3:.1f}'} | "
                      f"{'-' if r.excess_removed is None else f'{100 * r.excess_removed:.0f} %'} |")
     if plan.refused:
@@ -158,6 +168,9 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
               f"{sum(r.removed == 'No' for r in rs)} not removed",
               f"- straight-line baseline obstacle-free on {sum(r.line_free for r in rs)}/{n}; Kaiser & Dillmann on "
               f"{sum(r.kd_free for r in rs)}/{n}; raw demonstrations on {sum(r.raw_free for r in rs)}/{n}",
+              f"- noise removed (Yes): derived {sum(r.removed == 'Yes' for r in rs)}/{n}; Kaiser & Dillmann "
+              f"{sum(r.kd_removed == 'Yes' for r in rs)}/{n}; straight line {sum(r.line_removed == 'Yes' for r in rs)}"
+              f"/{n}; most consistent {sum(r.consistent_removed == 'Yes' for r in rs)}/{n}",
               f"- median derived/demonstrated length {np.median([r.derived / max(r.demonstrated, 1e-12) for r in rs]):.2f}",
               f"- {len(plan.refused)} segment(s) refused (label contradicted by the data)",
               *([f"- excess over the true shortest path removed (ground truth, {len(ex)} contact segments with "
