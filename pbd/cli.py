@@ -620,8 +620,9 @@ def cmd_run(args) -> int:
     plan = denoise_demos(task, embedded, out / "model.json", out / "plan.json", out / "plan.md")
     demo_len = float(np.median([task.path_length(d.q) for d in embedded]))
     roadmap = sum(s.method == "roadmap" for s in plan.segments)
+    refused = f", {len(plan.refused)} refused (label contradicted by the data)" if plan.refused else ""
     _say(f"5. denoise: {len(plan.segments)} segments ({roadmap} by the roadmap, the rest the projected "
-         f"demonstration); sequence of {len(plan.sequence)} states; command {1e3 * task.path_length(plan.command):.0f} mm "
+         f"demonstration{refused}); sequence of {len(plan.sequence)} states; command {1e3 * task.path_length(plan.command):.0f} mm "
          f"vs median demonstration {1e3 * demo_len:.0f} mm -> {out / 'plan.json'}")
     from robot.config import load_default_robot
 
