@@ -87,8 +87,10 @@ def test_fit_with_drift_round_trip(tmp_path, task):
     moved = [np.abs(np.array(s["demonstrated"]) - raw[s["demo"]].q[:len(s["demonstrated"])]).max()
              for s in plan["segments"] if s["index"] == 0]
     assert max(moved) > 0  # drift taken out (a free first segment starts at sample 0)
-    for bad in ({"knot_spacing": 1.0, "wobble": 2}, {"knot_spacing": 0.0}, {"iterations": 2.5}, {"axes": "x"}):
-        data["drift"] = {"settings": bad}
+    for bad in ({"settings": {"knot_spacing": 1.0, "wobble": 2}}, {"settings": {"knot_spacing": 0.0}},
+                {"settings": {"iterations": 2.5}}, {"settings": {"axes": "x"}}, {"settings": {"negligible": 5.0}},
+                "x", {"settings": [1]}):
+        data["drift"] = bad
         model.write_text(json.dumps(data))
         with pytest.raises(InputError, match="drift"):
             read_model(model, task)

@@ -427,6 +427,14 @@ def test_roadmap_of_one_chain_cuts_its_own_back_and_forth(task):
     assert np.abs(surf.phi(path)).max() < 1e-9
     straight = rm.shortest(q[0], q[39])  # out to the far end: nothing to cut
     assert task.path_length(straight) > 0.95 * task.path_length(q[:40])
+    # a chain that never comes back (slow, then fast, with the tracker's jitter) is not joined to itself
+    rng = np.random.default_rng(0)
+    ys = np.r_[np.linspace(q[0, 0], q[0, 0] + 0.002, 60), np.linspace(q[0, 0] + 0.002, q[0, 0] + 0.006, 20)]
+    one_way = np.column_stack([ys + rng.normal(scale=2e-5, size=len(ys)), np.full_like(ys, 0.25),
+                               np.full_like(ys, 0.3), np.zeros_like(ys)])
+    one_way, ok = surf.project(one_way)
+    assert ok.all()
+    assert build_roadmap(task, surf, [one_way], [], {}, rng=np.random.default_rng(0)).info["n_joins"] == 0
 
 
 def test_true_shortest_oracle(task, default_planner):

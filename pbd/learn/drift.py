@@ -63,10 +63,12 @@ class DriftSettings:
         bad = [k for k in ("knot_spacing", "walk", "prior", "noise") if not getattr(self, k) > 0]
         bad += [k for k in ("trim", "min_gain", "negligible") if not getattr(self, k) >= 0]
         bad += [k for k in ("iterations", "rounds") if not getattr(self, k) >= 1]
+        if not self.negligible <= self.min_gain:
+            bad.append("negligible (at most min_gain)")
         if bad:
-            raise ValueError(f"drift {', '.join(bad)} out of range (positive; trim, min_gain, negligible >= 0)")
+            raise ValueError(f"{', '.join(bad)} out of range (positive; trim, min_gain, negligible >= 0)")
         if not self.axes or set(self.axes) - set("yz"):
-            raise ValueError(f"drift axes must be 'y', 'z' or 'yz', got {self.axes!r}")
+            raise ValueError(f"axes must be 'y', 'z' or 'yz', got {self.axes!r}")
 
 
 def _basis(t: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:

@@ -124,11 +124,13 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
         from pbd.errors import ConfigError
         from pbd.tomlconfig import typed_table
 
+        if not isinstance(data["drift"], dict) or not isinstance(data["drift"].get("settings"), dict):
+            raise InputError(f"{path}: drift must be a table with a 'settings' table")
         try:
             drift = typed_table(DriftSettings, data["drift"]["settings"], f"{path}: drift.settings")
-        except (KeyError, TypeError) as exc:
-            raise InputError(f"{path}: drift: missing settings ({exc})") from None
-        except (ConfigError, ValueError) as exc:
-            raise InputError(f"{path}: drift: {exc}" if isinstance(exc, ValueError) else str(exc)) from None
+        except ConfigError as exc:
+            raise InputError(str(exc)) from None
+        except ValueError as exc:
+            raise InputError(f"{path}: drift.settings: {exc}") from None
     return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
                        str(data.get("segmentation", "refined")), drift)

@@ -129,6 +129,13 @@ class Planner:
                  labels: dict[str, list[str]], settings: PlannerSettings | None = None):
         self.task, self.model = task, model
         self.cfg = settings or PlannerSettings()
+        if model.drift is not None:
+            # the model was fitted without the tracker's drift (pbd fit --drift): estimate it
+            # again against the model's usable surfaces and plan on the recordings without it
+            from pbd.learn.drift import compensate
+
+            surfaces = {k: s.params for k, s in model.surfaces.items() if _usable(model, k, self.cfg)}
+            demos, _ = compensate(task, demos, labels, surfaces, model.drift)
         self.demos = {d.name: d for d in demos}
         self.segments: list[Segment] = [s for d in demos for s in segments_of(d.name, labels[d.name])]
         self._smoothed: dict[str, np.ndarray] = {}
@@ -382,15 +389,8 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
             settings: PlannerSettings | None = None) -> Plan:
     """Denoise every segment, choose the best state sequence and chain the robot command.
 
-    If the model was fitted without the tracker's drift (``pbd fit --drift``), each
-    demonstration's drift is estimated again against the model's usable surfaces and taken
-    out first: the plan's demonstrated paths are then the recordings without it."""
-    if model.drift is not None:
-        from pbd.learn.drift import compensate
-
-        cfg = settings or PlannerSettings()
-        surfaces = {k: s.params for k, s in model.surfaces.items() if _usable(model, k, cfg)}
-        demos, _ = compensate(task, demos, labels, surfaces, model.drift)
+    If the model was fitted without the tracker's drift (``pbd fit --drift``), the planner
+    takes it out of the recordings first (:class:`Planner`)."""
     pl = Planner(task, model, demos, labels, settings)
     segs = pl.denoise_all()
     lengths: dict[str, list[float]] = {}

@@ -38,11 +38,12 @@ from pbd.task.geometry import TaskGeometry
 PENETRATION = 5e-4  # [m]
 SHORTER = 0.9
 EXCESS = 0.5  # share of the excess over the true shortest path that counts as removed
+MIN_EXCESS = 1e-4  # [m] less excess than this is no excess to remove (no ratio of noise)
 
 DEFINITIONS = (
     f"*obstacle-free*: no penetration of a support beyond {PENETRATION * 1e3:.1f} mm ({{judge}} geometry). "
     "*demonstrated*: length of the demonstrated path with the tracker noise smoothed out (raw: as measured, "
-    "noise included). "
+    "noise included; both without the estimated tracker drift where the model was fitted with --drift). "
     f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length, or "
     f"removing at least {100 * EXCESS:.0f} % of the excess length (ground truth, below); "
     "No noise: ground truth says the segment had no injected suboptimal motion and the derived path is not "
@@ -112,7 +113,7 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
             rng = np.random.default_rng([zlib.crc32(s.demo.encode()), s.index])  # the same figure every run
             # between the teacher's own (true) ends, as the teacher's length is
             best_len = true_shortest(geo, s.state, taught[0], taught[-1], taught, rng)
-            if np.isfinite(best_len) and task.path_length(taught) > best_len:
+            if np.isfinite(best_len) and task.path_length(taught) > best_len + MIN_EXCESS:
                 shortest, taught_len = best_len, task.path_length(taught)
 
         def excess_of(length: float) -> float | None:
@@ -168,9 +169,9 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
               f"{sum(r.removed == 'No' for r in rs)} not removed",
               f"- straight-line baseline obstacle-free on {sum(r.line_free for r in rs)}/{n}; Kaiser & Dillmann on "
               f"{sum(r.kd_free for r in rs)}/{n}; raw demonstrations on {sum(r.raw_free for r in rs)}/{n}",
-              f"- noise removed (Yes): derived {sum(r.removed == 'Yes' for r in rs)}/{n}; Kaiser & Dillmann "
-              f"{sum(r.kd_removed == 'Yes' for r in rs)}/{n}; straight line {sum(r.line_removed == 'Yes' for r in rs)}"
-              f"/{n}; most consistent {sum(r.consistent_removed == 'Yes' for r in rs)}/{n}",
+              f"- noise removed (Yes) by the baselines: Kaiser & Dillmann {sum(r.kd_removed == 'Yes' for r in rs)}/{n}; "
+              f"straight line {sum(r.line_removed == 'Yes' for r in rs)}/{n}; most consistent "
+              f"{sum(r.consistent_removed == 'Yes' for r in rs)}/{n}",
               f"- median derived/demonstrated length {np.median([r.derived / max(r.demonstrated, 1e-12) for r in rs]):.2f}",
               f"- {len(plan.refused)} segment(s) refused (label contradicted by the data)",
               *([f"- excess over the true shortest path removed (ground truth, {len(ex)} contact segments with "
