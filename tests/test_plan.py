@@ -482,14 +482,18 @@ def test_true_shortest_oracle(task, default_planner):
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000))
-def test_max_penetration_is_the_clearance_depth(task, seed):
-    """The bounding-box short cut gives the exact clearance's deepest penetration."""
+def test_max_penetration_is_the_clearance_depth(task, default_planner, seed):
+    """The bounding-box short cut gives the exact clearance's deepest penetration, on random
+    configurations about the holder (most inside a support) and on demonstrated ones (free,
+    many touching)."""
     from pbd.sim.features import task_features
     from pbd.task.clearance import clearance, max_penetration
 
     rng = np.random.default_rng(seed)
     qa = task_features(task).q_assembled
     q = qa + rng.normal(size=(200, 4)) * [0.02, 0.02, 0.4, 0.005]
+    shown = np.vstack([d.true_q for d in default_planner.demos.values()])
+    q = np.vstack([q, shown[rng.integers(0, len(shown), 200)]])
     q[:, 3] = np.clip(q[:, 3], 0, task.head.delta_max)
     depth = max_penetration(task, q)
     np.testing.assert_array_equal(depth, clearance(task, q).max_depth)
