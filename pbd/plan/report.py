@@ -31,7 +31,7 @@ from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import Plan
-from pbd.task.clearance import clearance
+from pbd.task.clearance import max_penetration
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
 
@@ -90,7 +90,7 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
     by_name = {d.name: d for d in demos}
 
     def free(path):
-        return bool(clearance(geo, path).max_depth.max() <= PENETRATION)
+        return bool(max_penetration(geo, path).max() <= PENETRATION)
 
     # neighbours of each segment, for the most consistent demonstration of the same state pair
     # (a refused segment is nobody's neighbour: what happened there is not known)
