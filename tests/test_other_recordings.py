@@ -2,7 +2,8 @@
 (97 Hz instead of 120 Hz) and rare tracker outliers, another seed. Nothing downstream of
 the reader may depend on the simulator's own habits.
 
-(Slow tracker drift is not covered: see the README's limitations.)"""
+Slow tracker drift: with its estimation (`pbd fit --drift`) against without, on one drifting
+set; what is left is in the README's limitations."""
 
 from __future__ import annotations
 
@@ -54,3 +55,27 @@ def test_denoising_at_another_rate_with_outliers(task, recordings, learned):
     lengths = [task.path_length(s.derived) / max(task.path_length(s.shown), 1e-12)
                for s in plan.segments if s.method == "roadmap"]
     assert np.median(lengths) < 1.0
+
+
+@pytest.mark.slow
+def test_drifting_tracker_with_and_without_the_drift_estimation(task):
+    """A 2 mm random-walk drift: planned as recorded, half the segments end up inside the
+    true supports; with the drift estimated and taken out, most are free again and the
+    command is not deeper than the 0.5 mm of the free criterion by more than tracker noise."""
+    from pbd.learn.drift import DriftSettings
+    from pbd.learn.pipeline import learn
+
+    cfg = SimulatorConfig()
+    cfg = replace(cfg, sensors=replace(cfg.sensors, drift=0.002))
+    demos = simulate_set(None, 6, 0, cfg, 2, progress=lambda *a: None)
+    truth = truth_task(task, demos[0])
+    free, deep = [], []
+    for drift in (None, DriftSettings()):
+        res = learn(task, demos, "refined", drift=drift)
+        with tempfile.TemporaryDirectory() as tmp:
+            model = read_model(write_model(res, Path(tmp) / "m.json"), task)
+        plan = denoise(task, model, demos, res.labels)
+        free.append(np.mean([clearance(truth, s.derived).max_depth.max() <= 5e-4 for s in plan.segments]))
+        deep.append(float(clearance(truth, plan.command).max_depth.max()))
+    assert free[0] < 0.7 and free[1] >= 0.85 and free[1] >= free[0] + 0.2
+    assert deep[1] < 0.6e-3 < deep[0]
