@@ -148,8 +148,8 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
 
 def trusted(n_points: int, position_se: float | None, min_points: int = 20, position: float = 1e-3) -> bool:
     """Whether a fitted surface may say where a contact is: enough points, and three
-    standard errors of its position where touched within ``position`` [m] (the planner's
-    rule for a usable surface)."""
+    standard errors of its position where touched within ``position`` [m] (the rule the
+    planner uses too, with its settings)."""
     return n_points >= min_points and position_se is not None and np.isfinite(position_se) \
         and 3 * float(position_se) <= position
 
