@@ -698,7 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--independent", action="store_true", help="report independent per-surface fits, not the joint fit")
     f.add_argument("--drift", action="store_true",
                    help="estimate each recording's slow tracker drift from its contacts and fit without it "
-                        "(pbd denoise then takes the same drift out); see the README's limits")
+                        "(pbd denoise then estimates it again against the model and takes it out); see the README's limits")
     f.add_argument("--report", help="Markdown report (default: next to --out, .md)")
     f.set_defaults(func=cmd_fit)
 

@@ -146,7 +146,7 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
     return a[:, None] * offset[lo] + (1 - a[:, None]) * offset[hi]
 
 
-def trusted(n_points: int, position_se: float | None, min_points: int = 20, position: float = 1e-3) -> bool:
+def usable_surface(n_points: int, position_se: float | None, min_points: int = 20, position: float = 1e-3) -> bool:
     """Whether a fitted surface may say where a contact is: enough points, and three
     standard errors of its position where touched within ``position`` [m] (the rule the
     planner uses too, with its settings)."""

@@ -15,7 +15,7 @@ import numpy as np
 from pbd.errors import InputError
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import DataSets, build_datasets
-from pbd.learn.drift import DriftSettings, compensate, trusted
+from pbd.learn.drift import DriftSettings, compensate, usable_surface
 from pbd.learn.evaluation import parameter_errors, truth_task
 from pbd.learn.evidence import estimate_friction
 from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent, fit_joint
@@ -109,7 +109,7 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     offsets: dict[str, np.ndarray] = {}
     for _ in range(drift.rounds if drift is not None else 0):
         # the drift of the original recordings against the latest fits, then fit again
-        surfaces = {label: f.params for label, f in fits.items() if trusted(f.n_points, f.position_se)}
+        surfaces = {label: f.params for label, f in fits.items() if usable_surface(f.n_points, f.position_se)}
         fixed, offsets = compensate(task, demos, labels, surfaces, drift)
         ds = build_datasets(task, fixed, labels)
         indep = fit_independent(ds.surfaces, task, settings)

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import Segment, segments_of
-from pbd.learn.drift import trusted
+from pbd.learn.drift import usable_surface
 from pbd.learn.model import CSpaceModel
 from pbd.plan.csurface import CSurface
 from pbd.plan.roadmap import Boundary, Roadmap, RoadmapSettings, build_roadmap
@@ -113,7 +113,7 @@ class Plan:
 
 def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:
     s = model.surfaces.get(label)
-    return s is not None and trusted(s.n_points, s.position_se, cfg.min_points, cfg.usable_position)
+    return s is not None and usable_surface(s.n_points, s.position_se, cfg.min_points, cfg.usable_position)
 
 
 def _surface(task: TaskGeometry, model: CSpaceModel, state: str) -> CSurface:
