@@ -3,12 +3,10 @@
 
 from __future__ import annotations
 
-import os
+import io
 import re
 import shutil
-import signal
-import subprocess
-from pathlib import Path
+import time
 
 import numpy as np
 import pytest
@@ -25,16 +23,23 @@ def _chromium() -> str:
     pytest.fail("no Chromium: install Debian's package (apt-get install chromium); .ci/run does")
 
 
-def _kill_matching(text: str) -> None:
-    """Kill every process whose command line mentions `text` (Linux /proc)."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            if text in (entry / "cmdline").read_bytes().decode(errors="replace"):
-                os.kill(int(entry.name), signal.SIGKILL)
-        except (OSError, ProcessLookupError):
-            pass
+# As the machine's probe starts it: without the background-networking flags Chromium keeps
+# dialling hosts this closed network refuses.
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--use-angle=swiftshader",
+                 "--disable-dev-shm-usage", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--disable-quic"]
+RENDER_DEADLINE = 90.0  # [s] a slow machine's software WebGL takes seconds for the first frame
+
+
+def _scene_pixels(png: bytes) -> tuple[int, int]:
+    """(holder, robot) pixel counts of a screenshot: lit orange faces of the holder's hue, and the
+    light grey of the Panda's links."""
+    import matplotlib.image as mpimg
+
+    img = (mpimg.imread(io.BytesIO(png))[..., :3] * 255).astype(int)
+    holder = (img[..., 0] > 150) & (img[..., 2] < 90) & (img[..., 1] > 40) & (img[..., 1] < img[..., 0] - 40)
+    robot = (np.abs(img - img.mean(axis=-1, keepdims=True)).max(axis=-1) < 12) & (img.mean(axis=-1) > 170)
+    return int(holder.sum()), int(robot.sum())
 
 
 def test_prism_mesh_is_closed(task):
@@ -66,30 +71,29 @@ def test_preview_page_is_self_contained(page):
 
 
 def test_browser_screenshot_shows_robot_and_holder(page, tmp_path):
-    shot = tmp_path / "shot.png"
-    # A profile of its own: a Chromium left running elsewhere holds the default profile's lock,
-    # and a new one would hand the page over to it and wait.
-    cmd = [_chromium(), "--headless=new", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-           "--use-angle=swiftshader", "--no-first-run", "--no-default-browser-check", "--disable-dev-shm-usage",
-           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,900", "--timeout=8000",
-           f"--screenshot={shot}", page.as_uri()]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        assert proc.wait(timeout=120) == 0
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        _kill_matching(str(tmp_path / "profile"))  # helpers (zygote, crash handler) leave the group
-    assert shot.exists()
-    import matplotlib.image as mpimg
+    from playwright.sync_api import sync_playwright
 
-    img = (mpimg.imread(shot)[..., :3] * 255).astype(int)
     r, g, b = (HOLDER_COLOR >> 16) & 255, (HOLDER_COLOR >> 8) & 255, HOLDER_COLOR & 255
-    # Lit orange faces: red high, blue low, green between (hue of the holder's colour).
-    holder = (img[..., 0] > 150) & (img[..., 2] < 90) & (img[..., 1] > 40) & (img[..., 1] < img[..., 0] - 40)
-    robot = (np.abs(img - img.mean(axis=-1, keepdims=True)).max(axis=-1) < 12) & (img.mean(axis=-1) > 170)
-    assert (r, g, b) == (0xE0, 0x70, 0x20)
-    assert holder.sum() > 800, f"holder pixels {holder.sum()}"
-    assert robot.sum() > 3000, f"robot (light grey) pixels {robot.sum()}"
+    assert (r, g, b) == (0xE0, 0x70, 0x20)  # the hue _scene_pixels looks for
+    # The page builds its scene in script after the load event and software WebGL draws the
+    # first frame seconds later on a slow machine, so screenshots are taken until the scene
+    # is there or the deadline passes: a page that never shows it fails.
+    seen = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=_chromium(), headless=True, args=CHROMIUM_ARGS)
+        try:
+            tab = browser.new_page(viewport={"width": 1200, "height": 900})
+            tab.goto(page.as_uri(), wait_until="load", timeout=RENDER_DEADLINE * 1000)
+            deadline = time.monotonic() + RENDER_DEADLINE
+            while True:
+                png = tab.screenshot(timeout=RENDER_DEADLINE * 1000)
+                seen.append(_scene_pixels(png))
+                if (seen[-1][0] > 800 and seen[-1][1] > 3000) or time.monotonic() > deadline:
+                    break
+                time.sleep(0.5)
+        finally:
+            browser.close()
+    (tmp_path / "shot.png").write_bytes(png)
+    holder, robot = seen[-1]
+    assert holder > 800, f"holder pixels {holder} after {len(seen)} screenshots: {seen[-5:]}"
+    assert robot > 3000, f"robot (light grey) pixels {robot} after {len(seen)} screenshots: {seen[-5:]}"
