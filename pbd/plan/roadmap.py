@@ -153,18 +153,27 @@ class Roadmap:
         return pts
 
 
-def _pattern(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
-    """(N, k) signs of the boundary inequalities: +1 / -1 beyond eps, 0 within."""
+def _phis(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
+    """(N, k) values [m] of the boundary inequalities (each extra primitive's phi) at q."""
     q = np.atleast_2d(q)
-    if not extra:
-        return np.zeros((len(q), 0), dtype=int)
-    from pbd.task.contacts import surface_phi
+    out = np.zeros((len(q), len(extra)))
+    if extra:
+        from pbd.task.contacts import surface_phi
 
-    out = np.zeros((len(q), len(extra)), dtype=int)
-    for j, (c, p, eps) in enumerate(extra):
-        phi = surface_phi(c.type, c.part, p, q, task)
-        out[:, j] = np.where(phi > eps, 1, np.where(phi < -eps, -1, 0))
+        for j, (c, p, _) in enumerate(extra):
+            out[:, j] = surface_phi(c.type, c.part, p, q, task)
     return out
+
+
+def _signs(extra: list, phi: np.ndarray) -> np.ndarray:
+    """(N, k) signs of the boundary inequalities from their values: +1 / -1 beyond eps, 0 within."""
+    eps = np.array([e for _, _, e in extra])
+    return np.where(phi > eps, 1, np.where(phi < -eps, -1, 0)).astype(int)
+
+
+def _pattern(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
+    """(N, k) signs of the boundary inequalities at q: +1 / -1 beyond eps, 0 within."""
+    return _signs(extra, _phis(task, extra, q))
 
 
 def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
@@ -172,17 +181,14 @@ def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
     """Inside a valid bounded subregion: every informative boundary inequality beyond eps
     with a sign pattern the demonstrations show, and every uninformative one (``bands``:
     index -> the range of phi [m] the demonstrated points showed) within its band."""
-    pat = _pattern(task, extra, q)
+    phi = _phis(task, extra, q)
+    pat = _signs(extra, phi)
     if pat.shape[1] == 0:
         return np.ones(len(pat), dtype=bool)
     ok = np.ones(len(pat), dtype=bool)
     if bands:
-        from pbd.task.contacts import surface_phi
-
         for j, (lo, hi) in bands.items():
-            c, p, _ = extra[j]
-            phi = surface_phi(c.type, c.part, p, np.atleast_2d(q), task)
-            ok &= (phi >= lo) & (phi <= hi)
+            ok &= (phi[:, j] >= lo) & (phi[:, j] <= hi)
         pat[:, list(bands)] = 1  # the band is the test for these
     strict = np.all(pat != 0, axis=1)
     member = np.array([tuple(r) in patterns for r in pat])
@@ -260,14 +266,14 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
         extent = np.column_stack([u.min(axis=0) - cfg.extent_margin, u.max(axis=0) + cfg.extent_margin])
     else:
         extent = None
-    pat = _pattern(task, extra, inner)
+    phi = _phis(task, extra, inner)
+    pat = _signs(extra, phi)
     # a boundary inequality no demonstrated point of S clears by eps tells nothing about which
     # side of it is free: the region is held to the band of it that the demonstrations showed
     bands = {}
-    for j, (c, p, _) in enumerate(extra):
-        if pat.shape[1] and not np.any(pat[:, j] != 0):
-            phi = CSurface(task, (c,), (p,)).phi(inner)[:, 0]
-            bands[j] = (float(phi.min()), float(phi.max()))
+    for j in range(pat.shape[1]):
+        if not np.any(pat[:, j] != 0):
+            bands[j] = (float(phi[:, j].min()), float(phi[:, j].max()))
             pat[:, j] = 1
     patterns = {tuple(r) for r in pat if np.all(r != 0)} if pat.shape[1] else {()}
     # likely-free points next to the clean boundary segments
