@@ -171,11 +171,6 @@ def _signs(extra: list, phi: np.ndarray) -> np.ndarray:
     return np.where(phi > eps, 1, np.where(phi < -eps, -1, 0)).astype(int)
 
 
-def _pattern(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
-    """(N, k) signs of the boundary inequalities at q: +1 / -1 beyond eps, 0 within."""
-    return _signs(extra, _phis(task, extra, q))
-
-
 def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
            bands: dict[int, tuple[float, float]] | None = None) -> np.ndarray:
     """Inside a valid bounded subregion: every informative boundary inequality beyond eps
