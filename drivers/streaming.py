@@ -52,7 +52,8 @@ class StreamResult:
     at_rest: whether rest was confirmed before disabling; planned_load: the worst-case share of
     the bus the configuration needs; measured_load: the worst-case wire time of the frames that
     actually went over the bus, as a share of the run; sent: whether each cycle's setpoint went
-    out (a failed send is never repeated)."""
+    out (a failed send is never repeated); fresh: (cycles, joints) whether each cycle's feedback
+    from each drive arrived since the previous cycle."""
 
     stop_reason: str
     fault_cycle: int | None
@@ -68,22 +69,41 @@ class StreamResult:
     measured_load: float = float("nan")
     sent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     lag: int = 1
+    fresh: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
 
     def following_error(self) -> np.ndarray:
-        """|setpoint - the feedback that answers it| per cycle and joint (see feedback_lag_cycles)."""
+        """|setpoint - the feedback that answers it| [joint units] per cycle and joint (see
+        feedback_lag_cycles); nan where the drive's feedback had not been renewed since the
+        previous cycle: that feedback answers an older setpoint, and pairing it with this one
+        would count the feedback's delay (a stall of the receiving thread, a late reply) as
+        tracking error. Missing feedback is its own watchdog (``feedback lost``)."""
         lag = self.lag
         if len(self.t) <= lag:
             return np.zeros((0, self.commanded.shape[1] if self.commanded.ndim == 2 else 0))
-        return np.abs(self.commanded[:-lag] - self.measured[lag:])
+        err = np.abs(self.commanded[:-lag] - self.measured[lag:])
+        if self.fresh.shape == self.measured.shape:
+            err = np.where(self.fresh[lag:], err, np.nan)
+        return err
+
+    def max_following_error(self) -> np.ndarray:
+        """The largest following error [joint units] per joint over the cycles whose feedback
+        answers a setpoint (nan for a joint that never sent fresh feedback)."""
+        err = self.following_error()
+        if err.size == 0:
+            return np.zeros(err.shape[1])
+        seen = np.isfinite(err).any(axis=0)
+        out = np.full(err.shape[1], np.nan)
+        out[seen] = np.nanmax(err[:, seen], axis=0)
+        return out
 
     def summary(self) -> dict:
-        err = self.following_error()
+        ferr = self.max_following_error()
         lat = self.latency[np.isfinite(self.latency)]
         pct = lambda a, q: float(np.percentile(a, q)) if len(a) else float("nan")  # noqa: E731
         return {
             "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle,
             "cycles": int(len(self.t)), "duration": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
-            "max_following_error": err.max(axis=0).tolist() if err.size else [],
+            "max_following_error": ferr.tolist() if len(self.t) > self.lag else [],
             "jitter_us": {"p50": 1e6 * pct(self.lateness, 50), "p99": 1e6 * pct(self.lateness, 99),
                           "max": 1e6 * float(self.lateness.max()) if len(self.lateness) else float("nan")},
             "deadline_misses": int(self.deadline_misses),
@@ -172,7 +192,7 @@ class Streamer:
             if left > spin:
                 time.sleep(left - spin)
 
-    def _watchdogs(self, k: int, state, commanded_prev) -> str | None:
+    def _watchdogs(self, k: int, state, fresh: np.ndarray, commanded_prev) -> str | None:
         s, cfg = self.config.stream, self.config
         with self._lock:
             requests = self._stop_requests
@@ -192,11 +212,7 @@ class Streamer:
         # Missing feedback is counted in cycles the loop ran (a cycle the loop itself was late
         # for gave the drive nothing new to answer): a drive whose latest feedback did not change
         # since the previous cycle missed that cycle.
-        stamps = state.stamps
-        if self._stamps is not None:
-            new = stamps != self._stamps
-            self._silent = np.where(new, 0, self._silent + 1)
-        self._stamps = stamps
+        self._silent = np.where(fresh, 0, self._silent + 1)
         if k > s.feedback_timeout_cycles:
             over = np.flatnonzero(self._silent >= s.feedback_timeout_cycles)
             if len(over):
@@ -240,7 +256,7 @@ class Streamer:
         cfg, s = self.config, self.config.stream
         dt = self.period
         acc, jerk = cfg.limits("acceleration"), cfg.limits("jerk")
-        t_rec, cmd_rec, meas_rec, late_rec, lat_rec, sent_rec = [], [], [], [], [], []
+        t_rec, cmd_rec, meas_rec, late_rec, lat_rec, sent_rec, fresh_rec = [], [], [], [], [], [], []
         reason, fault_cycle, ramp = None, None, None
         quick = False
         misses = consecutive = 0
@@ -258,7 +274,7 @@ class Streamer:
         deadline = time.monotonic() + dt
         k = 0
         self._silent = np.zeros(len(cfg.joints), dtype=int)
-        self._stamps = None
+        stamps = None  # the previous cycle's feedback arrival times
         while True:
             self._wait(deadline)
             now = time.monotonic()
@@ -276,12 +292,14 @@ class Streamer:
             if self.hook is not None:
                 self.hook(k, self)
             state = self.arm.read_state()
+            fresh = np.ones(len(cfg.joints), dtype=bool) if stamps is None else state.stamps != stamps
+            stamps = state.stamps
             if sent_at is not None:
                 fresh = state.age < (now - sent_at)
                 lat_rec.append(float((now - state.age[fresh]).min() - sent_at) if fresh.any() else np.nan)
             if reason is None:
                 lag = self.lag
-                why = self._watchdogs(k, state, history[-1 - lag] if k > lag else None)
+                why = self._watchdogs(k, state, fresh, history[-1 - lag] if k > lag else None)
                 if why is None and consecutive >= s.deadline_miss_limit:
                     why = f"protective stop: {consecutive} deadline misses in a row"
                 if why is not None:
@@ -324,6 +342,7 @@ class Streamer:
             sent_rec.append(sent)
             cmd_rec.append(history[-1])
             meas_rec.append(state.positions)
+            fresh_rec.append(fresh)
             k += 1
             # Finishing: after the trajectory or the ramp, wait until the measured joints rest.
             finishing = quick or (ramp is not None and ramp.done) or (reason is None and k >= n)
@@ -346,4 +365,5 @@ class Streamer:
         return StreamResult(reason, fault_cycle, np.array(t_rec), np.array(cmd_rec), np.array(meas_rec),
                             np.array(late_rec), misses, np.array(lat_rec), at_rest,
                             events=list(self.arm.read_state().events) if self.arm.protocol else [],
-                            measured_load=measured_load, sent=np.array(sent_rec), lag=self.lag)
+                            measured_load=measured_load, sent=np.array(sent_rec), lag=self.lag,
+                            fresh=np.array(fresh_rec, dtype=bool).reshape(len(fresh_rec), len(cfg.joints)))

@@ -403,7 +403,7 @@ def cmd_execute(args) -> int:
     with _virtual_drives(cfg, start):
         run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach)
     s = run.result.summary()
-    ferr = max(s["max_following_error"]) if s["max_following_error"] else float("nan")
+    ferr = float(np.nanmax(s["max_following_error"])) if s["max_following_error"] else float("nan")
     _say(f"stop reason: {s['stop_reason']} after {s['cycles']} cycles ({s['duration']:.2f} s at "
          f"{cfg.protocol.rate_hz:g} Hz{', after a %d-cycle approach' % run.approach_cycles if run.approach_cycles else ''})")
     _say(f"max following error {ferr:.5f}; cycle jitter p50 {s['jitter_us']['p50']:.0f} us, p99 "
@@ -643,7 +643,7 @@ def cmd_run(args) -> int:
     sm = run.result.summary()
     _say(f"7. execute (virtual CiA 402 drives in this process, {drives.protocol.rate_hz:g} Hz, feedback watched over "
          f"{drives.stream.feedback_timeout_cycles} cycles): {sm['stop_reason']}, "
-         f"{sm['cycles']} cycles, max following error {max(sm['max_following_error']):.4f} rad, jitter p99 "
+         f"{sm['cycles']} cycles, max following error {np.nanmax(sm['max_following_error']):.4f} rad, jitter p99 "
          f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")
     _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
     _say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")

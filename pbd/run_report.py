@@ -194,7 +194,7 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
                   f"{rep['min_manipulability']:.3f}.", ""]
     if summary:
         lines += [f"Execution on virtual drives: {summary['stop_reason']}, {summary['cycles']} cycles, max following "
-                  f"error {max(summary['max_following_error']):.4f}, jitter p99 {summary['jitter_us']['p99']:.0f} us, "
+                  f"error {np.nanmax(summary['max_following_error']):.4f}, jitter p99 {summary['jitter_us']['p99']:.0f} us, "
                   f"{summary['deadline_misses']} deadline misses.", ""]
     body = [(run_dir / "model.md").read_text(), (run_dir / "plan.md").read_text()]
     md = "\n".join(lines) + "\n" + "\n\n".join(body) + "\n\n## Pictures\n\n" + "\n".join(

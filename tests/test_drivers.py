@@ -273,6 +273,32 @@ def test_drive_command_timeout_and_master_heartbeat_loss():
         bus.shutdown()
 
 
+def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it():
+    from drivers.streaming import StreamResult
+
+    t = np.arange(6) * 0.004
+    commanded = np.c_[np.arange(6) * 0.01, np.zeros(6)]
+    # joint 0 follows one cycle behind, but its feedback of cycle 3 did not arrive (the value
+    # is still cycle 2's); joint 1 is 0.005 off at cycle 4
+    measured = np.c_[np.r_[0.0, 0.0, 0.01, 0.01, 0.03, 0.04], np.r_[0, 0, 0, 0, 0.005, 0]]
+    fresh = np.ones((6, 2), dtype=bool)
+    fresh[3, 0] = False
+    res = StreamResult("completed", None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True,
+                       lag=1, fresh=fresh)
+    err = res.following_error()
+    assert err.shape == (5, 2) and np.isnan(err[2, 0])  # cycle 3's stale value answers no setpoint
+    assert np.allclose(np.delete(err[:, 0], 2), 0.0) and err[3, 1] == pytest.approx(0.005)
+    assert res.max_following_error() == pytest.approx([0.0, 0.005])
+    assert res.summary()["max_following_error"] == pytest.approx([0.0, 0.005])
+    # without freshness (older results) every cycle counts, the stale one included
+    old = StreamResult("completed", None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True, lag=1)
+    assert old.max_following_error() == pytest.approx([0.01, 0.005])
+    # a joint whose feedback never came has no figure, rather than a made-up one
+    silent = StreamResult("completed", None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True,
+                          lag=1, fresh=np.c_[np.ones(6, bool), np.zeros(6, bool)])
+    assert np.isnan(silent.max_following_error()[1])
+
+
 # --- full trajectories ----------------------------------------------------------------------------
 
 
@@ -286,8 +312,11 @@ def test_default_trajectory_executes_and_the_log_decodes(family, default_traject
     ex, cap, rest, final = run(cfg, _at(traj, cfg), log_dir=tmp_path / "log")
     res = ex.result
     assert res.stop_reason == "completed" and res.at_rest
-    ferr = res.following_error().max(axis=0)
+    ferr = res.max_following_error()
     assert np.all(ferr < cfg.limits("following_error_window")), ferr
+    # Cycles whose feedback was not renewed do not count (StreamResult.following_error); most
+    # cycles must have it, or the figure would say little.
+    assert res.fresh.shape == res.measured.shape and np.all(res.fresh.mean(axis=0) > 0.6), res.fresh.mean(axis=0)
     # The candump log, read back with python-can, carries the commanded trajectory.
     log_cap = Capture(cfg)
     for msg in can.LogReader(str(tmp_path / "log" / "bus.log")):

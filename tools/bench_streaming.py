@@ -117,7 +117,7 @@ def main() -> None:
         print(f"deadline misses: {int((late > period).sum())} cycles late by more than one period, "
               f"{int((late > 2 * period).sum())} by more than two (target 0)")
         print(f"command-to-feedback latency: p50 {s['latency_ms']['p50']:.2f} ms, p99 {s['latency_ms']['p99']:.2f} ms; "
-              f"max following error {max(s['max_following_error']):.4f} rad")
+              f"max following error {np.nanmax(s['max_following_error']):.4f} rad")
         a3 = np.array(ages[5:])
         print(f"feedback older than 3 cycles in {int((a3 > 3 * period).sum())} of {len(a3)} cycles "
               f"(oldest {1e3 * a3.max():.1f} ms)")
