@@ -83,7 +83,7 @@ class ProtocolConfig:
 
 @dataclass(frozen=True)
 class StreamConfig:
-    """feedback_timeout_cycles: missing feedback for this many cycles stops the motion;
+    """feedback_timeout_cycles: missing feedback for this many cycles (and periods) stops the motion;
     deadline_miss_limit: this many late cycles in a row is a protective stop; late_factor: a
     cycle counts as late when it starts this many periods after its deadline; path_tolerance
     [joint units]: commanded vs measured beyond this stops the motion; start_tolerance [joint

@@ -7,7 +7,8 @@ each with its stop reason:
 - ``completed``: the last sample was sent; the arm holds it until at rest, then is disabled;
 - ``drive fault``: a drive reports a fault or an EMCY -> controlled stop of all joints;
 - ``heartbeat lost``: a drive's heartbeat is older than the timeout -> controlled stop;
-- ``feedback lost``: no feedback from a drive for feedback_timeout_cycles -> controlled stop;
+- ``feedback lost``: no feedback from a drive for feedback_timeout_cycles cycles (and as many
+  periods) -> controlled stop;
 - ``path tolerance``: commanded vs measured beyond path_tolerance -> controlled stop;
 - ``bus-off`` / ``bus errors`` / ``send failure``: the controller left the bus, error frames
   were received, or a send raised CanOperationError -> controlled stop while frames still go
@@ -211,10 +212,14 @@ class Streamer:
             return f"bus errors: {errors} error frame(s) received"
         # Missing feedback is counted in cycles the loop ran (a cycle the loop itself was late
         # for gave the drive nothing new to answer): a drive whose latest feedback did not change
-        # since the previous cycle missed that cycle.
+        # since the previous cycle missed that cycle. And in time: a cycle less than late_factor
+        # periods late keeps the schedule, so the next ones follow it closely and give the drive
+        # no time to answer; a drive that answers within a cycle has feedback younger than
+        # feedback_timeout_cycles periods until it has really missed that many.
         self._silent = np.where(fresh, 0, self._silent + 1)
         if k > s.feedback_timeout_cycles:
-            over = np.flatnonzero(self._silent >= s.feedback_timeout_cycles)
+            over = np.flatnonzero((self._silent >= s.feedback_timeout_cycles)
+                                  & (state.age >= s.feedback_timeout_cycles * self.period))
             if len(over):
                 j = int(over[0])
                 return (f"feedback lost: {cfg.names[j]} silent for {self._silent[j]} cycles "

@@ -299,6 +299,37 @@ def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it()
     assert np.isnan(silent.max_following_error()[1])
 
 
+def test_feedback_lost_needs_the_cycles_and_their_time():
+    """Cycles that follow a late one closely (the schedule is kept below late_factor periods)
+    give a drive no time to answer: three of them without new feedback are not three missed
+    cycles. Three cycles and three periods are."""
+    from types import SimpleNamespace
+
+    from drivers.streaming import Streamer
+
+    cfg = feedback_config("mit")
+    streamer = Streamer(SimpleNamespace(bus=None, protocol=None), cfg)
+    period, n = streamer.period, cfg.stream.feedback_timeout_cycles
+
+    def state(age_j0: float):
+        age = np.full(len(cfg.joints), 0.2 * period)
+        age[0] = age_j0
+        return SimpleNamespace(faults=[], age=age, positions=np.zeros(len(cfg.joints)))
+
+    streamer._silent = np.zeros(len(cfg.joints), dtype=int)
+    fresh = np.ones(len(cfg.joints), dtype=bool)
+    fresh[0] = False
+    # joint 0's feedback unchanged for n bunched cycles, 1.2 periods old: not lost
+    for k in range(10, 10 + n):
+        assert streamer._watchdogs(k, state(1.2 * period), fresh, None) is None
+    # one more cycle, and now n periods old: lost
+    why = streamer._watchdogs(10 + n, state(n * period + 1e-4), fresh, None)
+    assert why is not None and why.startswith(f"feedback lost: {cfg.names[0]} silent for {n + 1} cycles")
+    # and old feedback alone, with the cycles not yet counted, is not lost either
+    streamer._silent[:] = 0
+    assert streamer._watchdogs(20, state(10 * period), fresh, None) is None
+
+
 # --- full trajectories ----------------------------------------------------------------------------
 
 
