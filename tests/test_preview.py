@@ -29,6 +29,7 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
                  "--disable-dev-shm-usage", "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--disable-quic"]
 RENDER_DEADLINE = 90.0  # [s] a slow machine's software WebGL takes seconds for the first frame
+HOLDER_PIXELS, ROBOT_PIXELS = 800, 3000  # fewer than these in a 1200 x 900 screenshot: not shown
 
 
 def _scene_pixels(png: bytes) -> tuple[int, int]:
@@ -88,12 +89,12 @@ def test_browser_screenshot_shows_robot_and_holder(page, tmp_path):
             while True:
                 png = tab.screenshot(timeout=RENDER_DEADLINE * 1000)
                 seen.append(_scene_pixels(png))
-                if (seen[-1][0] > 800 and seen[-1][1] > 3000) or time.monotonic() > deadline:
+                if (seen[-1][0] > HOLDER_PIXELS and seen[-1][1] > ROBOT_PIXELS) or time.monotonic() > deadline:
                     break
                 time.sleep(0.5)
         finally:
             browser.close()
     (tmp_path / "shot.png").write_bytes(png)
     holder, robot = seen[-1]
-    assert holder > 800, f"holder pixels {holder} after {len(seen)} screenshots: {seen[-5:]}"
-    assert robot > 3000, f"robot (light grey) pixels {robot} after {len(seen)} screenshots: {seen[-5:]}"
+    assert holder > HOLDER_PIXELS, f"holder pixels {holder} after {len(seen)} screenshots: {seen[-5:]}"
+    assert robot > ROBOT_PIXELS, f"robot (light grey) pixels {robot} after {len(seen)} screenshots: {seen[-5:]}"
