@@ -31,8 +31,9 @@ log = logging.getLogger(__name__)
 @dataclass
 class ArmState:
     """positions [joint units], velocities [joint units/s] (to within velocity_resolution), age
-    [s] since each drive's last feedback, stamps: its arrival times (time.monotonic()), enabled per joint, faults [(joint, code, text)],
-    events (EMCY, heartbeat...)."""
+    [s] since each drive's last feedback was on the bus, stamps: when it was (time.monotonic(),
+    see drivers.frame_clock), enabled per joint, faults [(joint, code, text)], events (EMCY,
+    heartbeat...)."""
 
     positions: np.ndarray
     velocities: np.ndarray

@@ -62,7 +62,11 @@ class ProtocolConfig:
     master_node_id: the master's own CANopen id (its heartbeat); heartbeat_period [s]: the
     master's and the drives' heartbeat producer period; heartbeat_timeout [s]: consumers fault
     when a heartbeat is older; command_timeout [s]: a drive quick-stops when no setpoint came for
-    that long; following_error_time [s]; MIT: model (a name for logs), kp, kd (free motion),
+    that long; following_error_time [s]; reply_window: the share of the cycle (0 < it < 1)
+    within which a drive answers a cycle's frames, or not at all, so that an answer on the bus
+    after a cycle's frames answers those and not older ones (CiA 402: written to each drive as
+    its synchronous window, object 0x1007; MIT: what the actuators are taken to keep, and what
+    the virtual ones do); MIT: model (a name for logs), kp, kd (free motion),
     contact_kp, contact_kd (lower stiffness in contact segments), stop_kd (damping of a quick stop)."""
 
     family: str = "cia402"
@@ -72,6 +76,7 @@ class ProtocolConfig:
     heartbeat_timeout: float = 0.1
     command_timeout: float = 0.05
     following_error_time: float = 0.01
+    reply_window: float = 0.75
     model: str = ""
     kp: float = 100.0
     kd: float = 2.0
@@ -153,6 +158,9 @@ def drives_config_from_dict(data: dict, source: str = "<memory>") -> DrivesConfi
         raise ConfigError(f"{source}: node ids must be unique (and differ from the master's {proto.master_node_id})")
     if not (proto.rate_hz > 0 and 0 < bus.max_load <= 1):
         raise ConfigError(f"{source}: protocol.rate_hz must be > 0 and bus.max_load in (0, 1]")
+    if not (0 < proto.reply_window < 1):
+        raise ConfigError(f"{source}: protocol.reply_window {proto.reply_window} must be a share of "
+                          f"the cycle, in (0, 1)")
     return DrivesConfig(source, bus, proto, stream, tuple(joints))
 
 

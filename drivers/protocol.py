@@ -15,6 +15,7 @@ import can
 import numpy as np
 
 from drivers.config import DrivesConfig
+from drivers.frame_clock import FrameClock
 
 # family name -> "module:class"; imported only when a config asks for it.
 PROTOCOLS = {
@@ -47,7 +48,8 @@ def device_factory(family: str):
 @dataclass
 class DriveFeedback:
     """The latest reply of one drive: position [motor units], velocity [motor units/s], torque
-    [N m or drive units]; stamp: time.monotonic() of its arrival (0 before any); enabled;
+    [N m or drive units]; stamp: when it was on the bus, in time.monotonic() [s] (0 before
+    any; see drivers.frame_clock); enabled;
     fault: None, or the drive's error code and text; status: the drive's own state name."""
 
     position: float = 0.0
@@ -73,6 +75,7 @@ class DriveProtocol(ABC):
     def __init__(self, bus: can.BusABC, config: DrivesConfig):
         self.bus, self.config = bus, config
         self.feedback = [DriveFeedback() for _ in config.joints]
+        self.clock = FrameClock(f"{config.bus.interface} bus {config.bus.channel}")
         self.events: list[str] = []  # EMCY, heartbeat and bus events, newest last
 
     @abstractmethod

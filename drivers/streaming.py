@@ -54,7 +54,10 @@ class StreamResult:
     the bus the configuration needs; measured_load: the worst-case wire time of the frames that
     actually went over the bus, as a share of the run; sent: whether each cycle's setpoint went
     out (a failed send is never repeated); fresh: (cycles, joints) whether each cycle's feedback
-    from each drive arrived since the previous cycle."""
+    from each drive was on the bus after the previous cycle's setpoints began to go out (bus
+    timestamps, drivers.frame_clock); send_start, send_end [s]: when each cycle's frames began
+    and finished going out (nan if not sent); reply_window [s]: how soon a drive answers
+    (ProtocolConfig.reply_window)."""
 
     stop_reason: str
     fault_cycle: int | None
@@ -71,20 +74,43 @@ class StreamResult:
     sent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     lag: int = 1
     fresh: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
+    stamps: np.ndarray | None = None
+    send_start: np.ndarray | None = None
+    send_end: np.ndarray | None = None
+    reply_window: float = 0.0
+
+    def answered(self) -> np.ndarray:
+        """(cycles, joints): whether the feedback read at the start of each cycle is known to
+        answer the previous cycle's frames. It must have been on the bus after those began to
+        go out, and later than reply_window after the frames before them had gone out: a drive
+        answers within reply_window (ProtocolConfig.reply_window), so an answer to older frames
+        is on the bus before that. An answer that comes later than that after older frames,
+        which the cycle after a late one (it keeps the schedule) can follow closely, cannot be
+        told from one to the newer frames by its time. Results without the times (stamps, send
+        times) fall back on fresh."""
+        if self.stamps is None or self.send_start is None or self.stamps.shape != self.measured.shape:
+            if self.fresh.shape == self.measured.shape:
+                return self.fresh.copy()
+            return np.ones(self.measured.shape, dtype=bool)
+        after = np.full(len(self.stamps), np.nan)
+        start_prev = self.send_start[1:-1]  # read at cycle k: cycle k - 1 began ...
+        end_before = self.send_end[:-2] + self.reply_window  # ... cycle k - 2's answers were out
+        # nan (not sent): no frames, no answer; before frames that did not go out, no older answer
+        after[2:] = np.maximum(start_prev, np.fmax(end_before, start_prev))
+        with np.errstate(invalid="ignore"):
+            return self.stamps > after[:, None]
 
     def following_error(self) -> np.ndarray:
         """|setpoint - the feedback that answers it| [joint units] per cycle and joint (see
-        feedback_lag_cycles); nan where the drive's feedback had not been renewed since the
-        previous cycle: that feedback answers an older setpoint, and pairing it with this one
-        would count the feedback's delay (a stall of the receiving thread, a late reply) as
-        tracking error. Missing feedback is its own watchdog (``feedback lost``)."""
+        feedback_lag_cycles); nan where the feedback is not known to answer that setpoint
+        (answered()): feedback not renewed since, or that may be an answer to older frames,
+        would count its delay (a stall of the receiving thread, a late reply) as tracking error.
+        Missing feedback is its own watchdog (``feedback lost``)."""
         lag = self.lag
         if len(self.t) <= lag:
             return np.zeros((0, self.commanded.shape[1] if self.commanded.ndim == 2 else 0))
         err = np.abs(self.commanded[:-lag] - self.measured[lag:])
-        if self.fresh.shape == self.measured.shape:
-            err = np.where(self.fresh[lag:], err, np.nan)
-        return err
+        return np.where(self.answered()[lag:], err, np.nan)
 
     def max_following_error(self) -> np.ndarray:
         """The largest following error [joint units] per joint over the cycles whose feedback
@@ -262,6 +288,7 @@ class Streamer:
         dt = self.period
         acc, jerk = cfg.limits("acceleration"), cfg.limits("jerk")
         t_rec, cmd_rec, meas_rec, late_rec, lat_rec, sent_rec, fresh_rec = [], [], [], [], [], [], []
+        start_rec, end_rec, stamp_rec = [], [], []
         reason, fault_cycle, ramp = None, None, None
         quick = False
         misses = consecutive = 0
@@ -330,10 +357,15 @@ class Streamer:
             else:
                 setpoint = positions[-1]  # completed: hold the last point until at rest
             sent = False
+            starting = ending = np.nan
             if setpoint is not None:
+                # Feedback is fresh when it was on the bus after this: a drive quick to answer can
+                # do so before command() returns.
+                starting = time.monotonic()
                 try:
                     self.arm.command(setpoint, bool(contact[min(k, n - 1)]))
-                    sent_at = time.monotonic()
+                    ending = time.monotonic()
+                    sent_at = starting
                     send_failures = 0
                     sent = True
                 except can.CanOperationError as exc:
@@ -345,9 +377,12 @@ class Streamer:
                 history = history[1:] + [np.asarray(setpoint, dtype=float)]
             t_rec.append(now)
             sent_rec.append(sent)
+            start_rec.append(starting if sent else np.nan)
+            end_rec.append(ending)
             cmd_rec.append(history[-1])
             meas_rec.append(state.positions)
             fresh_rec.append(fresh)
+            stamp_rec.append(state.stamps)
             k += 1
             # Finishing: after the trajectory or the ramp, wait until the measured joints rest.
             finishing = quick or (ramp is not None and ramp.done) or (reason is None and k >= n)
@@ -371,4 +406,7 @@ class Streamer:
                             np.array(late_rec), misses, np.array(lat_rec), at_rest,
                             events=list(self.arm.read_state().events) if self.arm.protocol else [],
                             measured_load=measured_load, sent=np.array(sent_rec), lag=self.lag,
-                            fresh=np.array(fresh_rec, dtype=bool).reshape(len(fresh_rec), len(cfg.joints)))
+                            fresh=np.array(fresh_rec, dtype=bool).reshape(len(fresh_rec), len(cfg.joints)),
+                            stamps=np.array(stamp_rec, dtype=float).reshape(len(stamp_rec), len(cfg.joints)),
+                            send_start=np.array(start_rec), send_end=np.array(end_rec),
+                            reply_window=cfg.protocol.reply_window * dt)

@@ -11,6 +11,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+from drivers.frame_clock import FrameClock
+
 
 @dataclass
 class Faults:
@@ -29,7 +31,12 @@ class Faults:
 
 class JointDynamics:
     """A position-controlled joint: the actual position follows the target with a first-order
-    lag tau [s]; in a quick stop it coasts to rest with time constant stop_tau [s]."""
+    lag tau [s]; in a quick stop it coasts to rest with time constant stop_tau [s].
+
+    Time runs on time.monotonic(). While the joint follows setpoints it is stepped at each
+    setpoint's bus time (when the frame was on the bus, drivers.frame_clock), not when the
+    simulating thread got to it: frames a held-up thread handles in a burst are then still
+    4 ms apart for the joint, as they were for a real drive."""
 
     def __init__(self, position: float, tau: float = 0.002, stop_tau: float = 0.02):
         self.position = float(position)
@@ -39,11 +46,12 @@ class JointDynamics:
         self.t = time.monotonic()
 
     def step(self, mode: str, now: float, jammed: bool = False) -> None:
-        """mode: "follow" (track the target), "stop" (coast to rest) or "hold" (brake)."""
-        dt = max(now - self.t, 0.0)
-        self.t = now
-        if dt == 0.0:
+        """mode: "follow" (track the target), "stop" (coast to rest) or "hold" (brake); now [s]:
+        a time before the last step is no step (time never runs backwards)."""
+        if now <= self.t:
             return
+        dt = now - self.t
+        self.t = now
         if jammed or mode == "hold":
             self.velocity = 0.0
             return
@@ -69,6 +77,7 @@ class VirtualDriveBase:
         self.last_command = 0.0
         self.beyond_since: float | None = None
         self.frames_sent = 0
+        self.clock = FrameClock(f"virtual drive {spec.name}")
 
     # fault injection ------------------------------------------------------------------------------
 
@@ -112,4 +121,7 @@ class VirtualDriveBase:
         return now - self.beyond_since >= self.protocol.following_error_time
 
     def tick(self, now: float) -> None:  # pragma: no cover - protocol specific
-        """Called about every millisecond by the group's watchdog thread."""
+        """Called about every millisecond by the group's watchdog thread. It steps the joint
+        only when it is not following setpoints (the setpoints step it then, at their bus
+        times: a tick stepping on while the thread that handles them was held up would run the
+        joint ahead of setpoints already on the bus)."""

@@ -299,6 +299,190 @@ def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it()
     assert np.isnan(silent.max_following_error()[1])
 
 
+def test_frame_clock_puts_bus_timestamps_on_the_monotonic_clock(caplog):
+    from drivers.frame_clock import FrameClock
+
+    clock = FrameClock("test bus")
+    before = time.monotonic()
+    t = clock.monotonic(time.time() - 0.010)  # a frame on the bus 10 ms ago
+    assert before - 0.012 < t < time.monotonic() - 0.009
+    assert clock.monotonic(time.time() + 0.5) <= time.monotonic()  # never later than now
+    assert abs(clock.monotonic(None) - time.monotonic()) < 0.005  # no timestamp: now
+    assert not caplog.records
+    # an adapter counting from its own start: noticed at its first frame, said once
+    other = FrameClock("usb adapter")
+    with caplog.at_level("WARNING"):
+        assert abs(other.monotonic(12.5) - time.monotonic()) < 0.005
+        assert abs(other.monotonic(12.6) - time.monotonic()) < 0.005
+    assert other.on_bus_time is False
+    assert len(caplog.records) == 1 and "usb adapter" in caplog.text and "system clock" in caplog.text
+
+
+def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
+    """A drive answers within reply_window: feedback on the bus after cycle k-1's frames began,
+    and later than reply_window after cycle k-2's had gone out, answers cycle k-1. Feedback from
+    before is stale; feedback from that window, when cycle k-1 followed k-2 closely, may be a
+    late answer to k-2, and is not paired either."""
+    from drivers.streaming import StreamResult
+
+    n, period, w = 8, 0.004, 0.003
+    start = np.arange(n) * period
+    start[5] = start[4] + 0.0005  # cycle 4 was late, cycle 5 kept the schedule
+    end = start + 0.0002
+    stamps = np.zeros((n, 2))
+    stamps[1:] = end[:-1, None] + 0.0003  # read at cycle k: the answer to k-1, 0.3 ms after its frames
+    commanded = np.c_[np.arange(n) * 0.01, np.arange(n) * 0.01]
+    measured = np.r_[commanded[:1], commanded[:-1]]  # an answer shows the setpoint it answers
+    stamps[3, 0], measured[3, 0] = stamps[2, 0], measured[2, 0]  # joint 0's answer to cycle 2 never came
+    # read at cycle 6: joint 0 answered cycle 5 3.3 ms after cycle 4's frames; joint 1's
+    # answer is a late one to cycle 4, 0.8 ms after them (0.3 ms after cycle 5 began)
+    stamps[6, 0] = end[4] + 0.0033
+    stamps[6, 1], measured[6, 1] = end[4] + 0.0008, commanded[4, 1]
+    res = StreamResult("completed", None, start, commanded, measured, np.zeros(n), 0, np.full(n, np.nan), True,
+                       lag=1, stamps=stamps, send_start=start, send_end=end, reply_window=w)
+    ok = res.answered()
+    want = np.ones((n, 2), dtype=bool)
+    want[:2] = False  # nothing before a cycle that has one before it
+    want[3, 0] = False  # stale
+    want[6, 1] = False  # within the window of cycle 4's frames: cannot be told from an answer to them
+    assert np.array_equal(ok, want), ok
+    err = res.following_error()
+    assert np.nanmax(err) == pytest.approx(0.0) and np.isnan(err[5, 1])
+    # pairing it anyway would have counted its delay as a following error of one cycle
+    assert abs(commanded[5, 1] - measured[6, 1]) == pytest.approx(0.01)
+    # cycle 6 began a full period after cycle 5: the answers read at cycle 7 are paired again
+    assert ok[7].all()
+    # a cycle whose frames did not go out has no answer, and no late answer to confuse
+    start2, end2 = start.copy(), end.copy()
+    start2[4] = end2[4] = np.nan
+    ok2 = replace(res, send_start=start2, send_end=end2).answered()
+    assert not ok2[5].any() and ok2[6].all()
+
+
+MOTOR_STEP = {"cia402": 2000.0, "mit": 0.05}  # a setpoint step [motor units] well above the resolution
+
+
+def _setpoint_frames(cfg, family: str, node: int, target: float, stamp: float) -> list[can.Message]:
+    """The frames that command drive `node` to `target` [motor units], stamped `stamp` [s, system clock]."""
+    if family == "cia402":
+        rpdo = (0x0F).to_bytes(2, "little") + int(round(target)).to_bytes(4, "little", signed=True)
+        return [can.Message(arbitration_id=0x200 + node, data=rpdo, is_extended_id=False, timestamp=stamp),
+                can.Message(arbitration_id=0x80, data=b"", is_extended_id=False, timestamp=stamp)]
+    p = cfg.protocol
+    data = codec.pack_command(target, 0.0, p.kp, p.kd, 0.0, p.mit)
+    return [can.Message(arbitration_id=node, data=data, is_extended_id=False, timestamp=stamp)]
+
+
+def _answers(family: str, bus, node: int, within: float) -> list[can.Message]:
+    """The answers of drive `node` [TPDO1 or MIT reply] that `bus` receives within `within` [s]."""
+    want = 0x180 + node if family == "cia402" else codec.REPLY_BASE + node
+    out, t_end = [], time.monotonic() + within
+    while (left := t_end - time.monotonic()) > 0:
+        m = bus.recv(left)
+        if m is not None and m.arbitration_id == want:
+            out.append(m)
+    return out
+
+
+def _answered_position(cfg, family: str, msg: can.Message) -> float:
+    if family == "cia402":
+        return int.from_bytes(bytes(msg.data[2:6]), "little", signed=True)
+    return codec.unpack_reply(bytes(msg.data), cfg.protocol.mit)["position"]
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
+    """A frame the drive gets to later than reply_window after it was on the bus (its bus
+    timestamp) is applied but not answered: its answer would come after newer frames. The
+    probe bus keeps the timestamps it is given, so a frame can be sent as an old one."""
+    cfg = config(family)
+    window = cfg.protocol.reply_window / cfg.protocol.rate_hz
+    with VirtualDrives(cfg, Q0) as vd:
+        master, probe = open_bus(cfg.bus), open_bus(cfg.bus, preserve_timestamps=True)
+        try:
+            with ArmDriver(cfg, master) as arm:
+                arm.enable()
+                drive, node = vd.drives[0], cfg.joints[0].node_id
+                if family == "cia402":
+                    assert drive.sync_window == pytest.approx(window)  # written as 0x1007 [us] over SDO
+                _answers(family, probe, node, 0.02)  # what enabling left on the bus
+                p0, step = drive.dyn.position, MOTOR_STEP[family]
+                for i in range(5):  # 10 windows old: never answered, however busy the machine
+                    for m in _setpoint_frames(cfg, family, node, p0 + step * (i + 1), time.time() - 10 * window):
+                        probe.send(m)
+                assert _answers(family, probe, node, 0.05) == []
+                missed = drive.sync_window_misses if family == "cia402" else drive.late_commands
+                assert missed == 5
+                assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.01 * step)  # applied
+                # frames sent now are answered (a drive held up past the window on one of five
+                # would not answer that one)
+                for _ in range(5):
+                    for m in _setpoint_frames(cfg, family, node, drive.dyn.target, time.time()):
+                        probe.send(m)
+                    time.sleep(0.004)
+                assert len(_answers(family, probe, node, 0.05)) >= 1
+        finally:
+            master.shutdown()
+            probe.shutdown()
+
+
+def test_a_cia402_drive_without_a_synchronous_window_is_used_with_a_warning(caplog):
+    cfg = config("cia402")
+    with VirtualDrives(cfg, Q0) as vd:
+        del vd.drives[2].node.object_dictionary[0x1007]  # optional in CiA 301
+        master = open_bus(cfg.bus)
+        try:
+            with caplog.at_level("WARNING"), ArmDriver(cfg, master) as arm:
+                arm.enable()
+                assert arm.read_state().enabled.all()
+        finally:
+            master.shutdown()
+    warned = [r.getMessage() for r in caplog.records if "0x1007" in r.getMessage()]
+    assert len(warned) == 1 and "panda_joint3 (node 3)" in warned[0], warned
+    assert vd.drives[2].sync_window == 0.0 and vd.drives[1].sync_window > 0
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_virtual_drive_moves_on_the_bus_times_of_its_setpoints(family):
+    """Setpoints a held-up drive thread handles in one burst were a cycle apart on the bus, and
+    the joint moves as if it had had those cycles: the answer to the last of six shows the joint
+    where four cycles of first-order tracking put it (CiA 402: at the last target, MIT: at the
+    one before, within the lag first-order tracking of a ramp settles to), not where a burst of
+    microseconds would (several steps behind)."""
+    cfg = config(family)
+    period = 1.0 / cfg.protocol.rate_hz
+    with VirtualDrives(cfg, Q0) as vd:
+        master, probe = open_bus(cfg.bus), open_bus(cfg.bus, preserve_timestamps=True)
+        try:
+            with ArmDriver(cfg, master) as arm:
+                arm.enable()
+                drive, node = vd.drives[0], cfg.joints[0].node_id
+                p0, step = drive.dyn.position, MOTOR_STEP[family]
+                for m in _setpoint_frames(cfg, family, node, p0, time.time()):
+                    probe.send(m)  # following from here on (MIT: the stiffness of free motion)
+                time.sleep(0.03)
+                _answers(family, probe, node, 0.02)
+                tau = drive.dyn.tau
+                targets = p0 + step * np.arange(1, 7)
+                for attempt in range(5):  # the last frame is answered unless the drive thread is held up
+                    now = time.time()
+                    for i, x in enumerate(targets):
+                        for m in _setpoint_frames(cfg, family, node, x, now - (len(targets) - 1 - i) * period):
+                            probe.send(m)
+                    got = _answers(family, probe, node, 0.05)
+                    if got:
+                        break
+                    targets = targets + 6 * step
+                assert len(got) == 1, f"{len(got)} answers"  # the older five were late: unanswered
+                shown = targets[-1] if family == "cia402" else targets[-2]
+                resid = abs(_answered_position(cfg, family, got[0]) - shown)
+                q = np.exp(-period / tau)  # what is left of a step after a cycle; steps add up to q / (1 - q)
+                assert resid <= (q / (1 - q) + 0.02) * step, (resid / step, tau)
+        finally:
+            master.shutdown()
+            probe.shutdown()
+
+
 def test_feedback_lost_needs_the_cycles_and_their_time():
     """Cycles that follow a late one closely (the schedule is kept below late_factor periods)
     give a drive no time to answer: three of them without new feedback are not three missed
@@ -345,9 +529,10 @@ def test_default_trajectory_executes_and_the_log_decodes(family, default_traject
     assert res.stop_reason == "completed" and res.at_rest
     ferr = res.max_following_error()
     assert np.all(ferr < cfg.limits("following_error_window")), ferr
-    # Cycles whose feedback was not renewed do not count (StreamResult.following_error); most
-    # cycles must have it, or the figure would say little.
-    assert res.fresh.shape == res.measured.shape and np.all(res.fresh.mean(axis=0) > 0.6), res.fresh.mean(axis=0)
+    # Only feedback known to answer its setpoint counts (StreamResult.answered); most cycles
+    # must have it, or the figure would say little.
+    share = res.answered().mean(axis=0)
+    assert np.all(share > 0.6), share
     # The candump log, read back with python-can, carries the commanded trajectory.
     log_cap = Capture(cfg)
     for msg in can.LogReader(str(tmp_path / "log" / "bus.log")):

@@ -2,7 +2,8 @@
 
 It answers SDO (the LocalNode's server), takes its PDO mapping from its own dictionary when
 NMT starts it, runs the power state machine on the controlword, follows the target position of
-each SYNC with first-order dynamics, answers each SYNC with its TPDO, produces heartbeats, and
+each SYNC with first-order dynamics, answers each SYNC with its TPDO within the synchronous
+window (0x1007; a SYNC it gets to later than that is answered with nothing), produces heartbeats, and
 watches what a real drive watches: the master's heartbeat (consumer time, 0x1016), the
 setpoint stream (a command timeout) and the following error (0x6065/0x6066); each of those
 faults it with an EMCY and a quick stop.
@@ -39,6 +40,8 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.controlword = 0
         self.following_error = False
         self.pdo_ready = False
+        self.sync_window = 0.0  # [s] 0x1007 as NMT start found it; 0: not used
+        self.sync_window_misses = 0
         self.master_heartbeat = 0.0
         self.master_id = protocol.master_node_id
         network.subscribe(0x80, self._on_sync)
@@ -54,6 +57,8 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.node.tpdo.read()
         self.node.rpdo[1].add_callback(self._on_rpdo)
         self.node.rpdo.subscribe()
+        if od.SYNC_WINDOW in self.node.object_dictionary:  # optional in CiA 301
+            self.sync_window = self.node.sdo[od.SYNC_WINDOW].raw / 1e6
         self.pdo_ready = True
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
@@ -79,14 +84,21 @@ class VirtualCiA402Drive(VirtualDriveBase):
     def _on_sync(self, can_id, data, timestamp) -> None:
         with self.lock:
             self._ensure_pdo()
-            now = time.monotonic()
+            at = self.clock.monotonic(timestamp)  # when the SYNC was on the bus
             if self.state == OPERATION_ENABLED and hasattr(self, "_pending_target"):
                 self.dyn.target = self._pending_target  # CSP: the target takes effect at SYNC
-            self._step(now)
+            self._step(at)
             if not self.pdo_ready:
                 return
             tp = self.node.tpdo[1]
             self._set_actual()
+            # CiA 301: a synchronous TPDO goes out within the window after its SYNC or not at all.
+            # A real drive samples at the SYNC's arrival; this one runs in a thread that can be
+            # held up, and its late answer to an old SYNC would reach the master after a newer
+            # one and pass for the answer to that.
+            if self.sync_window and time.monotonic() - at > self.sync_window:
+                self.sync_window_misses += 1
+                return
             tp[od.STATUSWORD].raw = statusword_of(self.state, self.following_error)
             tp[od.POSITION_ACTUAL].raw = int(round(self.dyn.position))
             payload = bytes(tp.data)
@@ -127,8 +139,8 @@ class VirtualCiA402Drive(VirtualDriveBase):
 
     def tick(self, now: float) -> None:
         with self.lock:
-            if now - self.dyn.t > 0.005:
-                self._step(now)  # the drive's own control loop runs on without SYNC
+            if self._mode() != "follow":
+                self._step(now)  # stopping or holding: the drive's own loop runs without SYNC
             # The heartbeat producer runs in the NmtSlave; an injected loss stops it.
             if self.faults.no_heartbeat and self.node.nmt._send_task is not None:
                 self.node.nmt.stop_heartbeat()

@@ -1,7 +1,14 @@
 """A virtual MIT-mode actuator: decodes command and special frames, runs an impedance joint
 (first-order position response whose time constant grows as kp drops; pure damping at kp = 0),
 answers every frame with a reply, and times out like the firmware does: no command for
-command_timeout while enabled -> error 0xD (communication lost) and damping to rest."""
+command_timeout while enabled -> error 0xD (communication lost) and damping to rest.
+
+A real actuator answers a command within a fraction of a millisecond. This one runs in a thread
+the scheduler can hold up; a command it gets to later than the protocol's reply_window (a share
+of the cycle) after the command was on the bus is applied but not answered: its reply would
+reach the master after newer commands and pass for the answer to one of them, while a missing
+reply is what the master's feedback watchdog is for. While it follows commands, the joint moves
+on their bus times (drivers.virtual_drive.JointDynamics)."""
 
 from __future__ import annotations
 
@@ -23,6 +30,8 @@ class VirtualMITDrive(VirtualDriveBase):
         self.state = codec.STATE_DISABLED
         self.kp = self.kd = 0.0
         self._fd = False
+        self.reply_deadline = protocol.reply_window / protocol.rate_hz  # [s]
+        self.late_commands = 0
 
     def on_message(self, msg: can.Message) -> None:
         if msg.arbitration_id != self.spec.node_id or msg.is_error_frame or len(msg.data) != 8:
@@ -31,7 +40,7 @@ class VirtualMITDrive(VirtualDriveBase):
             if self.faults.silent:
                 return
             self._fd = msg.is_fd
-            now = time.monotonic()
+            now = self.clock.monotonic(msg.timestamp)  # when the frame was on the bus
             data = bytes(msg.data)
             kind = codec.SPECIAL.get(data)
             self._step(now)
@@ -51,6 +60,9 @@ class VirtualMITDrive(VirtualDriveBase):
                 p, v, kp, kd, t = codec.unpack_command(data, self.ranges)
                 self.dyn.target, self.kp, self.kd = p, kp, kd
                 self.last_command = now
+                if time.monotonic() - now > self.reply_deadline:  # see the module docstring
+                    self.late_commands += 1
+                    return
             self._send_reply()
 
     def _mode(self) -> str:
@@ -82,7 +94,8 @@ class VirtualMITDrive(VirtualDriveBase):
 
     def tick(self, now: float) -> None:
         with self.lock:
-            self._step(now)
+            if self._mode() != "follow":
+                self._step(now)  # following, the commands step the joint (at their bus times)
             if self.state == codec.STATE_ENABLED and now - self.last_command > self.protocol.command_timeout:
                 self.state = 0xD  # communication lost: the firmware damps the joint to rest
                 self.kp, self.kd = 0.0, self.protocol.stop_kd

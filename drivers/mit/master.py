@@ -44,7 +44,7 @@ class MITProtocol(DriveProtocol):
         fb = self.feedback[i]
         fb.position, fb.velocity, fb.torque = r["position"], r["velocity"], r["torque"]
         fb.temperature = r["t_rotor"]
-        fb.stamp = time.monotonic()
+        fb.stamp = self.clock.monotonic(msg.timestamp)
         fb.enabled = r["state"] == codec.STATE_ENABLED
         fb.status = "enabled" if fb.enabled else codec.ERROR_TEXT.get(r["state"], "disabled")
         if r["state"] >= 0x8:
