@@ -147,12 +147,15 @@ class ArmDriver:
 
     def read_state(self) -> ArmState:
         proto = self._need()
+        # One snapshot: a reply that comes while the state is read would otherwise give a
+        # position from the reply before with the time of this one.
+        snap = proto.snapshot()
         now = time.monotonic()
-        fb = proto.feedback
-        pos = np.array([j.to_joint(f.position) for j, f in zip(self.config.joints, fb)])
-        vel = np.array([f.velocity / (j.direction * j.scale) for j, f in zip(self.config.joints, fb)])
-        age = np.array([now - f.stamp if f.stamp else np.inf for f in fb])
+        joints = self.config.joints
+        pos = np.array([j.to_joint(p) for j, (p, _, _, _) in zip(joints, snap)])
+        vel = np.array([v / (j.direction * j.scale) for j, (_, v, _, _) in zip(joints, snap)])
+        stamps = np.array([s for _, _, s, _ in snap])
+        age = np.where(stamps > 0, now - stamps, np.inf)
         faults = [(self.joints[i], code, text) for i, code, text in proto.faults()]
-        res = proto.velocity_resolution() / np.array([j.scale for j in self.config.joints])
-        stamps = np.array([f.stamp for f in fb])
-        return ArmState(pos, vel, res, age, stamps, np.array([f.enabled for f in fb]), faults, list(proto.events))
+        res = proto.velocity_resolution() / np.array([j.scale for j in joints])
+        return ArmState(pos, vel, res, age, stamps, np.array([e for _, _, _, e in snap]), faults, list(proto.events))

@@ -8,6 +8,7 @@ the arm driver above it converts joints, checks limits and refuses use before co
 from __future__ import annotations
 
 import importlib
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -76,6 +77,7 @@ class DriveProtocol(ABC):
         self.bus, self.config = bus, config
         self.feedback = [DriveFeedback() for _ in config.joints]
         self.clock = FrameClock(f"{config.bus.interface} bus {config.bus.channel}")
+        self.feedback_lock = threading.Lock()  # held while a reply updates its DriveFeedback
         self.events: list[str] = []  # EMCY, heartbeat and bus events, newest last
 
     @abstractmethod
@@ -123,6 +125,11 @@ class DriveProtocol(ABC):
     def velocity_resolution(self) -> np.ndarray:
         """The smallest velocity step each drive reports [motor units/s] (0: exact)."""
         return np.zeros(len(self.config.joints))
+
+    def snapshot(self) -> list[tuple[float, float, float, bool]]:
+        """(position, velocity, stamp, enabled) of every drive, each from one and the same reply."""
+        with self.feedback_lock:
+            return [(f.position, f.velocity, f.stamp, f.enabled) for f in self.feedback]
 
     def faults(self) -> list[tuple[int, int, str]]:
         """(drive index, code, text) of every drive that reports a fault now."""

@@ -131,6 +131,8 @@ class StreamResult:
             "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle,
             "cycles": int(len(self.t)), "duration": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
             "max_following_error": ferr.tolist() if len(self.t) > self.lag else [],
+            # the share of cycles whose feedback the figure above could pair, per joint
+            "following_error_cycles": self.answered()[self.lag:].mean(axis=0).tolist() if len(self.t) > self.lag else [],
             "jitter_us": {"p50": 1e6 * pct(self.lateness, 50), "p99": 1e6 * pct(self.lateness, 99),
                           "max": 1e6 * float(self.lateness.max()) if len(self.lateness) else float("nan")},
             "deadline_misses": int(self.deadline_misses),

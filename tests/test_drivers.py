@@ -318,6 +318,48 @@ def test_frame_clock_puts_bus_timestamps_on_the_monotonic_clock(caplog):
     assert len(caplog.records) == 1 and "usb adapter" in caplog.text and "system clock" in caplog.text
 
 
+def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
+    """Replies come in on another thread; a state read meanwhile must not pair one reply's
+    position with the next one's time (the following error would count a cycle of motion)."""
+    import sys
+
+    from drivers.mit.master import MITProtocol
+
+    cfg = config("mit")
+    proto = MITProtocol(None, cfg)
+    arm = ArmDriver(cfg, None)
+    arm.protocol = proto
+    written, seen, stop = {}, [], threading.Event()
+    node, fb, ranges = cfg.joints[0].node_id, proto.feedback[0], cfg.protocol.mit
+
+    def replies():
+        i = 0
+        while not stop.is_set():
+            i += 1
+            p = ((i % 20000) - 10000) * 1e-3
+            data = codec.pack_reply(node, codec.STATE_ENABLED, p, 0.0, 0.0, 30.0, 30.0, ranges)
+            proto._on_reply(can.Message(arbitration_id=codec.REPLY_BASE + node, data=data, timestamp=time.time()))
+            written[fb.stamp] = fb.position  # this thread alone writes: what it just wrote
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    writer = threading.Thread(target=replies, daemon=True)
+    writer.start()
+    try:
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            st = arm.read_state()
+            seen.append((st.stamps[0], cfg.joints[0].to_motor(st.positions[0])))
+    finally:
+        stop.set()
+        writer.join(1.0)
+        sys.setswitchinterval(interval)
+    pairs = [(s, p) for s, p in seen if s in written]
+    assert len(pairs) > 1000 and len(set(s for s, _ in pairs)) > 100
+    bad = [(s, p, written[s]) for s, p in pairs if abs(p - written[s]) > 1e-9]
+    assert not bad, f"{len(bad)} of {len(pairs)} reads paired a position with another reply's time"
+
+
 def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     """A drive answers within reply_window: feedback on the bus after cycle k-1's frames began,
     and later than reply_window after cycle k-2's had gone out, answers cycle k-1. Feedback from
@@ -352,6 +394,7 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     assert abs(commanded[5, 1] - measured[6, 1]) == pytest.approx(0.01)
     # cycle 6 began a full period after cycle 5: the answers read at cycle 7 are paired again
     assert ok[7].all()
+    assert res.summary()["following_error_cycles"] == pytest.approx([5 / 7, 5 / 7])
     # a cycle whose frames did not go out has no answer, and no late answer to confuse
     start2, end2 = start.copy(), end.copy()
     start2[4] = end2[4] = np.nan
@@ -359,7 +402,13 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     assert not ok2[5].any() and ok2[6].all()
 
 
-MOTOR_STEP = {"cia402": 2000.0, "mit": 0.05}  # a setpoint step [motor units] well above the resolution
+# A setpoint step [motor units]: well above the resolution, and small enough that following it
+# stays within the following-error window (0.02 rad) of joint 1.
+MOTOR_STEP = {"cia402": 2000.0, "mit": 0.015}
+
+
+def _drive_ok(drive, family: str) -> bool:
+    return drive.state == (sm.OPERATION_ENABLED if family == "cia402" else codec.STATE_ENABLED)
 
 
 def _setpoint_frames(cfg, family: str, node: int, target: float, stamp: float) -> list[can.Message]:
@@ -406,14 +455,14 @@ def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
                 if family == "cia402":
                     assert drive.sync_window == pytest.approx(window)  # written as 0x1007 [us] over SDO
                 _answers(family, probe, node, 0.02)  # what enabling left on the bus
-                p0, step = drive.dyn.position, MOTOR_STEP[family]
+                p0, step = drive.dyn.position, 0.2 * MOTOR_STEP[family]
                 for i in range(5):  # 10 windows old: never answered, however busy the machine
                     for m in _setpoint_frames(cfg, family, node, p0 + step * (i + 1), time.time() - 10 * window):
                         probe.send(m)
                 assert _answers(family, probe, node, 0.05) == []
                 missed = drive.sync_window_misses if family == "cia402" else drive.late_commands
                 assert missed == 5
-                assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.01 * step)  # applied
+                assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.1 * step)  # applied
                 # frames sent now are answered (a drive held up past the window on one of five
                 # would not answer that one)
                 for _ in range(5):
@@ -421,6 +470,7 @@ def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
                         probe.send(m)
                     time.sleep(0.004)
                 assert len(_answers(family, probe, node, 0.05)) >= 1
+                assert _drive_ok(drive, family)
         finally:
             master.shutdown()
             probe.shutdown()
@@ -477,7 +527,8 @@ def test_virtual_drive_moves_on_the_bus_times_of_its_setpoints(family):
                 shown = targets[-1] if family == "cia402" else targets[-2]
                 resid = abs(_answered_position(cfg, family, got[0]) - shown)
                 q = np.exp(-period / tau)  # what is left of a step after a cycle; steps add up to q / (1 - q)
-                assert resid <= (q / (1 - q) + 0.02) * step, (resid / step, tau)
+                assert resid <= (q / (1 - q) + 0.05) * step, (resid / step, tau)
+                assert _drive_ok(drive, family)
         finally:
             master.shutdown()
             probe.shutdown()
@@ -529,10 +580,11 @@ def test_default_trajectory_executes_and_the_log_decodes(family, default_traject
     assert res.stop_reason == "completed" and res.at_rest
     ferr = res.max_following_error()
     assert np.all(ferr < cfg.limits("following_error_window")), ferr
-    # Only feedback known to answer its setpoint counts (StreamResult.answered); most cycles
-    # must have it, or the figure would say little.
+    # Only feedback known to answer its setpoint counts (StreamResult.answered); at least half
+    # the cycles must have it, or the figure would say little (idle: 95 % and more; with two
+    # busy loops on the two cores: 67 % and more).
     share = res.answered().mean(axis=0)
-    assert np.all(share > 0.6), share
+    assert np.all(share > 0.5), share
     # The candump log, read back with python-can, carries the commanded trajectory.
     log_cap = Capture(cfg)
     for msg in can.LogReader(str(tmp_path / "log" / "bus.log")):

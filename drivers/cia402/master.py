@@ -159,20 +159,21 @@ class CiA402Protocol(DriveProtocol):
             now = self.clock.monotonic(pdo_map.timestamp)
             status = pdo_map[od.STATUSWORD].raw
             pos = float(pdo_map[od.POSITION_ACTUAL].raw)
-            fb = self.feedback[i]
-            prev = self._prev_pos[i]
-            if prev is not None and now > prev[1]:
-                fb.velocity = (pos - prev[0]) / (now - prev[1])
-            self._prev_pos[i] = (pos, now)
-            fb.position, fb.stamp = pos, now
-            state = state_of(status)
-            fb.enabled = state == OPERATION_ENABLED
-            if state in (FAULT, FAULT_REACTION):
-                code = self._last_emcy.get(i, 0x1000)
-                fb.fault = (code, EMCY_TEXT.get(code, "drive fault"))
-            else:
-                fb.fault = None
-            fb.status = state
+            with self.feedback_lock:  # read_state() sees a reply whole, its time with its values
+                fb = self.feedback[i]
+                prev = self._prev_pos[i]
+                if prev is not None and now > prev[1]:
+                    fb.velocity = (pos - prev[0]) / (now - prev[1])
+                self._prev_pos[i] = (pos, now)
+                fb.position, fb.stamp = pos, now
+                state = state_of(status)
+                fb.enabled = state == OPERATION_ENABLED
+                if state in (FAULT, FAULT_REACTION):
+                    code = self._last_emcy.get(i, 0x1000)
+                    fb.fault = (code, EMCY_TEXT.get(code, "drive fault"))
+                else:
+                    fb.fault = None
+                fb.status = state
         return on_tpdo
 
     def _emcy_callback(self, i: int):

@@ -41,12 +41,14 @@ class MITProtocol(DriveProtocol):
         if i is None or msg.is_error_frame or len(msg.data) < 8:
             return
         r = codec.unpack_reply(bytes(msg.data), self.ranges)
+        stamp = self.clock.monotonic(msg.timestamp)
         fb = self.feedback[i]
-        fb.position, fb.velocity, fb.torque = r["position"], r["velocity"], r["torque"]
-        fb.temperature = r["t_rotor"]
-        fb.stamp = self.clock.monotonic(msg.timestamp)
-        fb.enabled = r["state"] == codec.STATE_ENABLED
-        fb.status = "enabled" if fb.enabled else codec.ERROR_TEXT.get(r["state"], "disabled")
+        with self.feedback_lock:  # read_state() sees a reply whole, its time with its values
+            fb.position, fb.velocity, fb.torque = r["position"], r["velocity"], r["torque"]
+            fb.temperature = r["t_rotor"]
+            fb.stamp = stamp
+            fb.enabled = r["state"] == codec.STATE_ENABLED
+            fb.status = "enabled" if fb.enabled else codec.ERROR_TEXT.get(r["state"], "disabled")
         if r["state"] >= 0x8:
             if fb.fault is None:
                 self.events.append(f"{self.config.joints[i].name}: error 0x{r['state']:X} "
