@@ -15,6 +15,7 @@ import errno
 import random
 import threading
 import time
+from contextlib import ExitStack
 
 import can
 import numpy as np
@@ -76,9 +77,15 @@ class VirtualDrives:
         return self._by_name[joint]
 
     def move_joints(self, q) -> None:
-        """A person moves the arm (compliant drives): every joint to q [joint units]."""
-        for j, d, v in zip(self.config.joints, self.drives, q):
-            d.move_externally(j.to_motor(float(v)))
+        """A person moves the arm (compliant drives): every joint to q [joint units], all at
+        one instant. Every drive's lock is held meanwhile, so no SYNC is handled between two
+        joints' moves, and the drives that handle it afterwards read the moves by time."""
+        with ExitStack() as stack:
+            for d in self.drives:
+                stack.enter_context(d.lock)
+            now = time.monotonic()
+            for j, d, v in zip(self.config.joints, self.drives, q):
+                d.move_externally(j.to_motor(float(v)), now)
 
     def joint_positions(self) -> np.ndarray:
         """Every drive's actual position, in joint units."""

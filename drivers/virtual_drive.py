@@ -9,6 +9,7 @@ import math
 import random
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from drivers.frame_clock import FrameClock
@@ -44,6 +45,31 @@ class JointDynamics:
         self.target = float(position)
         self.tau, self.stop_tau = tau, stop_tau
         self.t = time.monotonic()
+        # Where a hand put the joint (teaching), newest last: [(time [s], position)], and the
+        # position before the oldest kept; a sample at a SYNC's bus time reads from these.
+        self._moves: deque[tuple[float, float]] = deque(maxlen=64)
+        self._before = self.position
+
+    def moved_to(self, position: float, at: float) -> None:
+        """A hand moved the joint to `position` at time `at` [s]."""
+        if not self._moves:
+            self._before = self.position
+        elif len(self._moves) == self._moves.maxlen:
+            self._before = self._moves[0][1]
+        dt = max(at - self.t, 1e-6)
+        self.velocity = (position - self.position) / dt
+        self.position = float(position)
+        self.t = at
+        self._moves.append((at, self.position))
+
+    def position_at(self, t: float) -> float:
+        """The position at time t [s]: where the hand had put it by then, if it is being moved
+        by hand (a drive samples at the SYNC's arrival, not when its thread gets to it), else
+        the current one."""
+        for at, p in reversed(self._moves):
+            if at <= t:
+                return p
+        return self._before if self._moves else self.position
 
     def step(self, mode: str, now: float, jammed: bool = False) -> None:
         """mode: "follow" (track the target), "stop" (coast to rest) or "hold" (brake); now [s]:
@@ -52,6 +78,8 @@ class JointDynamics:
             return
         dt = now - self.t
         self.t = now
+        if mode != "hold":
+            self._moves.clear()  # the motor moves it now, not a hand
         if jammed or mode == "hold":
             self.velocity = 0.0
             return
@@ -91,14 +119,11 @@ class VirtualDriveBase:
     def raise_fault(self, code: int) -> None:  # pragma: no cover - protocol specific
         raise NotImplementedError
 
-    def move_externally(self, position: float) -> None:
-        """A hand moves the joint (compliant mode, teaching): the actual position becomes this."""
+    def move_externally(self, position: float, at: float | None = None) -> None:
+        """A hand moves the joint (compliant mode, teaching): the actual position becomes this,
+        at time `at` [s, time.monotonic(); default now]."""
         with self.lock:
-            now = time.monotonic()
-            dt = max(now - self.dyn.t, 1e-6)
-            self.dyn.velocity = (position - self.dyn.position) / dt
-            self.dyn.position = float(position)
-            self.dyn.t = now
+            self.dyn.moved_to(position, time.monotonic() if at is None else at)
 
     def _reply(self, send, *args) -> None:
         """Send a reply through `send`, unless silent, dropped, or later when delayed."""

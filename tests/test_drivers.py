@@ -318,6 +318,26 @@ def test_frame_clock_puts_bus_timestamps_on_the_monotonic_clock(caplog):
     assert len(caplog.records) == 1 and "usb adapter" in caplog.text and "system clock" in caplog.text
 
 
+def test_joint_sampled_at_a_time_reads_where_the_hand_had_put_it_then():
+    from drivers.virtual_drive import JointDynamics
+
+    dyn = JointDynamics(0.5)
+    t0 = dyn.t
+    for i in range(1, 11):
+        dyn.moved_to(0.5 + i, t0 + i * 0.01)
+    assert dyn.position_at(t0 + 0.005) == 0.5  # before the first move
+    assert dyn.position_at(t0 + 0.0355) == 3.5 and dyn.position_at(t0 + 1.0) == 10.5 == dyn.position
+    for i in range(11, 101):
+        dyn.moved_to(0.5 + i, t0 + i * 0.01)
+    assert dyn.position_at(t0 + 0.455) == 45.5 and dyn.position_at(t0 + 1.0) == 100.5 == dyn.position
+    assert dyn.position_at(t0 + 0.05) == 36.5  # older than the 64 kept: the one just before them
+    dyn.target = 0.0
+    dyn.step("follow", t0 + 1.1)  # the motor moves it now: the hand's moves are history
+    assert dyn.position_at(t0 + 0.5) == dyn.position < 100.5
+    dyn.step("hold", t0 + 1.0)  # a time before the last step is no step
+    assert dyn.t == pytest.approx(t0 + 1.1)
+
+
 def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
     """Replies come in on another thread; a state read meanwhile must not pair one reply's
     position with the next one's time (the following error would count a cycle of motion)."""

@@ -100,7 +100,7 @@ class VirtualCiA402Drive(VirtualDriveBase):
                 self.sync_window_misses += 1
                 return
             tp[od.STATUSWORD].raw = statusword_of(self.state, self.following_error)
-            tp[od.POSITION_ACTUAL].raw = int(round(self.dyn.position))
+            tp[od.POSITION_ACTUAL].raw = int(round(self.dyn.position_at(at)))  # sampled at the SYNC
             payload = bytes(tp.data)
             self._reply(self.network.send_message, tp.cob_id, payload)
 

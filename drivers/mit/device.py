@@ -63,7 +63,7 @@ class VirtualMITDrive(VirtualDriveBase):
                 if time.monotonic() - now > self.reply_deadline:  # see the module docstring
                     self.late_commands += 1
                     return
-            self._send_reply()
+            self._send_reply(now)
 
     def _mode(self) -> str:
         if self.state != codec.STATE_ENABLED:
@@ -79,9 +79,11 @@ class VirtualMITDrive(VirtualDriveBase):
         if self.state == codec.STATE_ENABLED and self.kp > 0 and self.following_error_exceeded(now):
             self.state = 0xE
 
-    def _send_reply(self) -> None:
-        torque = self.kp * (self.dyn.target - self.dyn.position) - self.kd * self.dyn.velocity
-        data = codec.pack_reply(self.spec.node_id, self.state, self.dyn.position, self.dyn.velocity, torque,
+    def _send_reply(self, at: float | None = None) -> None:
+        """at [s]: the bus time of the frame answered (the joint is sampled then)."""
+        position = self.dyn.position if at is None else self.dyn.position_at(at)
+        torque = self.kp * (self.dyn.target - position) - self.kd * self.dyn.velocity
+        data = codec.pack_reply(self.spec.node_id, self.state, position, self.dyn.velocity, torque,
                                 35.0, 30.0, self.ranges)
         msg = can.Message(arbitration_id=codec.REPLY_BASE + self.spec.node_id, data=data, is_extended_id=False,
                           is_fd=self._fd, bitrate_switch=self._fd)

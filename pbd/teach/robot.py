@@ -74,18 +74,21 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     arm.begin_compliant()
     t0 = time.monotonic()
     ts, Q, labels = [], [], []
-    k = 0
+    k = skipped = 0
     while True:
         deadline = t0 + k * period
         while (left := deadline - time.monotonic()) > 0:
             time.sleep(min(left, 0.0005))
         now = time.monotonic()
         arm.sample_compliant()
-        st = arm.read_state()
+        st = _answers_to(arm, now, now + 0.5 * period)
         if k > 2:
-            ts.append(now - t0)
-            Q.append(st.positions[idx])
-            labels.append(annotator.label_at(now) if annotator else "")
+            if st is None:
+                skipped += 1
+            else:
+                ts.append(now - t0)
+                Q.append(st.positions[idx])
+                labels.append(annotator.label_at(now) if annotator else "")
         k += 1
         if duration is not None and now - t0 >= duration:
             break
@@ -93,6 +96,9 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
             break
     if len(ts) < 2:
         raise InputError("nothing recorded")
+    if skipped:
+        log.warning("%d of %d samples left out: not every drive answered within half a period",
+                    skipped, skipped + len(ts))
     q, off = robot.cspace(np.array(Q))
     worst = float(np.abs(off[:, 0]).max())
     if worst > max_out_of_plane:
@@ -102,6 +108,19 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
                          true_state=None, true_noise=None, rate_hz=rate_hz, source="robot",
                          meta={"task": task.name, "robot": robot.config.model.name})
     return Recording(demo, worst)
+
+
+def _answers_to(arm, asked: float, until: float):
+    """The arm's state once every drive has answered the request sent at `asked` [s,
+    time.monotonic()], or None if one has not by `until`: a sample must not put one joint's
+    position from an earlier request beside the others' (that configuration never existed)."""
+    while True:
+        st = arm.read_state()
+        if np.all(st.stamps > asked):
+            return st
+        if time.monotonic() >= until:
+            return None
+        time.sleep(0.0002)
 
 
 class Follower:
