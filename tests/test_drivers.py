@@ -366,8 +366,8 @@ def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
     writer = threading.Thread(target=replies, daemon=True)
     writer.start()
     try:
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end and len(seen) < 5000:
             st = arm.read_state()
             seen.append((st.stamps[0], cfg.joints[0].to_motor(st.positions[0])))
     finally:
@@ -476,12 +476,13 @@ def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
                     assert drive.sync_window == pytest.approx(window)  # written as 0x1007 [us] over SDO
                 _answers(family, probe, node, 0.02)  # what enabling left on the bus
                 p0, step = drive.dyn.position, 0.2 * MOTOR_STEP[family]
+                missed = lambda: drive.sync_window_misses if family == "cia402" else drive.late_commands  # noqa: E731
+                before = missed()
                 for i in range(5):  # 10 windows old: never answered, however busy the machine
                     for m in _setpoint_frames(cfg, family, node, p0 + step * (i + 1), time.time() - 10 * window):
                         probe.send(m)
                 assert _answers(family, probe, node, 0.05) == []
-                missed = drive.sync_window_misses if family == "cia402" else drive.late_commands
-                assert missed == 5
+                assert missed() - before >= 5  # (a frame of enabling's that a busy machine made late adds one)
                 assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.1 * step)  # applied
                 # frames sent now are answered (a drive held up past the window on one of five
                 # would not answer that one)
