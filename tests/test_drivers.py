@@ -10,6 +10,7 @@ import signal
 import threading
 import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -459,42 +460,48 @@ def _answered_position(cfg, family: str, msg: can.Message) -> float:
     return codec.unpack_reply(bytes(msg.data), cfg.protocol.mit)["position"]
 
 
-@pytest.mark.parametrize("family", FAMILIES)
-def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
-    """A frame the drive gets to later than reply_window after it was on the bus (its bus
-    timestamp) is applied but not answered: its answer would come after newer frames. The
-    probe bus keeps the timestamps it is given, so a frame can be sent as an old one."""
+@contextmanager
+def _enabled_arm_and_probe(family: str):
+    """An enabled arm on virtual drives, and a probe bus on the same channel that keeps the
+    timestamps it is given (so a frame can be sent as an old one): (cfg, drive 0, its node id, probe)."""
     cfg = config(family)
-    window = cfg.protocol.reply_window / cfg.protocol.rate_hz
     with VirtualDrives(cfg, Q0) as vd:
         master, probe = open_bus(cfg.bus), open_bus(cfg.bus, preserve_timestamps=True)
         try:
             with ArmDriver(cfg, master) as arm:
                 arm.enable()
-                drive, node = vd.drives[0], cfg.joints[0].node_id
-                if family == "cia402":
-                    assert drive.sync_window == pytest.approx(window)  # written as 0x1007 [us] over SDO
-                _answers(family, probe, node, 0.02)  # what enabling left on the bus
-                p0, step = drive.dyn.position, 0.2 * MOTOR_STEP[family]
-                missed = lambda: drive.sync_window_misses if family == "cia402" else drive.late_commands  # noqa: E731
-                before = missed()
-                for i in range(5):  # 10 windows old: never answered, however busy the machine
-                    for m in _setpoint_frames(cfg, family, node, p0 + step * (i + 1), time.time() - 10 * window):
-                        probe.send(m)
-                assert _answers(family, probe, node, 0.05) == []
-                assert missed() - before >= 5  # (a frame of enabling's that a busy machine made late adds one)
-                assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.1 * step)  # applied
-                # frames sent now are answered (a drive held up past the window on one of five
-                # would not answer that one)
-                for _ in range(5):
-                    for m in _setpoint_frames(cfg, family, node, drive.dyn.target, time.time()):
-                        probe.send(m)
-                    time.sleep(0.004)
-                assert len(_answers(family, probe, node, 0.05)) >= 1
-                assert _drive_ok(drive, family)
+                yield cfg, vd.drives[0], cfg.joints[0].node_id, probe
         finally:
             master.shutdown()
             probe.shutdown()
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
+    """A frame the drive gets to later than reply_window after it was on the bus (its bus
+    timestamp) is applied but not answered: its answer would come after newer frames."""
+    with _enabled_arm_and_probe(family) as (cfg, drive, node, probe):
+        window = cfg.protocol.reply_window / cfg.protocol.rate_hz
+        if family == "cia402":
+            assert drive.sync_window == pytest.approx(window)  # written as 0x1007 [us] over SDO
+        _answers(family, probe, node, 0.02)  # what enabling left on the bus
+        p0, step = drive.dyn.position, 0.2 * MOTOR_STEP[family]
+        missed = lambda: drive.sync_window_misses if family == "cia402" else drive.late_commands  # noqa: E731
+        before = missed()
+        for i in range(5):  # 10 windows old: never answered, however busy the machine
+            for m in _setpoint_frames(cfg, family, node, p0 + step * (i + 1), time.time() - 10 * window):
+                probe.send(m)
+        assert _answers(family, probe, node, 0.05) == []
+        assert missed() - before >= 5  # (a frame of enabling's that a busy machine made late adds one)
+        assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.1 * step)  # applied
+        # frames sent now are answered (a drive held up past the window on one of five would
+        # not answer that one)
+        for _ in range(5):
+            for m in _setpoint_frames(cfg, family, node, drive.dyn.target, time.time()):
+                probe.send(m)
+            time.sleep(0.004)
+        assert len(_answers(family, probe, node, 0.05)) >= 1
+        assert _drive_ok(drive, family)
 
 
 def test_a_cia402_drive_without_a_synchronous_window_is_used_with_a_warning(caplog):
@@ -520,39 +527,30 @@ def test_virtual_drive_moves_on_the_bus_times_of_its_setpoints(family):
     where four cycles of first-order tracking put it (CiA 402: at the last target, MIT: at the
     one before, within the lag first-order tracking of a ramp settles to), not where a burst of
     microseconds would (several steps behind)."""
-    cfg = config(family)
-    period = 1.0 / cfg.protocol.rate_hz
-    with VirtualDrives(cfg, Q0) as vd:
-        master, probe = open_bus(cfg.bus), open_bus(cfg.bus, preserve_timestamps=True)
-        try:
-            with ArmDriver(cfg, master) as arm:
-                arm.enable()
-                drive, node = vd.drives[0], cfg.joints[0].node_id
-                p0, step = drive.dyn.position, MOTOR_STEP[family]
-                for m in _setpoint_frames(cfg, family, node, p0, time.time()):
-                    probe.send(m)  # following from here on (MIT: the stiffness of free motion)
-                time.sleep(0.03)
-                _answers(family, probe, node, 0.02)
-                tau = drive.dyn.tau
-                targets = p0 + step * np.arange(1, 7)
-                for attempt in range(5):  # the last frame is answered unless the drive thread is held up
-                    now = time.time()
-                    for i, x in enumerate(targets):
-                        for m in _setpoint_frames(cfg, family, node, x, now - (len(targets) - 1 - i) * period):
-                            probe.send(m)
-                    got = _answers(family, probe, node, 0.05)
-                    if got:
-                        break
-                    targets = targets + 6 * step
-                assert len(got) == 1, f"{len(got)} answers"  # the older five were late: unanswered
-                shown = targets[-1] if family == "cia402" else targets[-2]
-                resid = abs(_answered_position(cfg, family, got[0]) - shown)
-                q = np.exp(-period / tau)  # what is left of a step after a cycle; steps add up to q / (1 - q)
-                assert resid <= (q / (1 - q) + 0.05) * step, (resid / step, tau)
-                assert _drive_ok(drive, family)
-        finally:
-            master.shutdown()
-            probe.shutdown()
+    with _enabled_arm_and_probe(family) as (cfg, drive, node, probe):
+        period = 1.0 / cfg.protocol.rate_hz
+        p0, step = drive.dyn.position, MOTOR_STEP[family]
+        for m in _setpoint_frames(cfg, family, node, p0, time.time()):
+            probe.send(m)  # following from here on (MIT: the stiffness of free motion)
+        time.sleep(0.03)
+        _answers(family, probe, node, 0.02)
+        tau = drive.dyn.tau
+        targets = p0 + step * np.arange(1, 7)
+        for attempt in range(5):  # the last frame is answered unless the drive thread is held up
+            now = time.time()
+            for i, x in enumerate(targets):
+                for m in _setpoint_frames(cfg, family, node, x, now - (len(targets) - 1 - i) * period):
+                    probe.send(m)
+            got = _answers(family, probe, node, 0.05)
+            if got:
+                break
+            targets = targets + 6 * step
+        assert len(got) == 1, f"{len(got)} answers"  # the older five were late: unanswered
+        shown = targets[-1] if family == "cia402" else targets[-2]
+        resid = abs(_answered_position(cfg, family, got[0]) - shown)
+        q = np.exp(-period / tau)  # what is left of a step after a cycle; steps add up to q / (1 - q)
+        assert resid <= (q / (1 - q) + 0.05) * step, (resid / step, tau)
+        assert _drive_ok(drive, family)
 
 
 def test_feedback_lost_needs_the_cycles_and_their_time():
