@@ -63,10 +63,10 @@ class ProtocolConfig:
     master's and the drives' heartbeat producer period; heartbeat_timeout [s]: consumers fault
     when a heartbeat is older; command_timeout [s]: a drive quick-stops when no setpoint came for
     that long; following_error_time [s]; reply_window: the share of the cycle (0 < it < 1)
-    within which a drive answers a cycle's frames, or not at all, so that an answer on the bus
-    after a cycle's frames answers those and not older ones (CiA 402: written to each drive as
-    its synchronous window, object 0x1007; MIT: what the actuators are taken to keep, and what
-    the virtual ones do); MIT: model (a name for logs), kp, kd (free motion),
+    within which a drive's answer to a cycle's frames is on the bus, counted from when they
+    were handed to the bus (so it covers their time on the wire too): the streamer pairs an
+    answer with a setpoint by its time on that ground (StreamResult.answered), and the virtual
+    drives do not answer later; MIT: model (a name for logs), kp, kd (free motion),
     contact_kp, contact_kd (lower stiffness in contact segments), stop_kd (damping of a quick stop)."""
 
     family: str = "cia402"

@@ -18,28 +18,30 @@ log = logging.getLogger(__name__)
 class FrameClock:
     """Converts frames' bus timestamps [s, system clock] into time.monotonic() [s].
 
-    The offset between the two clocks is taken once, at construction. An interface whose
-    timestamps are on another clock (some USB adapters count from their own start) shows at
-    its first frame, which is then more than TOLERANCE [s] from now: from then on the callback's
-    own time is used, and a warning says so. A time is never later than now (a stepped system
-    clock can only make feedback look older, which the feedback watchdog answers by stopping)."""
+    Each frame is converted on its own: its delay is the system clock now minus its
+    timestamp, its time is the monotonic clock now minus that delay; a stepped system clock
+    (NTP at boot, someone setting the date) shifts no later frame. A delay outside
+    [0, TOLERANCE] (up to a millisecond early counts as now) is not a bus time on this clock:
+    an adapter that counts from its own start, or a clock stepped between the frame and now.
+    Such a frame is timed when it is handled, and a warning says so once."""
 
     TOLERANCE = 1.0
+    EARLY = 0.001
 
     def __init__(self, name: str = "bus"):
         self.name = name
-        self._offset = time.monotonic() - time.time()
-        self.on_bus_time: bool | None = None  # None until the first frame with a timestamp
+        self.foreign = 0  # frames timed when handled, their timestamps not on this clock
 
     def monotonic(self, timestamp: float | None) -> float:
         """timestamp: a received frame's python-can timestamp [s] (None or 0: it has none)."""
         now = time.monotonic()
         if not timestamp:
             return now
-        t = timestamp + self._offset
-        if self.on_bus_time is None:
-            self.on_bus_time = abs(now - t) < self.TOLERANCE
-            if not self.on_bus_time:
-                log.warning("%s: frame timestamps are %.1f s from the system clock; feedback is "
-                            "timed when it is handled instead", self.name, now - t)
-        return min(t, now) if self.on_bus_time else now
+        delay = time.time() - timestamp
+        if -self.EARLY <= delay <= self.TOLERANCE:
+            return now - max(delay, 0.0)
+        self.foreign += 1
+        if self.foreign == 1:
+            log.warning("%s: a frame's timestamp is %.3f s from the system clock; frames like it are "
+                        "timed when they are handled", self.name, delay)
+        return now

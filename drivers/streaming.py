@@ -49,7 +49,8 @@ class StreamResult:
     """stop_reason: "completed" or the behaviour that stopped the motion (with detail);
     fault_cycle: the cycle the stop began (None when completed); t [s], commanded and measured
     (cycles, joints) per cycle; lateness [s] of every cycle start after its deadline;
-    deadline_misses; latency [s]: command-to-feedback per cycle (nan where none came);
+    deadline_misses; latency [s]: from when a cycle's frames began to go out to the first
+    feedback on the bus after that, per cycle (nan where none came);
     at_rest: whether rest was confirmed before disabling; planned_load: the worst-case share of
     the bus the configuration needs; measured_load: the worst-case wire time of the frames that
     actually went over the bus, as a share of the run; sent: whether each cycle's setpoint went
@@ -97,6 +98,7 @@ class StreamResult:
         end_before = self.send_end[:-2] + self.reply_window  # ... cycle k - 2's answers were out
         # nan (not sent): no frames, no answer; before frames that did not go out, no older answer
         after[2:] = np.maximum(start_prev, np.fmax(end_before, start_prev))
+        after[1] = self.send_start[0] if len(after) > 1 else np.nan  # nothing went before cycle 0
         with np.errstate(invalid="ignore"):
             return self.stamps > after[:, None]
 
@@ -371,6 +373,7 @@ class Streamer:
                     send_failures = 0
                     sent = True
                 except can.CanOperationError as exc:
+                    ending = time.monotonic()  # some of the cycle's frames may have gone out
                     send_failures += 1
                     sent_at = None
                     if reason is None:

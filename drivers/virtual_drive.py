@@ -105,6 +105,13 @@ class VirtualDriveBase:
         self.last_command = 0.0
         self.beyond_since: float | None = None
         self.frames_sent = 0
+        # A real drive answers within a fraction of a millisecond of the frame (CiA 402: it
+        # samples at the SYNC's arrival). This one runs in a thread the scheduler can hold up:
+        # a frame it gets to later than reply_deadline [s] after it was on the bus is applied
+        # but not answered, since the answer would reach the master after newer frames and pass
+        # for the answer to one of them. A missing answer is what the feedback watchdog is for.
+        self.reply_deadline = protocol.reply_window / protocol.rate_hz
+        self.late_frames = 0  # frames applied but not answered, for being handled too late
         self.clock = FrameClock(f"virtual drive {spec.name}")
 
     # fault injection ------------------------------------------------------------------------------

@@ -300,23 +300,31 @@ def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it()
     assert np.isnan(silent.max_following_error()[1])
 
 
-def test_frame_clock_puts_bus_timestamps_on_the_monotonic_clock(caplog):
+def test_frame_clock_puts_bus_timestamps_on_the_monotonic_clock(caplog, monkeypatch):
     from drivers.frame_clock import FrameClock
 
     clock = FrameClock("test bus")
     before = time.monotonic()
     t = clock.monotonic(time.time() - 0.010)  # a frame on the bus 10 ms ago
     assert before - 0.012 < t < time.monotonic() - 0.009
-    assert clock.monotonic(time.time() + 0.5) <= time.monotonic()  # never later than now
+    assert clock.monotonic(time.time() + 0.0005) <= time.monotonic()  # a hair early: now, never later
     assert abs(clock.monotonic(None) - time.monotonic()) < 0.005  # no timestamp: now
-    assert not caplog.records
-    # an adapter counting from its own start: noticed at its first frame, said once
+    assert not caplog.records and clock.foreign == 0
+    # the system clock stepped an hour ahead between two frames: the next frame's delay is
+    # still its own (each frame is converted with the clocks of its moment)
+    stamp = time.time() - 0.010
+    monkeypatch.setattr(time, "time", lambda real=time.time: real() + 3600.0)
+    assert clock.monotonic(time.time() - 0.010) == pytest.approx(time.monotonic() - 0.010, abs=0.002)
+    # a frame stamped before the step now looks an hour old: not a bus time, timed when handled
+    assert abs(clock.monotonic(stamp) - time.monotonic()) < 0.005 and clock.foreign == 1
+    monkeypatch.undo()
+    # an adapter counting from its own start: every frame timed when handled, said once
     other = FrameClock("usb adapter")
     with caplog.at_level("WARNING"):
         assert abs(other.monotonic(12.5) - time.monotonic()) < 0.005
         assert abs(other.monotonic(12.6) - time.monotonic()) < 0.005
-    assert other.on_bus_time is False
-    assert len(caplog.records) == 1 and "usb adapter" in caplog.text and "system clock" in caplog.text
+    assert other.foreign == 2
+    assert sum("usb adapter" in r.getMessage() for r in caplog.records) == 1
 
 
 def test_joint_sampled_at_a_time_reads_where_the_hand_had_put_it_then():
@@ -367,8 +375,8 @@ def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
     writer = threading.Thread(target=replies, daemon=True)
     writer.start()
     try:
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end and len(seen) < 5000:
+        t_end = time.monotonic() + 10.0
+        while time.monotonic() < t_end and len(written) < 2000:  # a starved writer: more time
             st = arm.read_state()
             seen.append((st.stamps[0], cfg.joints[0].to_motor(st.positions[0])))
     finally:
@@ -376,7 +384,7 @@ def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
         writer.join(1.0)
         sys.setswitchinterval(interval)
     pairs = [(s, p) for s, p in seen if s in written]
-    assert len(pairs) > 1000 and len(set(s for s, _ in pairs)) > 100
+    assert len(pairs) > 500 and len(set(s for s, _ in pairs)) > 100
     bad = [(s, p, written[s]) for s, p in pairs if abs(p - written[s]) > 1e-9]
     assert not bad, f"{len(bad)} of {len(pairs)} reads paired a position with another reply's time"
 
@@ -405,7 +413,7 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
                        lag=1, stamps=stamps, send_start=start, send_end=end, reply_window=w)
     ok = res.answered()
     want = np.ones((n, 2), dtype=bool)
-    want[:2] = False  # nothing before a cycle that has one before it
+    want[0] = False  # no frames before the first cycle's, nothing to answer
     want[3, 0] = False  # stale
     want[6, 1] = False  # within the window of cycle 4's frames: cannot be told from an answer to them
     assert np.array_equal(ok, want), ok
@@ -415,7 +423,7 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     assert abs(commanded[5, 1] - measured[6, 1]) == pytest.approx(0.01)
     # cycle 6 began a full period after cycle 5: the answers read at cycle 7 are paired again
     assert ok[7].all()
-    assert res.summary()["following_error_cycles"] == pytest.approx([5 / 7, 5 / 7])
+    assert res.summary()["following_error_cycles"] == pytest.approx([6 / 7, 6 / 7])
     # a cycle whose frames did not go out has no answer, and no late answer to confuse
     start2, end2 = start.copy(), end.copy()
     start2[4] = end2[4] = np.nan
@@ -482,17 +490,15 @@ def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
     timestamp) is applied but not answered: its answer would come after newer frames."""
     with _enabled_arm_and_probe(family) as (cfg, drive, node, probe):
         window = cfg.protocol.reply_window / cfg.protocol.rate_hz
-        if family == "cia402":
-            assert drive.sync_window == pytest.approx(window)  # written as 0x1007 [us] over SDO
+        assert drive.reply_deadline == pytest.approx(window)
         _answers(family, probe, node, 0.02)  # what enabling left on the bus
         p0, step = drive.dyn.position, 0.2 * MOTOR_STEP[family]
-        missed = lambda: drive.sync_window_misses if family == "cia402" else drive.late_commands  # noqa: E731
-        before = missed()
+        before = drive.late_frames
         for i in range(5):  # 10 windows old: never answered, however busy the machine
             for m in _setpoint_frames(cfg, family, node, p0 + step * (i + 1), time.time() - 10 * window):
                 probe.send(m)
         assert _answers(family, probe, node, 0.05) == []
-        assert missed() - before >= 5  # (a frame of enabling's that a busy machine made late adds one)
+        assert drive.late_frames - before >= 5  # (a frame of enabling's that a busy machine made late adds one)
         assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.1 * step)  # applied
         # frames sent now are answered (a drive held up past the window on one of five would
         # not answer that one)
@@ -502,22 +508,6 @@ def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
             time.sleep(0.004)
         assert len(_answers(family, probe, node, 0.05)) >= 1
         assert _drive_ok(drive, family)
-
-
-def test_a_cia402_drive_without_a_synchronous_window_is_used_with_a_warning(caplog):
-    cfg = config("cia402")
-    with VirtualDrives(cfg, Q0) as vd:
-        del vd.drives[2].node.object_dictionary[0x1007]  # optional in CiA 301
-        master = open_bus(cfg.bus)
-        try:
-            with caplog.at_level("WARNING"), ArmDriver(cfg, master) as arm:
-                arm.enable()
-                assert arm.read_state().enabled.all()
-        finally:
-            master.shutdown()
-    warned = [r.getMessage() for r in caplog.records if "0x1007" in r.getMessage()]
-    assert len(warned) == 1 and "panda_joint3 (node 3)" in warned[0], warned
-    assert vd.drives[2].sync_window == 0.0 and vd.drives[1].sync_window > 0
 
 
 @pytest.mark.parametrize("family", FAMILIES)

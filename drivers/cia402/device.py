@@ -2,8 +2,8 @@
 
 It answers SDO (the LocalNode's server), takes its PDO mapping from its own dictionary when
 NMT starts it, runs the power state machine on the controlword, follows the target position of
-each SYNC with first-order dynamics, answers each SYNC with its TPDO within the synchronous
-window (0x1007; a SYNC it gets to later than that is answered with nothing), produces heartbeats, and
+each SYNC with first-order dynamics, answers each SYNC with its TPDO (not one it gets to later
+than the protocol's reply_window: drivers.virtual_drive), produces heartbeats, and
 watches what a real drive watches: the master's heartbeat (consumer time, 0x1016), the
 setpoint stream (a command timeout) and the following error (0x6065/0x6066); each of those
 faults it with an EMCY and a quick stop.
@@ -40,8 +40,6 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.controlword = 0
         self.following_error = False
         self.pdo_ready = False
-        self.sync_window = 0.0  # [s] 0x1007 as NMT start found it; 0: not used
-        self.sync_window_misses = 0
         self.master_heartbeat = 0.0
         self.master_id = protocol.master_node_id
         network.subscribe(0x80, self._on_sync)
@@ -57,8 +55,6 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.node.tpdo.read()
         self.node.rpdo[1].add_callback(self._on_rpdo)
         self.node.rpdo.subscribe()
-        if od.SYNC_WINDOW in self.node.object_dictionary:  # optional in CiA 301
-            self.sync_window = self.node.sdo[od.SYNC_WINDOW].raw / 1e6
         self.pdo_ready = True
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
@@ -92,12 +88,8 @@ class VirtualCiA402Drive(VirtualDriveBase):
                 return
             tp = self.node.tpdo[1]
             self._set_actual()
-            # CiA 301: a synchronous TPDO goes out within the window after its SYNC or not at all.
-            # A real drive samples at the SYNC's arrival; this one runs in a thread that can be
-            # held up, and its late answer to an old SYNC would reach the master after a newer
-            # one and pass for the answer to that.
-            if self.sync_window and time.monotonic() - at > self.sync_window:
-                self.sync_window_misses += 1
+            if time.monotonic() - at > self.reply_deadline:  # see VirtualDriveBase
+                self.late_frames += 1
                 return
             tp[od.STATUSWORD].raw = statusword_of(self.state, self.following_error)
             tp[od.POSITION_ACTUAL].raw = int(round(self.dyn.position_at(at)))  # sampled at the SYNC

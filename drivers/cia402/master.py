@@ -74,9 +74,6 @@ class HeartbeatProducer:
         self._thread.join(1.0)
 
 
-SDO_NO_OBJECT = 0x06020000  # SDO abort code: object does not exist in the object dictionary
-
-
 class CiA402Protocol(DriveProtocol):
     """The drives of one bus in CSP mode (node ids from the config)."""
 
@@ -109,7 +106,6 @@ class CiA402Protocol(DriveProtocol):
                 sdo = node.sdo
                 sdo[od.MODES_OF_OPERATION].raw = od.CSP
                 sdo[od.COMMUNICATION_CYCLE].raw = period_us
-                self._set_sync_window(jd, sdo, int(round(proto.reply_window * period_us)))
                 sdo[od.INTERPOLATION_PERIOD][1].raw = max(1, int(round(1e3 / proto.rate_hz)))
                 sdo[od.FOLLOWING_ERROR_WINDOW].raw = int(round(jd.following_error_window * jd.scale))
                 sdo[od.FOLLOWING_ERROR_TIMEOUT].raw = int(round(1e3 * proto.following_error_time))
@@ -138,19 +134,6 @@ class CiA402Protocol(DriveProtocol):
         self._heartbeat_task = HeartbeatProducer(self.bus, 0x700 + proto.master_node_id, proto.heartbeat_period,
                                                  self.events)
         self.network.nmt.state = "OPERATIONAL"
-
-    @staticmethod
-    def _set_sync_window(jd, sdo, window_us: int) -> None:
-        """0x1007 is optional in CiA 301: a drive without it is used, with a warning (the
-        streamer still takes its answers to come within the window, as a drive that samples
-        at the SYNC's arrival does)."""
-        try:
-            sdo[od.SYNC_WINDOW].raw = window_us
-        except canopen.SdoAbortedError as exc:
-            if exc.code != SDO_NO_OBJECT:
-                raise
-            log.warning("%s (node %d) has no synchronous window (0x1007): its TPDOs are not held "
-                        "to %d us after the SYNC", jd.name, jd.node_id, window_us)
 
     # -- callbacks (notifier thread) ---------------------------------------------------------------
 

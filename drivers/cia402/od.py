@@ -25,7 +25,6 @@ CONSUMER_HEARTBEAT = 0x1016
 PRODUCER_HEARTBEAT = 0x1017
 SYNC_COB_ID = 0x1005
 COMMUNICATION_CYCLE = 0x1006
-SYNC_WINDOW = 0x1007
 RPDO_COMM, RPDO_MAP = 0x1400, 0x1600
 TPDO_COMM, TPDO_MAP = 0x1800, 0x1A00
 
@@ -57,7 +56,6 @@ def cia402_dictionary(node_id: int) -> od.ObjectDictionary:
     _add(d, "Error register", ERROR_REGISTER, od.UNSIGNED8, "ro")
     _add(d, "COB-ID SYNC", SYNC_COB_ID, od.UNSIGNED32, "rw", 0x80)
     _add(d, "Communication cycle period", COMMUNICATION_CYCLE, od.UNSIGNED32, "rw", 0)
-    _add(d, "Synchronous window length", SYNC_WINDOW, od.UNSIGNED32, "rw", 0)
     _record(d, "Consumer heartbeat time", CONSUMER_HEARTBEAT,
             [("Number of entries", od.UNSIGNED8, 1), ("Consumer heartbeat time 1", od.UNSIGNED32, 0)])
     _add(d, "Producer heartbeat time", PRODUCER_HEARTBEAT, od.UNSIGNED16, "rw", 0)

@@ -3,12 +3,9 @@
 answers every frame with a reply, and times out like the firmware does: no command for
 command_timeout while enabled -> error 0xD (communication lost) and damping to rest.
 
-A real actuator answers a command within a fraction of a millisecond. This one runs in a thread
-the scheduler can hold up; a command it gets to later than the protocol's reply_window (a share
-of the cycle) after the command was on the bus is applied but not answered: its reply would
-reach the master after newer commands and pass for the answer to one of them, while a missing
-reply is what the master's feedback watchdog is for. While it follows commands, the joint moves
-on their bus times (drivers.virtual_drive.JointDynamics)."""
+A command it gets to later than the protocol's reply_window after it was on the bus is applied
+but not answered (drivers.virtual_drive.VirtualDriveBase). While it follows commands, the joint
+moves on their bus times (drivers.virtual_drive.JointDynamics)."""
 
 from __future__ import annotations
 
@@ -30,8 +27,6 @@ class VirtualMITDrive(VirtualDriveBase):
         self.state = codec.STATE_DISABLED
         self.kp = self.kd = 0.0
         self._fd = False
-        self.reply_deadline = protocol.reply_window / protocol.rate_hz  # [s]
-        self.late_commands = 0
 
     def on_message(self, msg: can.Message) -> None:
         if msg.arbitration_id != self.spec.node_id or msg.is_error_frame or len(msg.data) != 8:
@@ -60,8 +55,8 @@ class VirtualMITDrive(VirtualDriveBase):
                 p, v, kp, kd, t = codec.unpack_command(data, self.ranges)
                 self.dyn.target, self.kp, self.kd = p, kp, kd
                 self.last_command = now
-                if time.monotonic() - now > self.reply_deadline:  # see the module docstring
-                    self.late_commands += 1
+                if time.monotonic() - now > self.reply_deadline:  # see VirtualDriveBase
+                    self.late_frames += 1
                     return
             self._send_reply(now)
 

@@ -71,17 +71,23 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
         raise InputError(f"teaching needs at least 100 Hz, got {rate_hz:g}")
     idx = [arm.joints.index(j) for j in robot.joints]
     period = 1.0 / rate_hz
+    window = arm.config.protocol.reply_window / arm.config.protocol.rate_hz  # how soon drives answer [s]
     arm.begin_compliant()
     t0 = time.monotonic()
     ts, Q, labels = [], [], []
     k = skipped = 0
+    sent = -np.inf  # when the previous request had gone out
     while True:
         deadline = t0 + k * period
         while (left := deadline - time.monotonic()) > 0:
             time.sleep(min(left, 0.0005))
         now = time.monotonic()
         arm.sample_compliant()
-        st = _answers_to(arm, now, now + 0.5 * period)
+        # An answer to the previous request can come up to `window` after it went out: only
+        # later ones are answers to this one.
+        after = max(now, sent + window)
+        sent = time.monotonic()
+        st = _answers_to(arm, after, now + 0.8 * period)
         if k > 2:
             if st is None:
                 skipped += 1
@@ -97,7 +103,7 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     if len(ts) < 2:
         raise InputError("nothing recorded")
     if skipped:
-        log.warning("%d of %d samples left out: not every drive answered within half a period",
+        log.warning("%d of %d samples left out: not every drive answered within 0.8 of a period",
                     skipped, skipped + len(ts))
     q, off = robot.cspace(np.array(Q))
     worst = float(np.abs(off[:, 0]).max())
@@ -110,13 +116,13 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     return Recording(demo, worst)
 
 
-def _answers_to(arm, asked: float, until: float):
-    """The arm's state once every drive has answered the request sent at `asked` [s,
-    time.monotonic()], or None if one has not by `until`: a sample must not put one joint's
+def _answers_to(arm, after: float, until: float):
+    """The arm's state once every drive's feedback was on the bus after `after` [s,
+    time.monotonic()], or None if one's was not by `until`: a sample must not put one joint's
     position from an earlier request beside the others' (that configuration never existed)."""
     while True:
         st = arm.read_state()
-        if np.all(st.stamps > asked):
+        if np.all(st.stamps > after):
             return st
         if time.monotonic() >= until:
             return None
