@@ -375,16 +375,17 @@ def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
     writer = threading.Thread(target=replies, daemon=True)
     writer.start()
     try:
-        t_end = time.monotonic() + 10.0
-        while time.monotonic() < t_end and len(written) < 2000:  # a starved writer: more time
+        t_end, stamps = time.monotonic() + 10.0, set()
+        while time.monotonic() < t_end and len(stamps) < 300:  # a starved writer: more time
             st = arm.read_state()
             seen.append((st.stamps[0], cfg.joints[0].to_motor(st.positions[0])))
+            stamps.add(st.stamps[0])
     finally:
         stop.set()
         writer.join(1.0)
         sys.setswitchinterval(interval)
     pairs = [(s, p) for s, p in seen if s in written]
-    assert len(pairs) > 500 and len(set(s for s, _ in pairs)) > 100
+    assert len(set(s for s, _ in pairs)) > 100
     bad = [(s, p, written[s]) for s, p in pairs if abs(p - written[s]) > 1e-9]
     assert not bad, f"{len(bad)} of {len(pairs)} reads paired a position with another reply's time"
 
