@@ -98,7 +98,8 @@ class StreamResult:
         end_before = self.send_end[:-2] + self.reply_window  # ... cycle k - 2's answers were out
         # nan (not sent): no frames, no answer; before frames that did not go out, no older answer
         after[2:] = np.maximum(start_prev, np.fmax(end_before, start_prev))
-        after[1] = self.send_start[0] if len(after) > 1 else np.nan  # nothing went before cycle 0
+        if len(after) > 1:
+            after[1] = self.send_start[0]  # nothing went out before cycle 0's frames
         with np.errstate(invalid="ignore"):
             return self.stamps > after[:, None]
 
@@ -331,8 +332,8 @@ class Streamer:
             fresh = np.ones(len(cfg.joints), dtype=bool) if stamps is None else state.stamps != stamps
             stamps = state.stamps
             if sent_at is not None:
-                fresh = state.age < (now - sent_at)
-                lat_rec.append(float((now - state.age[fresh]).min() - sent_at) if fresh.any() else np.nan)
+                fresh = state.stamps > sent_at
+                lat_rec.append(float(state.stamps[fresh].min() - sent_at) if fresh.any() else np.nan)
             if reason is None:
                 lag = self.lag
                 why = self._watchdogs(k, state, fresh, history[-1 - lag] if k > lag else None)

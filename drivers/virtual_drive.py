@@ -51,7 +51,8 @@ class JointDynamics:
         self._before = self.position
 
     def moved_to(self, position: float, at: float) -> None:
-        """A hand moved the joint to `position` at time `at` [s]."""
+        """A hand moved the joint to `position` at time `at` [s] (not before its last step)."""
+        at = max(at, self.t)
         if not self._moves:
             self._before = self.position
         elif len(self._moves) == self._moves.maxlen:

@@ -424,6 +424,9 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     assert abs(commanded[5, 1] - measured[6, 1]) == pytest.approx(0.01)
     # cycle 6 began a full period after cycle 5: the answers read at cycle 7 are paired again
     assert ok[7].all()
+    one = StreamResult("interrupt", 0, start[:1], commanded[:1], measured[:1], np.zeros(1), 0, np.full(1, np.nan),
+                       True, lag=1, stamps=stamps[:1], send_start=start[:1], send_end=end[:1], reply_window=w)
+    assert one.answered().shape == (1, 2) and not one.answered().any()  # a run stopped at its first cycle
     assert res.summary()["following_error_cycles"] == pytest.approx([6 / 7, 6 / 7])
     # a cycle whose frames did not go out has no answer, and no late answer to confuse
     start2, end2 = start.copy(), end.copy()
