@@ -385,7 +385,7 @@ def test_read_state_gives_each_position_with_the_time_of_its_own_reply():
         writer.join(1.0)
         sys.setswitchinterval(interval)
     pairs = [(s, p) for s, p in seen if s in written]
-    assert len(set(s for s, _ in pairs)) > 100
+    assert len({s for s, _ in pairs}) > 100
     bad = [(s, p, written[s]) for s, p in pairs if abs(p - written[s]) > 1e-9]
     assert not bad, f"{len(bad)} of {len(pairs)} reads paired a position with another reply's time"
 

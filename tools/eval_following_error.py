@@ -21,13 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from drivers.bus import open_bus  # noqa: E402
-from drivers.config import default_drives_path, load_drives_config  # noqa: E402
-from drivers.execute import execute, prepare  # noqa: E402
-from drivers.virtual import VirtualDrives, in_process_watchdogs  # noqa: E402
-from pbd.io.trajectory import read_trajectory  # noqa: E402
+from drivers.bus import open_bus
+from drivers.config import default_drives_path, load_drives_config
+from drivers.execute import execute, prepare
+from drivers.virtual import VirtualDrives, in_process_watchdogs
+from pbd.io.trajectory import read_trajectory
 
 
 def one_run(traj, family: str, log: bool) -> dict:
