@@ -44,6 +44,15 @@ from drivers.stopping import StopRamp
 log = logging.getLogger(__name__)
 
 
+def answers_after(start, end_before, window: float):
+    """From when [s] feedback answers a request whose frames began to go out at `start` [s],
+    the frames before it having gone out at `end_before` [s] (nan: none went out; -inf: there
+    were none): after both `start` and `end_before` + window, since a drive answers within
+    `window` [s] (ProtocolConfig.reply_window) and an answer to the older frames is on the bus
+    before that. nan where `start` is nan (no frames, no answer). Scalars or arrays."""
+    return np.maximum(start, np.fmax(np.asarray(end_before) + window, start))
+
+
 @dataclass
 class StreamResult:
     """stop_reason: "completed" or the behaviour that stopped the motion (with detail);
@@ -94,10 +103,8 @@ class StreamResult:
                 return self.fresh.copy()
             return np.ones(self.measured.shape, dtype=bool)
         after = np.full(len(self.stamps), np.nan)
-        start_prev = self.send_start[1:-1]  # read at cycle k: cycle k - 1 began ...
-        end_before = self.send_end[:-2] + self.reply_window  # ... cycle k - 2's answers were out
-        # nan (not sent): no frames, no answer; before frames that did not go out, no older answer
-        after[2:] = np.maximum(start_prev, np.fmax(end_before, start_prev))
+        # read at cycle k: the answer to cycle k - 1, whose frames followed cycle k - 2's
+        after[2:] = answers_after(self.send_start[1:-1], self.send_end[:-2], self.reply_window)
         if len(after) > 1:
             after[1] = self.send_start[0]  # nothing went out before cycle 0's frames
         with np.errstate(invalid="ignore"):

@@ -133,6 +133,13 @@ class VirtualDriveBase:
         with self.lock:
             self.dyn.moved_to(position, time.monotonic() if at is None else at)
 
+    def _too_late(self, at: float) -> bool:
+        """Whether a frame on the bus at `at` [s, time.monotonic()] is handled too late to be
+        answered (see reply_deadline); counts it in late_frames if so."""
+        late = time.monotonic() - at > self.reply_deadline
+        self.late_frames += late
+        return late
+
     def _reply(self, send, *args) -> None:
         """Send a reply through `send`, unless silent, dropped, or later when delayed."""
         if self.faults.silent or (self.faults.drop and self.rng.random() < self.faults.drop):

@@ -88,8 +88,7 @@ class VirtualCiA402Drive(VirtualDriveBase):
                 return
             tp = self.node.tpdo[1]
             self._set_actual()
-            if time.monotonic() - at > self.reply_deadline:  # see VirtualDriveBase
-                self.late_frames += 1
+            if self._too_late(at):
                 return
             tp[od.STATUSWORD].raw = statusword_of(self.state, self.following_error)
             tp[od.POSITION_ACTUAL].raw = int(round(self.dyn.position_at(at)))  # sampled at the SYNC

@@ -9,8 +9,6 @@ moves on their bus times (drivers.virtual_drive.JointDynamics)."""
 
 from __future__ import annotations
 
-import time
-
 import can
 
 from drivers.mit import codec
@@ -55,8 +53,7 @@ class VirtualMITDrive(VirtualDriveBase):
                 p, v, kp, kd, t = codec.unpack_command(data, self.ranges)
                 self.dyn.target, self.kp, self.kd = p, kp, kd
                 self.last_command = now
-                if time.monotonic() - now > self.reply_deadline:  # see VirtualDriveBase
-                    self.late_frames += 1
+                if self._too_late(now):
                     return
             self._send_reply(now)
 

@@ -71,6 +71,8 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
         raise InputError(f"teaching needs at least 100 Hz, got {rate_hz:g}")
     idx = [arm.joints.index(j) for j in robot.joints]
     period = 1.0 / rate_hz
+    from drivers.streaming import answers_after
+
     window = arm.config.protocol.reply_window / arm.config.protocol.rate_hz  # how soon drives answer [s]
     arm.begin_compliant()
     t0 = time.monotonic()
@@ -83,9 +85,7 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
             time.sleep(min(left, 0.0005))
         now = time.monotonic()
         arm.sample_compliant()
-        # An answer to the previous request can come up to `window` after it went out: only
-        # later ones are answers to this one.
-        after = max(now, sent + window)
+        after = float(answers_after(now, sent, window))  # not an answer to the previous request
         sent = time.monotonic()
         st = _answers_to(arm, after, now + 0.8 * period)
         if k > 2:
