@@ -23,6 +23,7 @@ from drivers.bus import InstrumentedBus, open_bus
 from drivers.config import DrivesConfig
 from drivers.preflight import approach, check_bus_load, check_start, check_trajectory, joint_columns, resample
 from drivers.streaming import Streamer, StreamResult, prepare_process
+from pbd.io.atomic import replacing, write_text
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +51,7 @@ def prepare(traj, config: DrivesConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load: float) -> None:
     log_dir.mkdir(parents=True, exist_ok=True)
-    with (log_dir / "joints.csv").open("w", newline="") as fh:
+    with replacing(log_dir / "joints.csv") as (fh,):
         w = csv.writer(fh)
         w.writerow(["t", *(f"{n}.cmd" for n in names), *(f"{n}.meas" for n in names), "lateness_us"])
         t0 = res.t[0] if len(res.t) else 0.0
@@ -59,7 +60,7 @@ def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load:
     summary = res.summary()
     summary["bus_load"]["planned"] = planned_load
     summary["joints"] = names
-    (log_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    write_text(log_dir / "summary.json", json.dumps(summary, indent=1, default=float))
 
 
 def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: Path | None = None,

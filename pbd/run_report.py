@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pbd.errors import InputError
+from pbd.io.atomic import replacing, write_text
 from pbd.task.geometry import TaskGeometry
 
 log = logging.getLogger(__name__)
@@ -27,6 +28,16 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig, path: Path, dpi: int) -> Path:
+    """The figure as a PNG at path, written atomically (pbd.io.atomic); closes the figure."""
+    try:
+        with replacing(path, binary=True) as (fh,):
+            fig.savefig(fh, format="png", dpi=dpi)
+    finally:
+        _plt().close(fig)
+    return path
 
 
 def plot_segments(plan: dict, path: Path, limit: int = 48) -> Path:
@@ -50,9 +61,7 @@ def plot_segments(plan: dict, path: Path, limit: int = 48) -> Path:
         ax.set_aspect("equal", adjustable="datalim")
     fig.suptitle("demonstrated (red) and derived (green) paths of the body origin, y-z [mm]", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def plot_configurations(task: TaskGeometry, command: np.ndarray, path: Path, count: int = 14) -> Path:
@@ -77,9 +86,7 @@ def plot_configurations(task: TaskGeometry, command: np.ndarray, path: Path, cou
     ax.legend(fontsize=7, loc="lower left")
     ax.set_title("spindle configurations along the command, first (dark) to last (light)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def plot_joints(traj, path: Path, lower: np.ndarray, upper: np.ndarray) -> Path:
@@ -104,9 +111,7 @@ def plot_joints(traj, path: Path, lower: np.ndarray, upper: np.ndarray) -> Path:
     axes[-1, 0].set_xlabel("t [s]")
     axes[-1, 1].set_xlabel("t [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def plot_jitter(lateness_us: np.ndarray, period_us: float, path: Path) -> Path:
@@ -120,9 +125,7 @@ def plot_jitter(lateness_us: np.ndarray, period_us: float, path: Path) -> Path:
     ax.legend(fontsize=7)
     ax.set_title("streaming jitter", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def _md_tables_to_html(md: str) -> str:
@@ -199,7 +202,7 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
     body = [(run_dir / "model.md").read_text(), (run_dir / "plan.md").read_text()]
     md = "\n".join(lines) + "\n" + "\n\n".join(body) + "\n\n## Pictures\n\n" + "\n".join(
         f"![{k}]({p.name})" for k, p in pics.items()) + "\n"
-    (out_dir / "report.md").write_text(md)
+    write_text(out_dir / "report.md", md)
     imgs = "".join(f'<h3>{k}</h3><img alt="{k}" src="data:image/png;base64,'
                    f'{base64.b64encode(p.read_bytes()).decode()}" style="max-width:100%">' for k, p in pics.items())
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>pbd run report</title><style>"
@@ -207,5 +210,5 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
             "td,th{border:1px solid #ccc;padding:2px 4px} code{font-size:10px}</style></head><body>"
             + _md_tables_to_html("\n".join(lines)) + "".join(_md_tables_to_html(b) for b in body)
             + "<h2>Pictures</h2>" + imgs + "</body></html>")
-    (out_dir / "report.html").write_text(page)
+    write_text(out_dir / "report.html", page)
     return out_dir / "report.html", out_dir / "report.md"

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pbd.errors import TrajectoryFormatError
+from pbd.io.atomic import replacing
 
 FORMAT = "pbd-trajectory/1"
 
@@ -50,15 +50,12 @@ def write_trajectory(traj: JointTrajectory, path: str | Path) -> tuple[Path, Pat
     data = np.column_stack([traj.t, traj.positions, traj.velocities])
     if not np.all(np.isfinite(data)):
         raise ValueError("trajectory holds a non-finite value; not written")
-    csv_path.parent.mkdir(parents=True, exist_ok=True)
     header = ",".join(["t", *traj.joints, *(f"{j}.v" for j in traj.joints)])
     meta = {"format": FORMAT, "rate_hz": float(traj.rate_hz), "joints": list(traj.joints), **traj.meta,
             "samples": int(len(traj.t))}
-    tmp_csv, tmp_json = csv_path.with_name(csv_path.name + ".tmp"), json_path.with_name(json_path.name + ".tmp")
-    np.savetxt(tmp_csv, data, delimiter=",", header=header, comments="", fmt="%.12g")
-    tmp_json.write_text(json.dumps(meta, indent=1, allow_nan=False))
-    os.replace(tmp_csv, csv_path)
-    os.replace(tmp_json, json_path)
+    with replacing(csv_path, json_path) as (fh, side):
+        np.savetxt(fh, data, delimiter=",", header=header, comments="", fmt="%.12g")
+        side.write(json.dumps(meta, indent=1, allow_nan=False))
     return csv_path, json_path
 
 

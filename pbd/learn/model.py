@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from pbd.errors import InputError
+from pbd.io.atomic import write_text
 from pbd.learn.drift import DriftSettings
 from pbd.learn.pipeline import LearnResult
 from pbd.task.contacts import FREE, parse_formation
@@ -54,10 +55,8 @@ def model_dict(res: LearnResult) -> dict:
 
 
 def write_model(res: LearnResult, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(model_dict(res), indent=1, allow_nan=False) + "\n")
-    return path
+    """Write the model atomically (pbd.io.atomic: a failed write leaves the previous file)."""
+    return write_text(path, json.dumps(model_dict(res), indent=1, allow_nan=False) + "\n")
 
 
 @dataclass

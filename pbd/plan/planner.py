@@ -451,10 +451,10 @@ def plan_dict(plan: Plan) -> dict:
 
 
 def write_plan(plan: Plan, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(plan_dict(plan), allow_nan=False))
-    return path
+    """Write the plan atomically (pbd.io.atomic: a failed write leaves the previous file)."""
+    from pbd.io.atomic import write_text
+
+    return write_text(path, json.dumps(plan_dict(plan), allow_nan=False))
 
 
 def settings_from_toml(path: str | Path) -> PlannerSettings:
