@@ -606,9 +606,14 @@ def cmd_run(args) -> int:
     if bad:
         _print_rejections(bad)
         return 1
-    same = all(np.allclose(a.true_q, b.true_q, atol=1e-7) for a, b in zip(again, embedded))
-    _say(f"2. simulate: {len(demos)} demonstrations (seed {seed}) -> {out / 'demos'}/, "
-         f"{'identical to' if same else 'DIFFERENT from'} the embedded ones")
+    from pbd.sim.reproduction import compare_sets
+
+    agreement = compare_sets(again, embedded)
+    _say(f"2. simulate: {len(demos)} demonstrations (seed {seed}) -> {out / 'demos'}/, {agreement.describe()}")
+    if not agreement.agrees:
+        # a cross-check of the simulator on this machine: the chain below runs on the embedded set
+        log.warning("the simulator here does not reproduce the embedded set (step 2); the rest of the run "
+                    "uses the embedded set and is not affected")
     _say("3. check:")
     ok = _print_checks(task, embedded)
     res, _ = fit_demos(task, embedded, "refined", True, out / "model.json", out / "model.md")
@@ -656,7 +661,7 @@ def cmd_run(args) -> int:
     _say(f"report: {page}")
     _say(f"preview page: {out / 'preview.html'}")
     ok = ok and sm["stop_reason"] == "completed"
-    return 0 if ok and same else 1
+    return 0 if ok else 1
 
 
 # --- entry point ------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from pbd.io.demo import read_demo
 from pbd.sim.checks import check_set
 from pbd.sim.features import task_features
 from pbd.sim.quasistatic import QuasiStaticContact
+from pbd.sim.reproduction import compare_sets
 from pbd.sim.sensors import SensorModel, operator_labels
 from pbd.sim.simulator import SimulatorConfig, simulate_demo
 from pbd.task.clearance import clearance
@@ -109,16 +110,64 @@ def test_force_spikes_at_contact_changes(demo_set):
     assert after > before + 1.0
 
 
-def test_embedded_default_is_seed_0(task):
-    """The committed default set is exactly what `pbd simulate --seed 0` makes now."""
-    files = sorted(default_demos_dir().glob("*.csv"))
-    assert len(files) == 6
-    for i, f in enumerate(files):
-        stored = read_demo(f, task)
-        fresh = simulate_demo(task, i, 0)
-        np.testing.assert_allclose(stored.true_q, fresh.true_q, atol=1e-9)
-        np.testing.assert_allclose(stored.q, fresh.q, atol=1e-9)
-        assert stored.true_state == fresh.true_state and stored.label == fresh.label
+def test_embedded_default_is_what_seed_0_makes_to_within_a_micrometre(task):
+    """The committed default set is what `pbd simulate --seed 0` makes now, on this CPU and BLAS:
+    every sample within 1 um / 1 urad / 1e-4 N (pbd.sim.reproduction), labels and states exact."""
+    stored = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
+    assert len(stored) == 6
+    fresh = simulate_set(None, 6, 0, SimulatorConfig(), jobs=2, progress=lambda *a: None)
+    agreement = compare_sets(fresh, stored)
+    assert agreement.agrees, agreement.describe()
+    assert agreement.samples == sum(len(d) for d in stored)
+
+
+def _perturbed_commands(monkeypatch, seed: int, relative: float) -> None:
+    """Every commanded configuration scaled by 1 + relative * N(0, 1): what another CPU's
+    rounding does to the strategies' arithmetic, made larger."""
+    import pbd.sim.simulator as simulator
+
+    plan_of = simulator.strategy_plan
+
+    def perturbed(index, feat, rng):
+        plan = plan_of(index, feat, rng)
+        sample = plan.sample
+
+        def noisy(rate_hz):
+            t, cmd, noise = sample(rate_hz)
+            return t, cmd * (1 + relative * np.random.default_rng(seed).standard_normal(cmd.shape)), noise
+
+        plan.sample = noisy
+        return plan
+
+    monkeypatch.setattr(simulator, "strategy_plan", perturbed)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_round_off_in_the_command_changes_no_sample_beyond_a_micrometre(task, monkeypatch, seed):
+    """demo1 of seed 0 snaps a head corner past a cap corner (a corner-on-corner touch with two
+    valid answers) and ends seated on four contacts (a statically indeterminate force split):
+    commands perturbed by 1e-12 of their size, far more than a BLAS kernel's rounding, give the
+    same samples, forces, labels and states."""
+    reference = simulate_demo(task, 0, 0)
+    _perturbed_commands(monkeypatch, seed, 1e-12)
+    agreement = compare_sets([simulate_demo(task, 0, 0)], [reference])
+    assert agreement.agrees, agreement.describe()
+
+
+def test_sets_that_differ_by_a_millimetre_are_told_apart(task):
+    """The comparison itself: a 2 mm step at one sample, or one changed label, is a disagreement
+    naming the demonstration and the sample."""
+    a = simulate_demo(task, 3, 0)
+    b = simulate_demo(task, 3, 0)
+    assert compare_sets([a], [b]).agrees
+    b.true_q[500, 1] += 0.002
+    moved = compare_sets([a], [b])
+    assert not moved.agrees and moved.off == 1 and (moved.length.demo, moved.length.sample) == (a.name, 500)
+    assert moved.length.value == pytest.approx(0.002)
+    b.true_q[500, 1] -= 0.002
+    b.label[10] = "free" if b.label[10] != "free" else b.label[-1]
+    relabelled = compare_sets([a], [b])
+    assert not relabelled.agrees and "labels differ at 1 samples (first 10)" in relabelled.describe()
 
 
 def test_deterministic_per_seed(task):
@@ -171,6 +220,36 @@ def test_equilibrium_kkt(task):
     rhs = st_.forces @ grads
     assert np.all(st_.forces >= 0)
     np.testing.assert_allclose(lhs[:3], rhs[:3], atol=1e-6)
+
+
+def test_seated_load_is_shared_by_the_least_norm_forces(task):
+    """Seated (the head compressed, off its stops), four contacts bear a load that three
+    directions determine: the split is the least-norm one (an independent SLSQP oracle),
+    balances the grip and the head spring to 1e-6 N, and does not move when the command moves
+    by round-off."""
+    from scipy.optimize import minimize
+
+    qs = QuasiStaticContact(task)
+    feat = task_features(task)
+    q_cmd = feat.q_assembled - np.array([0.0, 0.003, 0.0, 0.0])
+    st_ = qs.project(feat.q_assembled, q_cmd)
+    assert len(st_.contacts) == 4 and 0 < st_.q[3] < task.head.delta_max
+    cmd = q_cmd.copy()
+    cmd[3] = -qs.grip.preload
+    grads = np.array([c.gradient(task, st_.q) for c in st_.contacts])
+    load = qs.grip.stiffness * (st_.q - cmd)
+    np.testing.assert_allclose(st_.forces @ grads, load, atol=1e-6)
+    # the balance's independent rows: grads span fewer directions than there are contacts
+    u, sv, _ = np.linalg.svd(grads.T)
+    rows = u[:, sv > 1e-9 * sv[0]].T
+    oracle = minimize(lambda lam: lam @ lam, np.full(4, 1.0), jac=lambda lam: 2 * lam, method="SLSQP",
+                      bounds=[(0, None)] * 4,
+                      constraints=[{"type": "eq", "fun": lambda lam: rows @ (lam @ grads - load)}],
+                      options={"ftol": 1e-14, "maxiter": 500})
+    assert oracle.success
+    np.testing.assert_allclose(st_.forces, oracle.x, atol=1e-4)
+    nudged = qs.project(feat.q_assembled, q_cmd * (1 + 1e-13))
+    np.testing.assert_allclose(nudged.forces, st_.forces, atol=1e-6)
 
 
 def test_rank_deficient_assembled_state(task):

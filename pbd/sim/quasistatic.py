@@ -19,6 +19,15 @@ Which inequality stands for a vertex near a polygon depends on where the vertex 
 the polygon, every edge whose segment it projects onto and lies within ``activation`` of;
 inside (a step overshot), the nearest edge, or both edges at the nearest vertex when that is
 a concave corner (whose free space is the intersection of the two half-planes).
+
+Decisions that round-off cannot flip. The solutions put vertices exactly on edges and corners
+(a gap of 1e-16 m either way), which is where every side-of-a-boundary test would otherwise be
+decided by the last bit of floating point, and so by the CPU and the BLAS kernel. So every such
+test has a tolerance far above round-off and far below the geometry (``boundary``, 1e-9 m): a
+point that close to a polygon's boundary is on it (the outside branch, with its edges' ends
+widened by the same amount), and two alternatives at a vertex-vertex touch whose energies agree
+to ``energy_tie`` [J] are a tie, broken by their order in the contact catalogue rather than by
+which rounding came out lower.
 """
 
 from __future__ import annotations
@@ -96,13 +105,19 @@ class QuasiStaticContact:
     touch: gap |phi| [m] up to which a contact bearing no force still counts as touching
     vertex_touch: distance [m] from an edge's end within which a foot point counts as the
     vertex itself (a vertex-vertex touch)
+    boundary: distance [m] from a polygon's boundary within which a point counts as on it
+    energy_tie: energy difference [J] below which two constraint choices are a tie
+    force_split: Tikhonov weight, relative to the constraint scale, that picks the least-norm
+    forces of a statically indeterminate contact set (see :meth:`contact_forces`)
     """
 
     def __init__(self, task: TaskGeometry, grip: GripModel | None = None, activation: float = 3e-3,
                  max_step: float = 2e-3, touch: float = 1e-6, max_iterations: int = 60,
-                 vertex_touch: float = 1e-7):
+                 vertex_touch: float = 1e-7, boundary: float = 1e-9, energy_tie: float = 1e-12,
+                 force_split: float = 1e-6):
         self.task = task
-        self.vertex_touch = vertex_touch
+        self.vertex_touch, self.boundary, self.energy_tie = vertex_touch, boundary, energy_tie
+        self.force_split = force_split
         self.grip = grip or GripModel()
         self.activation, self.max_step, self.touch, self.max_iterations = activation, max_step, touch, max_iterations
         self.catalogue = ContactCatalogue(task)
@@ -161,9 +176,9 @@ class QuasiStaticContact:
         sel = np.zeros(t.shape, dtype=bool)
         out = near & ~inside
         if out.any():
-            to, lo = t[out], self.vertex_touch / lengths
+            to, lo, on = t[out], self.vertex_touch / lengths, self.boundary / lengths
             at_convex_end = ((to <= lo) & convex_start) | ((to >= 1 - lo) & convex_end)
-            sel[out] = ((to >= 0) & (to <= 1) & ~at_convex_end & (phi[out] >= -1e-12)
+            sel[out] = ((to >= -on) & (to <= 1 + on) & ~at_convex_end & (phi[out] >= -self.boundary)
                         & (dist[out] <= self.activation))
         ne = t.shape[1]
         for i in np.flatnonzero(inside):
@@ -175,6 +190,13 @@ class QuasiStaticContact:
                 j = k if t[i, k] <= 0 else (k + 1) % ne
                 sel[i, (j - 1) % ne] = sel[i, j] = True
         return sel
+
+    def _inside(self, pts: np.ndarray, vertices: np.ndarray, dist: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """(P,) points among ``near`` strictly inside a polygon by more than ``boundary`` [m];
+        dist: (P, E) distances [m] of the points to the polygon's edges."""
+        inside = np.zeros(len(pts), dtype=bool)
+        inside[near] = points_in_polygon(pts[near], vertices) & (dist[near].min(axis=1) > self.boundary)
+        return inside
 
     def select(self, q: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """The vertex-edge pairs that constrain a configuration q.
@@ -202,8 +224,7 @@ class QuasiStaticContact:
                     near = close[:, cols].any(axis=1)
                     if not near.any():
                         continue
-                    inside = np.zeros(len(pts), dtype=bool)
-                    inside[near] = points_in_polygon(pts[near], spoly.vertices)
+                    inside = self._inside(pts, spoly.vertices, dist[:, cols], near)
                     sel[:, cols] = self._pick(t[:, cols], dist[:, cols], phi[:, cols], inside, near,
                                               spoly.edge_lengths, spoly.convex_vertices,
                                               np.roll(spoly.convex_vertices, -1))
@@ -213,8 +234,7 @@ class QuasiStaticContact:
             t, dist, phi = self.part_edges[p].query(local)
             near = (dist <= self.activation).any(axis=1)
             if near.any():
-                inside = np.zeros(len(local), dtype=bool)
-                inside[near] = points_in_polygon(local[near], poly.vertices)
+                inside = self._inside(local, poly.vertices, dist, near)
                 chosen.append(self.ev_index[p][self._pick(t, dist, phi, inside, near, poly.edge_lengths,
                                                           poly.convex_vertices, np.roll(poly.convex_vertices, -1))])
         idx = np.unique(np.concatenate(chosen)) if chosen else np.zeros(0, dtype=int)
@@ -236,10 +256,10 @@ class QuasiStaticContact:
             d_sup = spoly.vertices[[(jl - 1) % spoly.n, (jl + 1) % spoly.n]] - spoly.vertices[jl]
             cands = []
             for k in ((jl - 1) % spoly.n, jl):  # support edges at the support corner
-                if np.all(d_part @ spoly.normals[k] >= -1e-12):
+                if np.all(d_part @ spoly.normals[k] >= -self.boundary):
                     cands.append(self.ve_index[part][i, cols[k]])
             for k in ((i - 1) % n, i):  # part edges at the part corner
-                if np.all(d_sup @ (r @ poly.normals[k]) >= -1e-12):
+                if np.all(d_sup @ (r @ poly.normals[k]) >= -self.boundary):
                     cands.append(self.ev_index[part][j, k])
             if cands:
                 out.append(np.array(cands))
@@ -357,7 +377,7 @@ class QuasiStaticContact:
                     use = np.union1d(idx, np.array(combo, dtype=int))
                     res = self._solve(q, q_cmd, use)
                     e = self.energy(res[0], q_cmd)
-                    if best is None or e < best[0]:
+                    if best is None or e < best[0] - self.energy_tie:
                         best = (e, use, res)
                 use, (q_new, phi, lam, converged) = best[1], best[2]
             else:
@@ -374,4 +394,27 @@ class QuasiStaticContact:
             raise SimulationError("contact set did not settle")
         touching = (lam > 1e-9) | (np.abs(phi) <= self.touch)
         contacts = [self.catalogue.contacts[i] for i in use[touching]]
-        return ContactState(q, contacts, lam[touching], phi[touching])
+        return ContactState(q, contacts, self.contact_forces(q, q_cmd, use[touching]), phi[touching])
+
+    def contact_forces(self, q: np.ndarray, q_cmd: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Forces [N] of the touching contacts idx that balance the grip and the head spring at
+        q for command q_cmd: the least-norm non-negative distribution.
+
+        Where more contacts touch than the configuration has freedoms (an edge flush on an
+        edge, a seated spindle) the split is statically indeterminate and the LDP's
+        multipliers are one vertex of a set of solutions, picked by round-off. The least-norm
+        one is unique and so varies continuously: the balance
+        ``sum_i lam_i grad phi_i (+ the stroke stops) = K (q - q_cmd)`` solved by NNLS with a
+        Tikhonov term ``force_split`` relative to the constraint scale.
+        """
+        if len(idx) == 0:
+            return np.zeros(0)
+        _, grad = self.evaluate(idx, q)
+        dmax = self.task.head.delta_max
+        stops = [row for row, gap in (([0, 0, 0, 1.0], q[3]), ([0, 0, 0, -1.0], dmax - q[3])) if gap <= self.touch]
+        e = np.vstack([grad, *([stops] if stops else [])]) / self.sqrt_k
+        alpha = self.force_split * float(np.abs(e).max())
+        a = np.vstack([e.T, alpha * np.eye(len(e))])
+        b = np.concatenate([self.sqrt_k * (q - q_cmd), np.zeros(len(e))])
+        lam, _ = nnls(a, b, maxiter=50 * len(e))
+        return lam[: len(idx)]
