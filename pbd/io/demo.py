@@ -20,6 +20,16 @@ column                                      unit      meaning
 
 plus a JSON sidecar with the same stem (``format``, ``rate_hz`` [Hz], ``samples``, ``units``, ...).
 
+Physical ranges (the spec fixes units, not ranges; a value beyond these is a unit or file error,
+not a measurement): a support force ``|f| <= FORCE_LIMIT`` = 1000 N -- more than a hand pushes a
+spindle into its holder with (a few hundred N at the very most) and beyond the rated range of the
+small force/torque sensors that fit under such supports (a few hundred N); a support moment
+``|m| <= MOMENT_LIMIT`` = 500 N*m, that force half a metre from the sensor origin (the supports
+are under half a metre wide). The sample rate lies in ``RATE_RANGE`` = 20-2000 Hz: optical and
+electromagnetic trackers record 25-1000 Hz (2 kHz at reduced resolution), drives are read for
+teaching at 100-1000 Hz; a rate outside it is a time unit declared wrongly (ms read as s gives
+0.12 Hz, s read as ms 120 kHz), which :func:`rate_problem` names.
+
 :func:`read_demo` never returns a shortened, padded or unit-confused demonstration: anything that
 breaks the contract raises :class:`pbd.errors.DemoFormatError` naming the file, the 1-based line
 (the CSV header is line 1, the first sample line 2), the column and the reason.
@@ -42,6 +52,8 @@ from pathlib import Path
 import numpy as np
 
 from pbd.errors import DemoFormatError, LabelError
+from pbd.io.atomic import replacing
+from pbd.io.jsonio import read_json
 from pbd.task.contacts import parse_formation
 from pbd.task.geometry import TaskGeometry
 
@@ -66,6 +78,42 @@ _WRENCH = re.compile(r"^(?:f_(?P<fs>.+)_[yz]|m_(?P<ms>.+)_x)$")
 DELTA_MARGIN = 0.005
 #: Largest accepted relative mismatch between the median time step and 1 / rate_hz.
 RATE_TOLERANCE = 0.20
+#: Largest magnitude of a support force [N] and moment [N*m] (see the module docstring).
+FORCE_LIMIT = 1000.0
+MOMENT_LIMIT = 500.0
+#: Sample rates [Hz] that trackers and drives produce (see the module docstring).
+RATE_RANGE = (20.0, 2000.0)
+#: Time units [s] a recording's times may be in, and their names.
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+_TIME_NAMES = {"s": "seconds", "ms": "milliseconds", "us": "microseconds"}
+
+
+def rate_problem(rate_hz: float, declared: str = "s") -> str | None:
+    """Why a sample rate [Hz] (times read in the declared unit) is not one that trackers and drives
+    produce, naming the time unit the times look like; None if it is in RATE_RANGE."""
+    lo, hi = RATE_RANGE
+    if lo <= rate_hz <= hi:
+        return None
+    reason = f"{rate_hz:.6g} Hz is outside the rates trackers and drives produce ({lo:g}-{hi:g} Hz)"
+    for unit, scale in TIME_UNITS.items():
+        rate = rate_hz * TIME_UNITS[declared] / scale
+        if unit != declared and lo <= rate <= hi:
+            return reason + f": declared {declared}; times look like {_TIME_NAMES[unit]} ({rate:.6g} Hz)"
+    return reason
+
+
+def wrench_problem(col: str, values: np.ndarray) -> tuple[int, str] | None:
+    """The first sample of a support wrench column (``f_*`` [N], ``m_*_x`` [N*m]) beyond its
+    physical range (FORCE_LIMIT, MOMENT_LIMIT) and why, or None."""
+    moment = col.startswith("m_")
+    limit, unit = (MOMENT_LIMIT, "N*m") if moment else (FORCE_LIMIT, "N")
+    bad = np.flatnonzero(~(np.abs(values) <= limit))
+    if not bad.size:
+        return None
+    i = int(bad[0])
+    what = "moment" if moment else "force"
+    return i, (f"{col} = {float(values[i]):.6g} {unit} is outside [-{limit:g}, {limit:g}] {unit}, beyond any "
+               f"{what} a hand-held spindle puts on a support sensor (a unit or file error?)")
 
 
 @dataclass(eq=False)
@@ -151,12 +199,14 @@ def _json_default(obj):
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
-def write_demo(demo: Demonstration, directory: str | Path) -> tuple[Path, Path]:
-    """Write ``directory/NAME.csv`` and ``directory/NAME.json`` (``pbd-demo/1``).
+def write_demo(demo: Demonstration, directory: str | Path, exclusive: bool = False) -> tuple[Path, Path]:
+    """Write ``directory/NAME.csv`` and ``directory/NAME.json`` (``pbd-demo/1``), atomically
+    (:mod:`pbd.io.atomic`: a write that fails or is killed midway leaves the previous pair).
 
     Floats are written with ``repr`` (shortest exact round trip). ``samples`` is always recorded.
     Raises ValueError for an inconsistent Demonstration (shapes, non-finite values, bad names):
     the writer never produces a file the reader would reject for its structure.
+    exclusive: never replace an existing file of that name (FileExistsError instead).
     Returns (csv_path, json_path).
     """
     name = str(demo.name)
@@ -234,17 +284,48 @@ def write_demo(demo: Demonstration, directory: str | Path) -> tuple[Path, Path]:
         sidecar[key] = value
 
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     csv_path, json_path = directory / f"{name}.csv", directory / f"{name}.json"
-    with csv_path.open("w", newline="", encoding="utf-8") as fh:
+    with replacing(csv_path, json_path, exclusive=exclusive) as (fh, side):
         writer = csv.writer(fh, lineterminator="\n", quoting=csv.QUOTE_MINIMAL)
         writer.writerow(header)
         writer.writerows(zip(*cells))
-    with json_path.open("w", encoding="utf-8") as fh:
-        json.dump(sidecar, fh, indent=2, allow_nan=False, default=_json_default)
-        fh.write("\n")
+        json.dump(sidecar, side, indent=2, allow_nan=False, default=_json_default)
+        side.write("\n")
     logger.debug("wrote %s (%d samples, %d columns) and %s", csv_path, n, len(header), json_path)
     return csv_path, json_path
+
+
+def _taken(directory: Path, name: str) -> bool:
+    return (directory / f"{name}.csv").exists() or (directory / f"{name}.json").exists()
+
+
+def next_free_name(directory: str | Path, name: str) -> str:
+    """name if no recording in directory has it (neither NAME.csv nor NAME.json), else the next
+    free one: a trailing number counts up (demo1 -> demo2 -> demo3 ...), a name without one gets
+    2, 3, ... appended (taught -> taught2)."""
+    directory = Path(directory)
+    if not _taken(directory, name):
+        return name
+    m = re.fullmatch(r"(.*?)(\d+)", name)
+    stem, k = (m.group(1), int(m.group(2))) if m else (name, 1)
+    while _taken(directory, f"{stem}{k + 1}"):
+        k += 1
+    return f"{stem}{k + 1}"
+
+
+def write_new_demo(demo: Demonstration, directory: str | Path) -> tuple[Path, Path]:
+    """Write demo into directory without ever replacing a recording there: under its own name
+    when that is free, else under :func:`next_free_name` (also when another writer takes a name
+    at the same moment: the write is exclusive). Returns (csv_path, json_path); their stem is
+    the name used."""
+    from dataclasses import replace
+
+    while True:
+        name = next_free_name(directory, demo.name)
+        try:
+            return write_demo(replace(demo, name=name), directory, exclusive=True)
+        except FileExistsError:
+            logger.debug("%s was taken meanwhile; trying the next free name", name)
 
 
 # --- reader ---------------------------------------------------------------------------------
@@ -267,15 +348,7 @@ def _read_sidecar(json_path: Path, csv_path: Path) -> dict:
             raise DemoFormatError(json_path, f"sidecar JSON not found (every demonstration {csv_path.name} "
                                              f"needs {json_path.name} with format, rate_hz, samples and units)")
         raise DemoFormatError(json_path, f"no demonstration here: neither {csv_path.name} nor {json_path.name} exists")
-    try:
-        text = json_path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise DemoFormatError(json_path, f"sidecar is not UTF-8 text ({exc.reason})") from None
-    try:
-        side = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise DemoFormatError(json_path, f"sidecar is not valid JSON: {exc.msg} (column {exc.colno})",
-                              line=exc.lineno) from None
+    side = read_json(json_path, lambda reason, line=None: DemoFormatError(json_path, reason, line), "sidecar")
     if not isinstance(side, dict):
         raise DemoFormatError(json_path, f"sidecar must be a JSON object, got {type(side).__name__}")
     if "format" not in side:
@@ -288,6 +361,9 @@ def _read_sidecar(json_path: Path, csv_path: Path) -> dict:
     rate = side["rate_hz"]
     if not (_is_number(rate) and math.isfinite(rate) and rate > 0):
         raise DemoFormatError(json_path, f"rate_hz must be a positive number [Hz], got {rate!r}")
+    if rate_problem(rate):
+        raise DemoFormatError(json_path, f"rate_hz = {rate:.6g} Hz is outside the rates trackers and drives "
+                                         f"produce ({RATE_RANGE[0]:g}-{RATE_RANGE[1]:g} Hz)")
     samples = side["samples"]
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples >= 0):
         raise DemoFormatError(json_path, f"samples must be a non-negative integer (the number of data lines), "
@@ -378,6 +454,12 @@ def _read_rows(csv_path: Path) -> tuple[list[str], list[list[str]], list[int]]:
     return [h.strip() for h in header], rows, lines
 
 
+def _names(header: list[str]) -> str:
+    """Column names for a message, quoted with repr: an invisible character (a byte-order mark,
+    a zero-width space) shows as its escape."""
+    return ", ".join(map(repr, header))
+
+
 def _check_header(header: list[str], csv_path: Path, json_path: Path, task: TaskGeometry,
                   units: dict) -> dict[str, str]:
     """Classify every column: 'num' (float), 'str' (formation) or 'noise'; check names."""
@@ -392,7 +474,7 @@ def _check_header(header: list[str], csv_path: Path, json_path: Path, task: Task
         seen[col] = i
     for col in REQUIRED_COLUMNS:
         if col not in seen:
-            raise DemoFormatError(csv_path, f"required column is missing (header has: {', '.join(header)})",
+            raise DemoFormatError(csv_path, f"required column is missing (header has: {_names(header)})",
                                   line=1, column=col)
     present = [c for c in TRUE_Q_COLUMNS if c in seen]
     if present and len(present) != len(TRUE_Q_COLUMNS):
@@ -555,6 +637,11 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
             problems.append((lines[i], order[col], col,
                              f"{columns[col][i].strip()!r} is not a finite number (NaN and infinity are not allowed)"))
     _raise_first(problems, csv_path)
+    for col in (c for c, k in kinds.items() if k == "wrench"):
+        problem = wrench_problem(col, numbers[col])
+        if problem:
+            problems.append((lines[problem[0]], order[col], col, problem[1]))
+    _raise_first(problems, csv_path)
     if TRUE_NOISE_COLUMN in numbers:
         noise = numbers[TRUE_NOISE_COLUMN]
         bad = np.flatnonzero((noise != 0) & (noise != 1))
@@ -577,9 +664,10 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
         step = float(np.median(dt))
         nominal = 1.0 / rate
         if abs(step - nominal) > RATE_TOLERANCE * nominal:
+            hint = rate_problem(1.0 / step)
             raise DemoFormatError(csv_path, f"the median time step is {step:.6g} s ({1.0 / step:.6g} Hz) but "
-                                            f"{json_path.name} says rate_hz = {rate:g} (step {nominal:.6g} s)",
-                                  column="t")
+                                            f"{json_path.name} says rate_hz = {rate:g} (step {nominal:.6g} s)"
+                                            + (f"; t: {hint}" if hint else ""), column="t")
 
     _check_ranges(numbers, order, lines, task, csv_path)
 

@@ -1,4 +1,9 @@
-"""The C-space model file, ``pbd-model/1`` (../shared/spec/formats.md): writer and reader."""
+"""The C-space model file, ``pbd-model/1`` (../shared/spec/formats.md): writer and reader.
+
+The writer is atomic (pbd.io.atomic); the reader checks every field later stages use (types,
+finite numbers, unit normals, labels the task knows) and raises ModelFormatError naming the
+file and the field, never a shortened model.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pbd.errors import InputError
+from pbd.errors import FileFormatError, InputError
 from pbd.io.atomic import write_text
+from pbd.io.jsonio import read_json
 from pbd.learn.drift import DriftSettings
 from pbd.learn.pipeline import LearnResult
 from pbd.task.contacts import FREE, parse_formation
@@ -87,36 +93,67 @@ class CSpaceModel:
         return self.surfaces[contact]
 
 
+class ModelFormatError(FileFormatError):
+    """A C-space model file (pbd-model/1) is malformed."""
+
+
+def _surface(s, where: str, path: Path, task: TaskGeometry | None) -> ModelSurface:
+    def bad(reason: str) -> ModelFormatError:
+        return ModelFormatError(path, f"{where}: {reason}")
+
+    if not isinstance(s, dict):
+        raise bad(f"must be an object, got {type(s).__name__}")
+    params = s.get("params")
+    if not isinstance(params, dict) or not all(_is_number(params.get(k)) for k in "bcdef"):
+        raise bad(f"params must hold the numbers b, c, d, e, f, got {params!r}")
+    params = {k: float(params[k]) for k in "bcdef"}
+    if abs(math.hypot(params["e"], params["f"]) - 1) > 1e-6:
+        raise bad("normal (e, f) is not a unit vector")
+    fields = {k: s.get(k) for k in ("id", "contact", "type", "part")}
+    missing = [k for k, v in fields.items() if not isinstance(v, str)]
+    if missing:
+        raise bad(f"{', '.join(missing)} must be strings")
+    states, n_points = s.get("states", []), s.get("n_points", 0)
+    if not (isinstance(states, list) and all(isinstance(x, str) for x in states)):
+        raise bad("states must be a list of formation labels")
+    if not (isinstance(n_points, int) and not isinstance(n_points, bool) and n_points >= 0):
+        raise bad(f"n_points must be a non-negative integer, got {n_points!r}")
+    for key in ("rmse", "position_se"):
+        if s.get(key) is not None and not _is_number(s[key]):
+            raise bad(f"{key} must be a number or null, got {s[key]!r}")
+    if not isinstance(s.get("identified", True), bool):
+        raise bad(f"identified must be true or false, got {s['identified']!r}")
+    if task is not None:
+        try:
+            parse_formation(fields["contact"], task)
+        except InputError as exc:
+            raise bad(str(exc)) from None
+    return ModelSurface(fields["id"], fields["contact"], fields["type"], fields["part"], params,
+                        s.get("identified", True), s.get("rmse"), states, n_points, s.get("position_se"))
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
 def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceModel:
-    """Read and check a pbd-model/1 file (one clear error naming the file and what is wrong)."""
+    """Read and check a pbd-model/1 file. Anything malformed raises ModelFormatError naming the
+    file, the line (for text that is not JSON) and the field concerned (``surfaces[i]...``)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: model file not found") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
-    if data.get("format") != FORMAT:
-        raise InputError(f"{path}: format is {data.get('format')!r}, expected {FORMAT!r}")
+    data = read_json(path, lambda reason, line=None: ModelFormatError(path, reason, line), "model file")
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        found = data.get("format") if isinstance(data, dict) else None
+        raise ModelFormatError(path, f"format is {found!r}, expected {FORMAT!r}")
+    if not isinstance(data.get("surfaces", []), list) or not isinstance(data.get("states", []), list):
+        raise ModelFormatError(path, "surfaces and states must be lists")
+    if not all(isinstance(st, dict) for st in data.get("states", [])):
+        raise ModelFormatError(path, "every entry of states must be an object")
+    for key in ("task", "segmentation"):
+        if not isinstance(data.get(key, ""), str):
+            raise ModelFormatError(path, f"{key} must be a string, got {data[key]!r}")
     surfaces = {}
     for i, s in enumerate(data.get("surfaces", [])):
-        where = f"{path}: surfaces[{i}]"
-        try:
-            params = {k: float(s["params"][k]) for k in "bcdef"}
-            ms = ModelSurface(str(s["id"]), str(s["contact"]), str(s["type"]), str(s["part"]), params,
-                              bool(s.get("identified", True)), s.get("rmse"), list(s.get("states", [])),
-                              int(s.get("n_points", 0)), s.get("position_se"))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{where}: missing or bad field ({exc})") from None
-        if not all(np.isfinite(list(params.values()))):
-            raise InputError(f"{where}: non-finite parameter")
-        if abs(math.hypot(params["e"], params["f"]) - 1) > 1e-6:
-            raise InputError(f"{where}: normal (e, f) is not a unit vector")
-        if task is not None:
-            try:
-                parse_formation(ms.contact, task)
-            except InputError as exc:
-                raise InputError(f"{where}: {exc}") from None
+        ms = _surface(s, f"surfaces[{i}]", path, task)
         surfaces[ms.contact] = ms
     drift = None
     if data.get("drift") is not None:
@@ -124,12 +161,12 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
         from pbd.tomlconfig import typed_table
 
         if not isinstance(data["drift"], dict) or not isinstance(data["drift"].get("settings"), dict):
-            raise InputError(f"{path}: drift must be a table with a 'settings' table")
+            raise ModelFormatError(path, "drift must be a table with a 'settings' table")
         try:
-            drift = typed_table(DriftSettings, data["drift"]["settings"], f"{path}: drift.settings")
+            drift = typed_table(DriftSettings, data["drift"]["settings"], "drift.settings")
         except ConfigError as exc:
-            raise InputError(str(exc)) from None
+            raise ModelFormatError(path, str(exc)) from None
         except ValueError as exc:
-            raise InputError(f"{path}: drift.settings: {exc}") from None
+            raise ModelFormatError(path, f"drift.settings: {exc}") from None
     return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
                        str(data.get("segmentation", "refined")), drift)

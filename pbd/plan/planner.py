@@ -501,13 +501,10 @@ def read_plan(path: str | Path) -> dict:
     (n, 4) array. A bad file raises PlanFormatError naming the file and what is wrong."""
     from pbd.errors import PlanFormatError
 
+    from pbd.io.jsonio import read_json
+
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise PlanFormatError(path, "plan file not found (no such file)") from None
-    except json.JSONDecodeError as exc:
-        raise PlanFormatError(path, f"not valid JSON ({exc.msg})", exc.lineno) from None
+    data = read_json(path, lambda reason, line=None: PlanFormatError(path, reason, line), "plan file")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         found = data.get("format") if isinstance(data, dict) else None
         raise PlanFormatError(path, f"format is {found!r}, expected {FORMAT!r}")

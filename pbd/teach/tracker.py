@@ -17,27 +17,35 @@ The head compression is recovered from the geometry: the head origin seen in the
 ``origin - delta * axis`` (task-geometry.md), so ``delta`` is its offset along the axis, and its
 distance *across* the axis must be about zero. That distance is the unit check that catches an
 export whose angles are declared in the wrong unit (the head then appears beside the spindle);
-positions outside the task's C-space box catch millimetres read as metres. Each problem is one
+positions outside the task's C-space box catch millimetres read as metres, a sample rate outside
+what trackers produce (``pbd.io.demo.RATE_RANGE``, 20-2000 Hz) catches a wrong time unit (and names
+the one the times look like), and support wrenches beyond ``pbd.io.demo.FORCE_LIMIT`` /
+``MOMENT_LIMIT`` are refused as a demonstration file's would be. Each problem is one
 DemoFormatError naming the file, the line, the column and why.
+
+The export and the mapping TOML are read as UTF-8 with or without a byte-order mark (spreadsheet
+programs write one); column names in messages are quoted with repr, so that an invisible
+character shows as its escape.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pbd.errors import ConfigError, DemoFormatError
-from pbd.io.demo import Demonstration
+from pbd.io.demo import TIME_UNITS, Demonstration, rate_problem, wrench_problem
 from pbd.task.geometry import TaskGeometry, rotation
-from pbd.tomlconfig import load_toml, typed_table
+from pbd.tomlconfig import typed_table
 
 LENGTH = {"m": 1.0, "mm": 1e-3}
 ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
-TIME = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+TIME = TIME_UNITS
 TORQUE = {"N m": 1.0, "N mm": 1e-3}
 
 
@@ -71,11 +79,31 @@ class TrackerMapping:
 
 def load_mapping(path: str | Path | None, **overrides) -> TrackerMapping:
     """The mapping from a TOML file's [tracker] table (defaults without a file), then overrides."""
-    data = load_toml(path, "tracker mapping").get("tracker", {}) if path else {}
+    data = _read_toml(Path(path)).get("tracker", {}) if path else {}
     data.update({k: v for k, v in overrides.items() if v is not None})
     m = typed_table(TrackerMapping, data, f"{path or 'tracker mapping'}: [tracker]")
     m.check(str(path or "tracker mapping"))
     return m
+
+
+def _text(path: Path, what: str, error):
+    """The file's text: UTF-8 with or without a byte-order mark; error(reason) if missing or not UTF-8."""
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise error(f"{what} not found (no such file)") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{what} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def _read_toml(path: Path) -> dict:
+    def error(reason):
+        return ConfigError(f"{path}: {reason}")
+
+    try:
+        return tomllib.loads(_text(path, "tracker mapping", error))
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"not valid TOML ({exc})") from None
 
 
 def _number(path, line, col, cell) -> float:
@@ -92,11 +120,11 @@ def read_tracker_export(path: str | Path, task: TaskGeometry, mapping: TrackerMa
                         rate_hz: float | None = None) -> Demonstration:
     """A demonstration from a tracker export (see the module docstring), in SI units."""
     path = Path(path)
+    text = _text(path, "tracker export", lambda reason: DemoFormatError(path, reason))
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DemoFormatError(path, "tracker export not found (no such file)") from None
-    rows = list(csv.reader(text.splitlines()))
+        rows = list(csv.reader(text.splitlines(), strict=True))
+    except csv.Error as exc:
+        raise DemoFormatError(path, f"malformed CSV: {exc}") from None
     if not rows:
         raise DemoFormatError(path, "empty file: no header", 1)
     header = [h.strip() for h in rows[0]]
@@ -105,13 +133,14 @@ def read_tracker_export(path: str | Path, task: TaskGeometry, mapping: TrackerMa
               "head_y": m.head_y, "head_z": m.head_z}
     for key, col in needed.items():
         if col not in header:
-            raise DemoFormatError(path, f"no column '{col}' (the mapping's {key}); header has {', '.join(header)}", 1)
+            raise DemoFormatError(path, f"no column {col!r} (the mapping's {key}); header has "
+                                        f"{', '.join(map(repr, header))}", 1)
     wrench_cols = [h for h in header if h.startswith(("f_", "m_"))]
     supports = set(task.support_names)
     for h in wrench_cols:
         parts = h.split("_")
         if len(parts) != 3 or parts[1] not in supports or parts[2] not in ("y", "z", "x"):
-            raise DemoFormatError(path, f"column '{h}' is not f_<support>_y|z or m_<support>_x for this task", 1)
+            raise DemoFormatError(path, f"column {h!r} is not f_<support>_y|z or m_<support>_x for this task", 1)
     idx = {h: i for i, h in enumerate(header)}
     L, A, T = LENGTH[m.length_unit], ANGLE[m.angle_unit], TIME[m.time_unit]
     data = {k: [] for k in needed}
@@ -129,8 +158,8 @@ def read_tracker_export(path: str | Path, task: TaskGeometry, mapping: TrackerMa
             wrench[h].append(_number(path, n, h, row[idx[h]]) * scale)
         if labels is not None:
             labels.append(row[idx[m.label]].strip())
-    if not data["time"]:
-        raise DemoFormatError(path, "no samples", 2)
+    if len(data["time"]) < 2:
+        raise DemoFormatError(path, "fewer than two samples: a demonstration needs a motion", 2)
     t = np.array(data["time"]) * T
     body = np.column_stack([data["body_y"], data["body_z"]]) * L
     theta = np.array(data["body_theta"]) * A
@@ -140,6 +169,14 @@ def read_tracker_export(path: str | Path, task: TaskGeometry, mapping: TrackerMa
     if np.any(dt <= 0):
         k = int(np.flatnonzero(dt <= 0)[0]) + 1
         raise DemoFormatError(path, f"time does not increase ({t[k]:.6g} s after {t[k - 1]:.6g} s)", line(k), m.time)
+    rate = rate_hz or float(1.0 / np.median(dt))
+    why = rate_problem(rate, m.time_unit)
+    if why:
+        raise DemoFormatError(path, f"sample rate {why}", 2, m.time)
+    for h, values in wrench.items():
+        problem = wrench_problem(h, np.asarray(values))
+        if problem:
+            raise DemoFormatError(path, problem[1], line(problem[0]), h)
     # C-space box: millimetres read as metres land far outside it.
     for col, values, (lo, hi) in ((m.body_y, body[:, 0], task.limits[0]), (m.body_z, body[:, 1], task.limits[1])):
         bad = np.flatnonzero((values < lo) | (values > hi))
@@ -175,7 +212,6 @@ def read_tracker_export(path: str | Path, task: TaskGeometry, mapping: TrackerMa
                                     f"{1e3 * task.head.delta_max:g}] mm (declared length unit {m.length_unit}?)",
                               line(k), m.head_y)
     q = np.column_stack([body, theta, delta])
-    rate = rate_hz or (float(1.0 / np.median(dt)) if len(t) > 1 else 1.0)
     return Demonstration(name=name or path.stem, t=t - t[0], q=q, wrench={k: np.array(v) for k, v in wrench.items()},
                          label=labels, true_q=None, true_state=None, true_noise=None, rate_hz=float(rate),
                          source="tracker", meta={"task": task.name, "tracker_export": path.name})
