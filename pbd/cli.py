@@ -190,6 +190,7 @@ def cmd_validate(args) -> int:
 
 
 def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Path | None, drift: bool = False):
+    from pbd.io.atomic import write_text
     from pbd.learn.model import write_model
     from pbd.learn.pipeline import learn
     from pbd.learn.report import markdown, terminal_table
@@ -210,8 +211,7 @@ def fit_demos(task, demos, segmentation: str, joint: bool, out: Path, report: Pa
         log.warning("%d surfaces not identified (the report says why): %s", len(unidentified), ", ".join(unidentified))
     write_model(res, out)
     if report is not None:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(markdown(res))
+        write_text(report, markdown(res))
     return res, terminal_table(res)
 
 
@@ -246,6 +246,7 @@ def cmd_fit(args) -> int:
 
 def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None = None,
                   config: Path | None = None):
+    from pbd.io.atomic import write_text
     from pbd.learn.model import read_model
     from pbd.learn.pipeline import segment
     from pbd.plan.planner import denoise, settings_from_toml, write_plan
@@ -257,8 +258,7 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
     plan = denoise(task, model, demos, labels, settings)
     write_plan(plan, out)
     if report is not None:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text(markdown(task, plan, demos))
+        write_text(report, markdown(task, plan, demos))
     return plan
 
 
@@ -312,6 +312,7 @@ def _robot_config(path: str | None, rate: float | None = None, speed_factor: flo
 def retarget_plan(task, plan_path: Path, robot_cfg, out: Path, reduced_speed: bool = False,
                   report: Path | None = None):
     """Plan file -> trajectory files (written only if every waypoint passed); returns the result."""
+    from pbd.io.atomic import write_text
     from pbd.io.trajectory import JointTrajectory, write_trajectory
     from pbd.plan.planner import read_plan
     from robot.kinematics import RobotModel
@@ -333,8 +334,7 @@ def retarget_plan(task, plan_path: Path, robot_cfg, out: Path, reduced_speed: bo
     traj = JointTrajectory(res.joints, cfg.timing.rate_hz, res.timed.t, res.timed.positions, res.timed.velocities, meta)
     write_trajectory(traj, out)
     if report is not None:
-        report.parent.mkdir(parents=True, exist_ok=True)
-        report.write_text("# Retargeting report\n\n" + f"plan `{plan_path}`, robot `{cfg.source}`\n\n"
+        write_text(report, "# Retargeting report\n\n" + f"plan `{plan_path}`, robot `{cfg.source}`\n\n"
                           + "\n".join(f"- {line}" for line in res.report.lines()) + "\n")
     return res
 
@@ -412,6 +412,8 @@ def cmd_execute(args) -> int:
     _say(f"bus load: planned {100 * run.result.planned_load:.1f} % (worst case), measured "
          f"{100 * run.result.measured_load:.1f} %; at rest: {'yes' if s['at_rest'] else 'NOT CONFIRMED'}"
          + (f"; logs in {log_dir}/" if log_dir else ""))
+    if s["stop_reason"] == "interrupt":
+        raise Interrupted(f"interrupted: the arm was brought to a controlled stop after {s['cycles']} cycles")
     return 0 if s["stop_reason"] == "completed" else 1
 
 
@@ -445,10 +447,14 @@ def cmd_drives(args) -> int:
 
 
 def cmd_teach(args) -> int:
-    from pbd.io.demo import read_demo, write_demo
+    """A recording never replaces another: a name already in --out gets the next free one
+    (pbd.io.demo.next_free_name). A session on the robot that Ctrl-C, a drive fault or a lost bus
+    ended keeps what it recorded, says so in one line and exits 130 (interrupt) or 1."""
+    from pbd.io.demo import read_demo, write_new_demo
 
     task = _task(args.task)
     out = Path(args.out)
+    ended = None
     if args.source == "tracker":
         from pbd.teach.tracker import load_mapping, read_tracker_export
 
@@ -458,12 +464,20 @@ def cmd_teach(args) -> int:
                                angle_unit=args.angle_unit)
         demo = read_tracker_export(args.export, task, mapping, name=args.name)
     else:
-        demo = _teach_from_robot(args, task)
-    csv_path, _ = write_demo(demo, out)
+        demo, ended = _teach_from_robot(args, task)
+    csv_path, _ = write_new_demo(demo, out)
+    if csv_path.stem != demo.name:
+        _say(f"{out} already holds a recording named {demo.name}: this one is {csv_path.stem}")
     again = read_demo(csv_path, task)  # what was written passes the reader (pbd validate)
     labelled = sum(bool(x) for x in (again.label or []))
     _say(f"recorded {len(again)} samples over {again.t[-1]:.2f} s ({again.rate_hz:.0f} Hz, source {again.source}), "
          f"{labelled} labelled -> {csv_path}")
+    if ended is not None:
+        from drivers.errors import DriverError
+        from pbd.teach.robot import INTERRUPTED
+
+        kept = f"the {len(again)} samples recorded over {again.t[-1]:.2f} s are kept in {csv_path}"
+        raise (Interrupted if ended == INTERRUPTED else DriverError)(f"{ended}: {kept}")
     return 0
 
 
@@ -499,13 +513,14 @@ def _teach_from_robot(args, task):
                 annot = Annotator(lines if lines is not None else _sys.stdin)
                 if follower is not None:
                     follower.start(drives)
+                _say(f"teaching: recording at {args.rate:g} Hz (Ctrl-C ends it and keeps what was recorded)")
                 rec = record(arm, robot, task, rate_hz=args.rate, annotator=annot, duration=args.duration,
                              name=args.name or (Path(args.follow).stem + "_taught" if args.follow else "taught"))
         finally:
             bus.shutdown()
     if rec.out_of_plane > 0.005:
         _say(f"warning: the spindle left the task plane by {1e3 * rec.out_of_plane:.1f} mm")
-    return rec.demo
+    return rec.demo, rec.ended
 
 
 # --- preview --------------------------------------------------------------------------------------
@@ -517,6 +532,7 @@ def preview_trajectory(task, traj_path: Path, html: Path | None, plan_path: Path
     Returns (visualizer, frames)."""
     import meshcat
 
+    from pbd.io.atomic import write_text
     from pbd.io.trajectory import read_trajectory
     from pbd.plan.planner import read_plan
     from robot.config import load_default_robot, load_robot_config
@@ -545,8 +561,7 @@ def preview_trajectory(task, traj_path: Path, html: Path | None, plan_path: Path
         vis = meshcat.Visualizer()
     frames = build_scene(vis, robot, task, traj.positions, traj.rate_hz, paths)
     if html is not None:
-        html.parent.mkdir(parents=True, exist_ok=True)
-        html.write_text(vis.static_html())
+        write_text(html, vis.static_html())
     return vis, frames
 
 
@@ -754,7 +769,8 @@ def build_parser() -> argparse.ArgumentParser:
                         epilog=EXAMPLES["teach"], formatter_class=fmt)
     te.add_argument("--from", dest="source", choices=["tracker", "robot"], required=True)
     te.add_argument("export", nargs="?", help="the tracker's CSV export (--from tracker)")
-    te.add_argument("--out", required=True, help="directory for NAME.csv + NAME.json")
+    te.add_argument("--out", required=True, help="directory for NAME.csv + NAME.json (a recording already "
+                                                 "there is never replaced: the new one gets the next free name)")
     te.add_argument("--name", help="demonstration name (default: the export's stem, or 'taught')")
     te.add_argument("--task", help="task TOML (default: the embedded reference task)")
     te.add_argument("--mapping", help="tracker: TOML with a [tracker] table (column names, units)")
@@ -765,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
     te.add_argument("--robot", help="robot: robot TOML (default: the embedded panda.toml)")
     te.add_argument("--bus", help="robot: python-can interface (default from the drives config)")
     te.add_argument("--channel", help="robot: bus channel")
-    te.add_argument("--rate", type=float, default=200.0, help="robot: joints read at this rate [Hz] (>= 100)")
+    te.add_argument("--rate", type=float, default=200.0, help="robot: joints read at this rate [Hz] (100-2000)")
     te.add_argument("--duration", type=float, help="robot: stop after this many seconds")
     te.add_argument("--follow", help="robot, virtual bus: move the virtual drives along this demonstration "
                                      "(and type its labels), a dry run of teaching")
@@ -794,8 +810,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Interrupted(PbdError):
+    """The user interrupted a command (Ctrl-C, SIGTERM) after it kept what it could: exit code 130
+    (128 + SIGINT), as for an interrupt anywhere else."""
+
+    exit_code = 130
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run a command: its exit code; a PbdError is one line on stderr and its exit_code, an
+    interrupt (Ctrl-C) anywhere one line and 130."""
+    try:
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:
+        print("pbd: interrupted (Ctrl-C)", file=sys.stderr)
+        return Interrupted.exit_code
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
@@ -805,8 +834,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pbd {args.command}: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print("pbd: interrupted", file=sys.stderr)
-        return 130
+        print(f"pbd {args.command}: interrupted (Ctrl-C)", file=sys.stderr)
+        return Interrupted.exit_code
     except Exception as exc:  # an unexpected failure: one line, not a traceback
         if args.debug:
             raise

@@ -3,7 +3,6 @@ robot over the virtual bus, compared with the demonstration the virtual arm was 
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
@@ -12,27 +11,9 @@ import pytest
 
 from pbd.cli import default_demos_dir, main
 from pbd.io.demo import read_demo
-from pbd.task.geometry import rotation
+from tracker_export import write_export
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _export(demo, task, path: Path, length=1e3, angle=180 / math.pi, time_scale=1e3, with_force=True):
-    q = demo.q
-    R = rotation(q[:, 2])
-    head = q[:, :2] + R @ task.head.origin - q[:, 3:4] * (R @ task.head.axis)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        cols = ["time", "body_y", "body_z", "body_theta", "head_y", "head_z", "label"]
-        if with_force:
-            cols.append("f_bottom_z")
-        w.writerow(cols)
-        for k in range(len(demo)):
-            row = [demo.t[k] * time_scale, q[k, 0] * length, q[k, 1] * length, q[k, 2] * angle,
-                   head[k, 0] * length, head[k, 1] * length, demo.label[k]]
-            if with_force:
-                row.append(demo.wrench["f_bottom_z"][k])
-            w.writerow(row)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +22,7 @@ def demo1(task):
 
 
 def test_tracker_export_in_mm_deg_ms(tmp_path, task, demo1):
-    _export(demo1, task, tmp_path / "export.csv")
+    write_export(demo1, task, tmp_path / "export.csv")
     assert main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit", "mm",
                  "--angle-unit", "deg", "--out", str(tmp_path / "demos"), "--name", "tracked"]) == 0
     got = read_demo(tmp_path / "demos" / "tracked.csv", task)
@@ -58,7 +39,7 @@ def test_tracker_export_in_mm_deg_ms(tmp_path, task, demo1):
     (["--length-unit", "mm", "--angle-unit", "rad"], r"column 'body_theta': .* outside .*angle unit rad"),
 ])
 def test_tracker_units_declared_wrongly(tmp_path, task, demo1, capsys, declared, match):
-    _export(demo1, task, tmp_path / "export.csv")
+    write_export(demo1, task, tmp_path / "export.csv")
     rc = main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", *declared,
                "--out", str(tmp_path / "demos")])
     err = capsys.readouterr().err.strip().splitlines()
@@ -71,7 +52,7 @@ def test_tracker_units_declared_wrongly(tmp_path, task, demo1, capsys, declared,
 
 def test_tracker_radians_declared_as_degrees(tmp_path, task, demo1, capsys):
     """Small angles read as degrees stay inside the box; the head then lies beside the spindle."""
-    _export(demo1, task, tmp_path / "export.csv", angle=1.0)
+    write_export(demo1, task, tmp_path / "export.csv", angle=1.0)
     rc = main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit", "mm",
                "--angle-unit", "deg", "--out", str(tmp_path / "demos")])
     err = capsys.readouterr().err.strip().splitlines()
@@ -80,7 +61,7 @@ def test_tracker_radians_declared_as_degrees(tmp_path, task, demo1, capsys):
 
 
 def test_tracker_mapping_file_renames_columns(tmp_path, task, demo1):
-    _export(demo1, task, tmp_path / "export.csv", with_force=False)
+    write_export(demo1, task, tmp_path / "export.csv", with_force=False)
     text = (tmp_path / "export.csv").read_text().replace("body_theta", "rz", 1)
     (tmp_path / "export.csv").write_text(text)
     (tmp_path / "map.toml").write_text('[tracker]\nbody_theta = "rz"\ntime_unit = "ms"\nlength_unit = "mm"\n'

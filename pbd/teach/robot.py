@@ -7,6 +7,11 @@ operator marks contact-state changes by typing the new formation's label and Ent
 line keeps the previous label, ``q`` ends the recording). The result is a demonstration
 (pbd-demo/1, source "robot").
 
+A session that ends otherwise keeps what it recorded up to then: Ctrl-C (KeyboardInterrupt), a
+drive fault, a bus that fails (a send raises) or falls silent (no sample in ``LOST_AFTER``
+seconds) end the recording, and ``Recording.ended`` says why; the samples before are a valid
+demonstration like any other.
+
 For dry runs on virtual drives, ``Follower`` plays the part of the person: it moves the virtual
 joints along a demonstration's C-space path (through IK) and types its labels on time.
 """
@@ -19,10 +24,12 @@ import threading
 import time
 from dataclasses import dataclass
 
+import can
 import numpy as np
 
+from drivers.errors import DriverError
 from pbd.errors import InputError
-from pbd.io.demo import Demonstration
+from pbd.io.demo import RATE_RANGE, Demonstration
 
 log = logging.getLogger(__name__)
 
@@ -57,18 +64,32 @@ class Annotator:
         return label
 
 
+#: Teaching reads the drives at rates from this [Hz] up to RATE_RANGE's top.
+MIN_RATE_HZ = 100.0
+#: A bus on which no sample was complete for this long [s] counts as lost.
+LOST_AFTER = 0.5
+#: Recording.ended after Ctrl-C.
+INTERRUPTED = "interrupted (Ctrl-C)"
+
+
 @dataclass
 class Recording:
+    """demo: what was recorded; out_of_plane: the largest distance of the spindle from the task
+    plane [m]; ended: why the session ended before its end ('q', the end of the annotations or
+    the duration) -- "interrupted (Ctrl-C)", a drive fault or a lost bus -- or None."""
+
     demo: Demonstration
-    out_of_plane: float  # the largest distance of the spindle from the task plane [m]
+    out_of_plane: float
+    ended: str | None = None
 
 
 def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None = None,
            duration: float | None = None, name: str = "taught", max_out_of_plane: float = 0.005) -> Recording:
     """Record a demonstration from a connected ArmDriver whose joints are `robot`'s trajectory
-    joints (same names). Stops after `duration` [s] or when the annotator finishes."""
-    if rate_hz < 100.0:
-        raise InputError(f"teaching needs at least 100 Hz, got {rate_hz:g}")
+    joints (same names). Stops after `duration` [s] or when the annotator finishes; Ctrl-C, a
+    drive fault or a lost bus stop it too, keeping what was recorded (``Recording.ended``)."""
+    if not MIN_RATE_HZ <= rate_hz <= RATE_RANGE[1]:
+        raise InputError(f"teaching reads the drives at {MIN_RATE_HZ:g}-{RATE_RANGE[1]:g} Hz, got {rate_hz:g}")
     idx = [arm.joints.index(j) for j in robot.joints]
     period = 1.0 / rate_hz
     from drivers.streaming import answers_after
@@ -79,28 +100,50 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     ts, Q, labels = [], [], []
     k = skipped = 0
     sent = -np.inf  # when the previous request had gone out
-    while True:
-        deadline = t0 + k * period
-        while (left := deadline - time.monotonic()) > 0:
-            time.sleep(min(left, 0.0005))
-        now = time.monotonic()
-        arm.sample_compliant()
-        after = float(answers_after(now, sent, window))  # not an answer to the previous request
-        sent = time.monotonic()
-        st = _answers_to(arm, after, now + 0.8 * period)
-        if k > 2:
-            if st is None:
-                skipped += 1
-            else:
-                ts.append(now - t0)
-                Q.append(st.positions[idx])
-                labels.append(annotator.label_at(now) if annotator else "")
-        k += 1
-        if duration is not None and now - t0 >= duration:
-            break
-        if annotator is not None and annotator.finished.is_set():
-            break
+    last = t0  # when the last complete sample was taken
+    ended = None
+    try:
+        while True:
+            deadline = t0 + k * period
+            while (left := deadline - time.monotonic()) > 0:
+                time.sleep(min(left, 0.0005))
+            now = time.monotonic()
+            arm.sample_compliant()
+            after = float(answers_after(now, sent, window))  # not an answer to the previous request
+            sent = time.monotonic()
+            st = _answers_to(arm, after, now + 0.8 * period)
+            faults = (st or arm.read_state()).faults
+            if faults:
+                joint, code, text = faults[0]
+                ended = f"drive fault: {joint} 0x{code:04X} {text}"
+                break
+            if k > 2:
+                if st is None:
+                    skipped += 1
+                else:
+                    ts.append(now - t0)
+                    Q.append(st.positions[idx])
+                    labels.append(annotator.label_at(now) if annotator else "")
+                    last = now
+            if now - last > LOST_AFTER:
+                ended = f"bus lost: no complete sample for {now - last:.2f} s"
+                break
+            k += 1
+            if duration is not None and now - t0 >= duration:
+                break
+            if annotator is not None and annotator.finished.is_set():
+                break
+    except KeyboardInterrupt:
+        ended = INTERRUPTED
+    except (can.CanError, DriverError) as exc:
+        ended = f"bus lost: {exc}"
+    if ended is not None:
+        log.debug("teaching ended early after %.2f s (%d samples): %s", time.monotonic() - t0, len(ts), ended)
     if len(ts) < 2:
+        if ended == INTERRUPTED:
+            raise KeyboardInterrupt
+        if ended is not None:
+            raise DriverError(f"teaching ended by {ended} before anything was recorded")
         raise InputError("nothing recorded")
     if skipped:
         log.warning("%d of %d samples left out: not every drive answered within 0.8 of a period",
@@ -113,7 +156,7 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     demo = Demonstration(name=name, t=t - t[0], q=q, wrench={}, label=labels if annotator else None, true_q=None,
                          true_state=None, true_noise=None, rate_hz=rate_hz, source="robot",
                          meta={"task": task.name, "robot": robot.config.model.name})
-    return Recording(demo, worst)
+    return Recording(demo, worst, ended)
 
 
 def _answers_to(arm, after: float, until: float):

@@ -1,0 +1,249 @@
+"""No data is lost, and bad input is one line: a recording never replaces another, a teaching
+session that is interrupted keeps what it recorded, a write that fails or is killed midway leaves
+the previous file, and each bad input gives exactly one line on stderr and exit code 2 (130 for
+an interrupt) with nothing written."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbd.cli import default_demos_dir, main
+from pbd.io.atomic import replacing, write_text
+from pbd.io.demo import read_demo, write_demo
+from tracker_export import write_export
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def demo1(task):
+    return read_demo(default_demos_dir() / "demo1.csv", task)
+
+
+def _files(directory: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())} if directory.exists() else {}
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+# --- a recording never replaces another ----------------------------------------------------
+
+
+def test_teaching_twice_into_one_directory_keeps_both_recordings(tmp_path, task, demo1):
+    write_export(demo1, task, tmp_path / "export.csv")
+    argv = ["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit", "mm",
+            "--angle-unit", "deg", "--out", str(tmp_path / "demos"), "--name", "demo1"]
+    assert main(argv) == 0
+    first = _files(tmp_path / "demos")
+    assert main(argv) == 0
+    after = _files(tmp_path / "demos")
+    assert {k: after[k] for k in first} == first  # the first recording is untouched
+    assert sorted(after) == ["demo1.csv", "demo1.json", "demo2.csv", "demo2.json"]
+    assert main(["validate", str(tmp_path / "demos")]) == 0
+
+
+# --- an interrupted teaching session keeps what it recorded ---------------------------------
+
+
+@pytest.mark.slow
+def test_a_teaching_session_interrupted_after_2_s_leaves_a_demonstration_that_pbd_validate_accepts(tmp_path, task):
+    out = tmp_path / "taught"
+    proc = subprocess.Popen([sys.executable, "-u", "-m", "pbd.cli", "teach", "--from", "robot", "--follow",
+                             str(default_demos_dir() / "demo1.csv"), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        for line in proc.stdout:
+            if line.startswith("teaching: recording"):
+                break
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lines = [line for line in err.strip().splitlines() if not line.startswith("WARNING ")]  # e.g. samples left out
+    assert proc.returncode == 130 and len(lines) == 1, err
+    assert "interrupted (Ctrl-C)" in lines[0] and "are kept in" in lines[0]
+    assert main(["validate", str(out)]) == 0
+    got = read_demo(out / "demo1_taught.csv", task)
+    assert 1.0 < got.t[-1] < 3.0 and got.source == "robot"
+
+
+# --- a write that fails or is killed midway leaves the previous file ------------------------
+
+
+_SLOW_WRITER = """
+import sys
+import numpy as np
+from pbd.io.demo import Demonstration, write_demo
+n = 400_000
+t = np.arange(n) / 120.0
+q = np.tile([0.45, 0.30, 0.1, 0.01], (n, 1))
+wrench = {f"f_bottom_{a}": np.full(n, 1.5) for a in "yz"}
+demo = Demonstration(name="demo1", t=t, q=q, wrench=wrench, label=None, true_q=None, true_state=None,
+                     true_noise=None, rate_hz=120.0, source="tracker", extra_columns={"x": np.random.rand(n)})
+print("writing", flush=True)
+write_demo(demo, sys.argv[1])
+"""
+
+
+def test_a_write_killed_midway_leaves_the_previous_file_intact(tmp_path, task, demo1):
+    write_demo(demo1, tmp_path)
+    before = _files(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True,
+                            cwd=ROOT)
+    try:
+        assert proc.stdout.readline().strip() == "writing"
+        deadline = time.monotonic() + 60
+        # Kill it once the new content has started to land (a temporary, or the file itself).
+        while time.monotonic() < deadline and proc.poll() is None:
+            sizes = {p.name: p.stat().st_size for p in tmp_path.iterdir()}
+            if set(sizes) != set(before) or any(sizes[k] != len(v) for k, v in before.items() if k in sizes):
+                break
+            time.sleep(0.002)
+        assert proc.poll() is None, "the writer finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    after = {k: v for k, v in _files(tmp_path).items() if not k.startswith(".")}
+    assert after == before
+    assert len(read_demo(tmp_path / "demo1.csv", task)) == len(demo1)
+
+
+def test_a_writer_raising_midway_leaves_the_previous_pair_intact(tmp_path, task, demo1, monkeypatch):
+    write_demo(demo1, tmp_path)
+    before = _files(tmp_path)
+
+    def broken_dump(*args, **kwargs):  # the CSV is written by now; the sidecar fails
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("pbd.io.demo.json.dump", broken_dump)
+    shorter = read_demo(tmp_path / "demo1.csv", task)
+    shorter.t, shorter.q = shorter.t[:100], shorter.q[:100]
+    shorter.wrench = {k: v[:100] for k, v in shorter.wrench.items()}
+    shorter.label, shorter.true_q = shorter.label[:100], shorter.true_q[:100]
+    shorter.true_state, shorter.true_noise = shorter.true_state[:100], shorter.true_noise[:100]
+    with pytest.raises(OSError):
+        write_demo(shorter, tmp_path)
+    assert _files(tmp_path) == before  # no temporary left either
+    with pytest.raises(RuntimeError):
+        with replacing(tmp_path / "demo1.json") as (fh,):
+            fh.write("{")
+            raise RuntimeError("midway")
+    assert _files(tmp_path) == before
+
+
+def test_an_exclusive_write_never_replaces(tmp_path):
+    write_text(tmp_path / "a.txt", "first")
+    with pytest.raises(FileExistsError):
+        write_text(tmp_path / "a.txt", "second", exclusive=True)
+    assert _files(tmp_path) == {"a.txt": b"first"}
+
+
+# --- bad input: one line, exit code 2 (130 for an interrupt), nothing written ---------------
+
+
+def _demo_copy(tmp_path: Path, edit_row=None, edit_side=None) -> Path:
+    d = tmp_path / "demos"
+    d.mkdir()
+    rows = list(csv.reader((default_demos_dir() / "demo1.csv").open()))
+    if edit_row:
+        edit_row(rows)
+    with (d / "demo1.csv").open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\n").writerows(rows)
+    side = json.loads((default_demos_dir() / "demo1.json").read_text())
+    (d / "demo1.json").write_text(json.dumps({**side, **(edit_side or {})}))
+    return d
+
+
+def _huge_force(rows):
+    rows[5][rows[0].index("f_bottom_z")] = "1e308"
+
+
+@pytest.mark.parametrize("command", ["validate", "fit"])
+def test_a_force_of_1e308_is_one_line_and_exit_code_2(tmp_path, capsys, command):
+    demos = _demo_copy(tmp_path, edit_row=_huge_force)
+    argv = [command, str(demos)] + (["--out", str(tmp_path / "model.json")] if command == "fit" else [])
+    assert main(argv) == 2
+    line = _one_line(capsys)
+    assert "demo1.csv:6: column 'f_bottom_z'" in line and "1e+308 N is outside [-1000, 1000] N" in line
+    assert not (tmp_path / "model.json").exists() and not (tmp_path / "model.md").exists()
+
+
+def test_a_sample_rate_no_tracker_produces_is_one_line_and_exit_code_2(tmp_path, capsys):
+    demos = _demo_copy(tmp_path, edit_side={"rate_hz": 120000.0})
+    assert main(["validate", str(demos)]) == 2
+    assert "rate_hz = 120000 Hz is outside the rates trackers and drives produce" in _one_line(capsys)
+
+
+def test_times_in_seconds_declared_as_ms_are_one_line_and_exit_code_2(tmp_path, task, demo1, capsys):
+    write_export(demo1, task, tmp_path / "export.csv", time_scale=1.0)
+    rc = main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit", "mm",
+               "--angle-unit", "deg", "--out", str(tmp_path / "demos")])
+    line = _one_line(capsys)
+    assert rc == 2 and "declared ms; times look like seconds (120 Hz)" in line, line
+    assert not (tmp_path / "demos").exists()
+
+
+def test_a_tracker_export_with_a_byte_order_mark_is_read(tmp_path, task, demo1):
+    write_export(demo1, task, tmp_path / "export.csv")
+    text = (tmp_path / "export.csv").read_text()
+    (tmp_path / "bom.csv").write_text("\ufeff" + text, encoding="utf-8")
+    (tmp_path / "map.toml").write_text('\ufeff[tracker]\ntime_unit = "ms"\nlength_unit = "mm"\nangle_unit = "deg"\n',
+                                       encoding="utf-8")
+    assert main(["teach", "--from", "tracker", str(tmp_path / "bom.csv"), "--mapping", str(tmp_path / "map.toml"),
+                 "--out", str(tmp_path / "demos")]) == 0
+    assert np.allclose(read_demo(tmp_path / "demos" / "bom.csv", task).q, demo1.q, atol=1e-9)
+
+
+def test_an_invisible_character_in_a_column_name_is_shown(tmp_path, task, demo1, capsys):
+    write_export(demo1, task, tmp_path / "export.csv")
+    text = (tmp_path / "export.csv").read_text()
+    (tmp_path / "zw.csv").write_text("\u200b" + text, encoding="utf-8")
+    assert main(["teach", "--from", "tracker", str(tmp_path / "zw.csv"), "--out", str(tmp_path / "demos")]) == 2
+    assert "'\\u200btime'" in _one_line(capsys)
+    assert not (tmp_path / "demos").exists()
+
+
+def test_an_interrupt_before_any_work_is_one_line_and_exit_code_130(tmp_path, capsys, monkeypatch):
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("pbd.cli.validate_paths", interrupted)
+    assert main(["fit", str(default_demos_dir()), "--out", str(tmp_path / "model.json")]) == 130
+    assert _one_line(capsys) == "pbd fit: interrupted (Ctrl-C)"
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_an_interrupt_while_streaming_is_one_line_and_exit_code_130(tmp_path, capsys, monkeypatch,
+                                                                    default_trajectory_file):
+    from drivers.streaming import Streamer
+
+    run = Streamer.run
+
+    def run_then_interrupted(self, *args, **kwargs):
+        threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
+        return run(self, *args, **kwargs)
+
+    monkeypatch.setattr(Streamer, "run", run_then_interrupted)
+    assert main(["execute", str(default_trajectory_file), "--log", str(tmp_path / "log")]) == 130
+    line = _one_line(capsys)
+    assert line.startswith("pbd execute: interrupted: the arm was brought to a controlled stop"), line
