@@ -372,8 +372,11 @@ def time_parameterise(path: JointPath, limits: JointLimits, sdot_cap: np.ndarray
         lo_s, hi_s = law.knot_s[piece] - pad, law.knot_s[np.minimum(piece + 1, len(law.knot_s) - 1)] + pad
         for a_s, b_s, f in zip(lo_s, hi_s, factor[bad]):
             g = slice(np.searchsorted(s, a_s), np.searchsorted(s, b_s, side="right"))
-            scale[g] *= float(np.clip(0.98 * f, 0.85, 0.97))
-            room_scale[g] *= 1.0  # the piece's own acceleration bound too (tangential overshoot)
+            lower = float(np.clip(0.98 * f, 0.85, 0.97))
+            scale[g] *= lower
+            # the piece's own acceleration bound too (tangential overshoot): accelerations go with
+            # the square of the path speed, so a speed lowered by `lower` is room lowered by its square
+            room_scale[g] *= lower ** 2
         bad_s = ss[bad]
         if rounds >= max_rounds // 2:
             scale *= 0.95  # slow to converge locally: lower everywhere a little as well
