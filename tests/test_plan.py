@@ -182,7 +182,8 @@ def test_roadmap_shortens_a_detour(task):
     assert path is not None
     assert task.path_length(path) < 0.8 * task.path_length(q)
     assert np.abs(surf.phi(path)).max() < 1e-9  # on the C-surface
-    np.testing.assert_allclose(path[0], q[0]) and np.testing.assert_allclose(path[-1], q[-1])
+    np.testing.assert_allclose(path[0], q[0])
+    np.testing.assert_allclose(path[-1], q[-1])
 
 
 def test_denoise_default_demonstrations(tmp_path, task):
