@@ -121,36 +121,16 @@ def test_embedded_default_is_what_seed_0_makes_to_within_a_micrometre(task):
     assert agreement.samples == sum(len(d) for d in stored)
 
 
-def _perturbed_commands(monkeypatch, seed: int, relative: float) -> None:
-    """Every commanded configuration scaled by 1 + relative * N(0, 1): what another CPU's
-    rounding does to the strategies' arithmetic, made larger."""
-    import pbd.sim.simulator as simulator
-
-    plan_of = simulator.strategy_plan
-
-    def perturbed(index, feat, rng):
-        plan = plan_of(index, feat, rng)
-        sample = plan.sample
-
-        def noisy(rate_hz):
-            t, cmd, noise = sample(rate_hz)
-            return t, cmd * (1 + relative * np.random.default_rng(seed).standard_normal(cmd.shape)), noise
-
-        plan.sample = noisy
-        return plan
-
-    monkeypatch.setattr(simulator, "strategy_plan", perturbed)
-
-
 @pytest.mark.parametrize("seed", [1, 2])
-def test_round_off_in_the_command_changes_no_sample_beyond_a_micrometre(task, monkeypatch, seed):
+def test_round_off_in_the_command_changes_no_sample_beyond_a_micrometre(task, seed):
     """demo1 of seed 0 snaps a head corner past a cap corner (a corner-on-corner touch with two
     valid answers) and ends seated on four contacts (a statically indeterminate force split):
     commands perturbed by 1e-12 of their size, far more than a BLAS kernel's rounding, give the
     same samples, forces, labels and states."""
     reference = simulate_demo(task, 0, 0)
-    _perturbed_commands(monkeypatch, seed, 1e-12)
-    agreement = compare_sets([simulate_demo(task, 0, 0)], [reference])
+    probed = simulate_demo(task, 0, 0, SimulatorConfig(round_off_probe=1e-12, probe_seed=seed))
+    assert not np.array_equal(probed.true_q, reference.true_q)
+    agreement = compare_sets([probed], [reference])
     assert agreement.agrees, agreement.describe()
 
 

@@ -71,15 +71,15 @@ class Agreement:
     def agrees(self) -> bool:
         return not self.mismatch and self.off == 0
 
-    def describe(self) -> str:
-        """One line: what was compared and how closely."""
+    def describe(self, reference: str = "the embedded ones") -> str:
+        """One line: what was compared with ``reference`` and how closely."""
         tol = self.tolerance
         sizes = (f"largest difference {self.length.value:.1e} m, {self.angle.value:.1e} rad, "
                  f"{self.force.value:.1e} N, {self.moment.value:.1e} N*m")
         bounds = (f"tolerance {tol.length * 1e6:g} um, {tol.angle * 1e6:g} urad, {tol.force:g} N, "
                   f"{tol.moment:g} N*m")
         if self.agrees:
-            return (f"agree with the embedded ones over {self.samples} samples: {sizes}; labels and true states "
+            return (f"agree with {reference} over {self.samples} samples: {sizes}; labels and true states "
                     f"identical ({bounds})")
         where = "; ".join(self.mismatch[:3])
         if self.off:
@@ -88,7 +88,7 @@ class Agreement:
             w = max(ratios, key=lambda pair: pair[0].value / pair[1])[0]
             where = "; ".join(filter(None, [f"{self.off} of {self.samples} samples beyond the tolerance "
                                             f"(worst {w.demo} sample {w.sample})", where]))
-        return f"DIFFER from the embedded ones: {where}; {sizes} ({bounds})"
+        return f"DIFFER from {reference}: {where}; {sizes} ({bounds})"
 
 
 def _worst(diff: np.ndarray, name: str, current: Worst) -> Worst:

@@ -32,12 +32,17 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SimulatorConfig:
-    """rate_hz: output sample rate [Hz]; tremor: hand tremor amplitude (y, z [m], theta [rad])."""
+    """rate_hz: output sample rate [Hz]; tremor: hand tremor amplitude (y, z [m], theta [rad]);
+    round_off_probe: every command scaled by 1 + round_off_probe * N(0, 1) from a generator of its
+    own (``probe_seed``), to show that no result hinges on rounding (another CPU or BLAS kernel
+    changes the last bits; tools/eval_reproduction.py); 0 = none."""
 
     rate_hz: float = 120.0
     tremor: tuple[float, float, float] = (0.00015, 0.00015, 0.0015)
     grip: GripModel = field(default_factory=GripModel)
     sensors: SensorModel = field(default_factory=SensorModel)
+    round_off_probe: float = 0.0
+    probe_seed: int = 0
 
 
 def _tremor(n: int, rate_hz: float, amp, rng: np.random.Generator) -> np.ndarray:
@@ -67,6 +72,9 @@ def simulate_demo(task: TaskGeometry, index: int, seed: int, config: SimulatorCo
     release = t[-1] - plan.phases[-1].duration
     envelope = np.clip(t / 0.3, 0, 1) * np.clip((release - t) / 0.3, 0, 1)
     cmd = cmd + _tremor(len(t), cfg.rate_hz, cfg.tremor, rng) * envelope[:, None]
+    if cfg.round_off_probe:
+        probe = np.random.default_rng([cfg.probe_seed, seed, index])
+        cmd = cmd * (1 + cfg.round_off_probe * probe.standard_normal(cmd.shape))
     model = QuasiStaticContact(task, cfg.grip)
     n = len(t)
     q = np.empty((n, 4))
