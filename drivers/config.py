@@ -4,6 +4,14 @@ settings, and per joint the drive it maps to (``config/drives/*.toml``).
 Unit conventions: joint values in the robot's units (rad, or m for the gripper finger); a
 drive's own units are ``motor = direction * scale * joint + offset`` (encoder counts for CiA 402,
 motor radians for MIT-mode actuators).
+
+Loading checks types (pbd.tomlconfig.typed_table), then every value's range
+(check_drives_config): bit rates, rates, times, shares, node ids (CANopen 1..127, unique, the
+master's too), limits (finite, lower < upper, positive velocity, acceleration, jerk), direction
++-1, scale > 0, the family against the protocol registry (drivers.protocol), and what the family
+itself needs (FAMILY_CHECKS: CiA 402 millisecond fields and 32-bit counts, MIT packing ranges).
+A value outside its range is a ConfigValueError naming the file, the line and column, the key
+and why.
 """
 
 from __future__ import annotations
@@ -15,7 +23,7 @@ import numpy as np
 
 from drivers.bus import BusConfig
 from pbd.errors import ConfigError
-from pbd.tomlconfig import load_toml, typed_table
+from pbd.tomlconfig import RangeCheck, load_config, typed_table
 
 
 @dataclass(frozen=True)
@@ -128,45 +136,154 @@ class DrivesConfig:
         return np.array([getattr(j, key) for j in self.joints], dtype=float)
 
 
+# Ranges of the values (check_drives_config); each break is a ConfigValueError naming the file, the
+# table, the key and why. CANopen: node ids 1..127; times written to a drive's object dictionary
+# in whole milliseconds into 16 bits (heartbeats, following-error time) must lie in 1..65535 ms;
+# positions in encoder counts into 32 bits. Bit rates: ISO 11898 nominal at most 1 Mbit/s; the CAN
+# FD data phase from the nominal rate to 12 Mbit/s (what transceivers offer).
+MAX_NOMINAL_BITRATE = 1_000_000
+MAX_DATA_BITRATE = 12_000_000
+CANOPEN_IDS = range(1, 128)
+MS16 = (0.001, 65.535)  # [s]
+INT32 = 2 ** 31
+
+
+def _check_bus(cfg: DrivesConfig) -> None:
+    b, c = cfg.bus, RangeCheck(cfg.source, "bus")
+    c.require("interface", b.interface, bool(b.interface.strip()), "names no python-can interface")
+    c.require("bitrate", b.bitrate, 0 < b.bitrate <= MAX_NOMINAL_BITRATE,
+              f"the nominal bit rate must be in 1..{MAX_NOMINAL_BITRATE} bit/s")
+    if b.fd:
+        c.require("data_bitrate", b.data_bitrate, b.bitrate <= b.data_bitrate <= MAX_DATA_BITRATE,
+                  f"the CAN FD data bit rate must be in {b.bitrate}..{MAX_DATA_BITRATE} bit/s (from the nominal rate)")
+    c.share(b, "max_load")
+
+
+def _check_protocol(cfg: DrivesConfig) -> None:
+    from drivers.protocol import families  # drivers.protocol imports this module
+
+    p, c = cfg.protocol, RangeCheck(cfg.source, "protocol")
+    known = families()
+    c.require("family", p.family, p.family in known, f"no such drive family (known: {', '.join(known)})")
+    c.positive(p, "rate_hz", unit="Hz")
+    period = 1.0 / p.rate_hz
+    c.require("master_node_id", p.master_node_id, p.master_node_id in CANOPEN_IDS, "a CANopen node id is 1..127")
+    taken = {j.node_id: j.name for j in cfg.joints}
+    c.require("master_node_id", p.master_node_id, p.master_node_id not in taken,
+              f"is the node id of {taken.get(p.master_node_id)}")
+    c.positive(p, "heartbeat_period", "heartbeat_timeout", "command_timeout", "following_error_time", unit="s")
+    c.require("heartbeat_period", p.heartbeat_period, p.heartbeat_period >= period,
+              f"heartbeats more often than the cycles ({period:g} s at {p.rate_hz:g} Hz) load the bus beyond "
+              f"the planned bus load")
+    c.require("heartbeat_timeout", p.heartbeat_timeout, p.heartbeat_timeout > p.heartbeat_period,
+              f"must exceed heartbeat_period {p.heartbeat_period:g} s, else consumers fault between two heartbeats")
+    c.require("command_timeout", p.command_timeout, p.command_timeout >= 2 * period,
+              f"must be at least two cycles ({2 * period:g} s at {p.rate_hz:g} Hz), else drives stop between setpoints")
+    c.require("reply_window", p.reply_window, 0 < p.reply_window < 1, "a share of the cycle must be in (0, 1)")
+    c.at_least(p, 0.0, "kp", "kd", "contact_kp", "contact_kd", "stop_kd")
+    RangeCheck(cfg.source, "protocol.mit").positive(p.mit, "p_max", "v_max", "t_max", "kp_max", "kd_max")
+    FAMILY_CHECKS.get(p.family, lambda _: None)(cfg)
+
+
+def _check_stream(cfg: DrivesConfig) -> None:
+    s, c = cfg.stream, RangeCheck(cfg.source, "stream")
+    c.at_least(s, 1, "feedback_timeout_cycles", "deadline_miss_limit", "rest_cycles")
+    c.positive(s, "late_factor", "path_tolerance", "start_tolerance", "rest_velocity")
+    c.at_least(s, 0.0, "spin", "contact_distance")
+    c.share(s, "approach_speed")
+    period = 1.0 / cfg.protocol.rate_hz
+    c.require("spin", s.spin, s.spin < period, f"must be shorter than the cycle ({period:g} s)")
+    c.require("realtime_priority", s.realtime_priority, 0 <= s.realtime_priority <= 99,
+              "SCHED_FIFO priorities are 1..99 (0: normal scheduling)")
+
+
+def _check_joints(cfg: DrivesConfig) -> None:
+    if not cfg.joints:
+        raise ConfigError(f"{cfg.source}: no [[joints]]")
+    names, ids = {}, {}
+    for i, jd in enumerate(cfg.joints):
+        c = RangeCheck(cfg.source, "joints", i, jd.name if isinstance(jd.name, str) else "")
+        c.require("name", jd.name, isinstance(jd.name, str) and bool(jd.name.strip()), "a joint needs a name (a string)")
+        c.require("node_id", jd.node_id, isinstance(jd.node_id, int) and not isinstance(jd.node_id, bool),
+                  "must be an integer")
+        c.require("name", jd.name, jd.name not in names, f"names the joint of [[joints]] #{names.get(jd.name, 0) + 1} again")
+        c.require("node_id", jd.node_id, jd.node_id in CANOPEN_IDS, "a CANopen node id is 1..127")
+        c.require("node_id", jd.node_id, jd.node_id not in ids, f"is the node id of {ids.get(jd.node_id)} too")
+        names[jd.name], ids[jd.node_id] = i, jd.name
+        c.require("direction", jd.direction, jd.direction in (1, -1), "must be 1 or -1")
+        c.require("scale", jd.scale, jd.scale > 0, "must be > 0 motor units per joint unit (direction carries the sign)")
+        c.require("lower", jd.lower, np.isfinite(jd.lower), "every joint needs its position limits lower and upper")
+        c.require("upper", jd.upper, np.isfinite(jd.upper), "every joint needs its position limits lower and upper")
+        c.require("upper", jd.upper, jd.lower < jd.upper, f"must be above lower = {jd.lower:g}")
+        c.positive(jd, "velocity", "acceleration", "jerk", "following_error_window")
+
+
+def _check_cia402(cfg: DrivesConfig) -> None:
+    p, c = cfg.protocol, RangeCheck(cfg.source, "protocol")
+    for key in ("heartbeat_period", "heartbeat_timeout", "following_error_time"):
+        v = getattr(p, key)
+        c.require(key, v, MS16[0] - 5e-4 < v < MS16[1] + 5e-4,
+                  "CiA 402 drives take it in whole milliseconds, 1..65535 ms")
+    for i, jd in enumerate(cfg.joints):
+        j = RangeCheck(cfg.source, "joints", i, jd.name)
+        for key in ("lower", "upper"):
+            v = getattr(jd, key)
+            j.require(key, v, abs(jd.to_motor(v)) < INT32, "beyond a drive's 32-bit position in counts (scale, offset)")
+
+
+def _check_mit(cfg: DrivesConfig) -> None:
+    p, r = cfg.protocol, cfg.protocol.mit
+    c = RangeCheck(cfg.source, "protocol")
+    for key in ("kp", "contact_kp"):
+        c.require(key, getattr(p, key), getattr(p, key) <= r.kp_max, f"above the packing range's kp_max {r.kp_max:g}")
+    for key in ("kd", "contact_kd", "stop_kd"):
+        c.require(key, getattr(p, key), getattr(p, key) <= r.kd_max, f"above the packing range's kd_max {r.kd_max:g}")
+    for i, jd in enumerate(cfg.joints):
+        j = RangeCheck(cfg.source, "joints", i, jd.name)
+        for key in ("lower", "upper"):
+            v = getattr(jd, key)
+            j.require(key, v, abs(float(jd.to_motor(v))) <= r.p_max,
+                      f"is {float(jd.to_motor(v)):g} motor rad, beyond the packing range +-{r.p_max:g} ([protocol.mit] p_max)")
+        j.require("velocity", jd.velocity, jd.velocity * jd.scale <= r.v_max,
+                  f"is {jd.velocity * jd.scale:g} motor rad/s, beyond the packing range {r.v_max:g} ([protocol.mit] v_max)")
+
+
+# family name -> its own checks (the family itself is found in drivers.protocol's registry)
+FAMILY_CHECKS = {"cia402": _check_cia402, "mit": _check_mit}
+
+
+def check_drives_config(cfg: DrivesConfig) -> DrivesConfig:
+    """cfg, every value in its range; else ConfigValueError (ConfigError) naming table, key, value, why."""
+    _check_joints(cfg)
+    _check_bus(cfg)
+    _check_protocol(cfg)
+    _check_stream(cfg)
+    return cfg
+
+
 def drives_config_from_dict(data: dict, source: str = "<memory>") -> DrivesConfig:
     unknown = set(data) - {"bus", "protocol", "stream", "joints"}
     if unknown:
         raise ConfigError(f"{source}: unknown table(s) {', '.join(sorted(unknown))}")
     bus = typed_table(BusConfig, data.get("bus", {}), f"{source}: [bus]")
     proto = typed_table(ProtocolConfig, data.get("protocol", {}), f"{source}: [protocol]",
-                   {"mit": lambda v, w: typed_table(MITRanges, v, w)})
+                        {"mit": lambda v, w: typed_table(MITRanges, v, w)})
     stream = typed_table(StreamConfig, data.get("stream", {}), f"{source}: [stream]")
     joints = []
-    for i, j in enumerate(data.get("joints", [])):
+    table = data.get("joints", [])
+    if not isinstance(table, list):
+        raise ConfigError(f"{source}: joints must be an array of tables ([[joints]])")
+    for i, j in enumerate(table):
         where = f"{source}: [[joints]] #{i + 1}"
-        if "name" not in j or "node_id" not in j:
+        if not isinstance(j, dict) or "name" not in j or "node_id" not in j:
             raise ConfigError(f"{where}: needs name and node_id")
-        jd = typed_table(JointDrive, j, where)
-        if not isinstance(jd.name, str) or isinstance(jd.node_id, bool) or not isinstance(jd.node_id, int):
-            raise ConfigError(f"{where}: name must be a string and node_id an integer")
-        if jd.direction not in (1, -1) or not (jd.scale > 0 and np.isfinite(jd.scale)):
-            raise ConfigError(f"{where} ({jd.name}): direction must be 1 or -1 and scale > 0")
-        if not (1 <= jd.node_id <= 127):
-            raise ConfigError(f"{where} ({jd.name}): node_id {jd.node_id} outside 1..127")
-        if not (jd.lower < jd.upper) or min(jd.velocity, jd.acceleration, jd.jerk, jd.following_error_window) <= 0:
-            raise ConfigError(f"{where} ({jd.name}): limits must have lower < upper and positive rates")
-        joints.append(jd)
-    if not joints:
-        raise ConfigError(f"{source}: no [[joints]]")
-    ids = [j.node_id for j in joints]
-    if len(set(ids)) != len(ids) or proto.master_node_id in ids:
-        raise ConfigError(f"{source}: node ids must be unique (and differ from the master's {proto.master_node_id})")
-    if not (proto.rate_hz > 0 and 0 < bus.max_load <= 1):
-        raise ConfigError(f"{source}: protocol.rate_hz must be > 0 and bus.max_load in (0, 1]")
-    if not (0 < proto.reply_window < 1):
-        raise ConfigError(f"{source}: protocol.reply_window {proto.reply_window} must be a share of "
-                          f"the cycle, in (0, 1)")
-    return DrivesConfig(source, bus, proto, stream, tuple(joints))
+        joints.append(typed_table(JointDrive, j, where))
+    return check_drives_config(DrivesConfig(source, bus, proto, stream, tuple(joints)))
 
 
 def load_drives_config(path: str | Path) -> DrivesConfig:
     path = Path(path)
-    return drives_config_from_dict(load_toml(path, "drives config"), str(path))
+    return load_config(path, "drives config", lambda data: drives_config_from_dict(data, str(path)))
 
 
 def default_drives_path(family: str = "cia402") -> Path:

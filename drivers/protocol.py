@@ -1,5 +1,6 @@
 """The protocol layer: what every drive family offers the arm driver, and the registry that
-finds a family by name (``[protocol] family`` in a drives config).
+finds a family by name (``[protocol] family`` in a drives config; a name it does not have is
+an UnknownFamilyError, a ConfigError).
 
 A protocol object owns the drives of one bus. It speaks in motor units (see drivers.config);
 the arm driver above it converts joints, checks limits and refuses use before connect.
@@ -8,6 +9,7 @@ the arm driver above it converts joints, checks limits and refuses use before co
 from __future__ import annotations
 
 import importlib
+import json
 import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -17,6 +19,7 @@ import numpy as np
 
 from drivers.config import DrivesConfig
 from drivers.frame_clock import FrameClock
+from pbd.errors import ConfigError
 
 # family name -> "module:class"; imported only when a config asks for it.
 PROTOCOLS = {
@@ -29,21 +32,34 @@ DEVICES = {
 }
 
 
-def _load(table: dict, family: str):
-    try:
-        module, name = table[family].split(":")
-    except KeyError:
-        raise KeyError(f"no drive family {family!r} (known: {', '.join(sorted(table))})") from None
+class UnknownFamilyError(ConfigError):
+    """A drive family the registry does not have. family: the name asked for; known: the
+    registered names; what: "drive family" (PROTOCOLS) or "virtual drive family" (DEVICES)."""
+
+    def __init__(self, family: str, known: list[str], what: str = "drive family"):
+        self.family, self.known, self.what = family, list(known), what
+        super().__init__(f"no {what} {json.dumps(family)} (known: {', '.join(self.known)})")
+
+
+def _load(table: dict, family: str, what: str):
+    if family not in table:
+        raise UnknownFamilyError(family, sorted(table), what)
+    module, name = table[family].split(":")
     return getattr(importlib.import_module(module), name)
 
 
+def families() -> list[str]:
+    """The registered drive family names."""
+    return sorted(PROTOCOLS)
+
+
 def protocol_class(family: str) -> type[DriveProtocol]:
-    return _load(PROTOCOLS, family)
+    return _load(PROTOCOLS, family, "drive family")
 
 
 def device_factory(family: str):
     """attach(bus, config, motor_positions, rng) -> (virtual drives, close) of a family."""
-    return _load(DEVICES, family)
+    return _load(DEVICES, family, "virtual drive family")
 
 
 @dataclass

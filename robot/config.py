@@ -2,7 +2,9 @@
 
 One TOML file per robot under ``config/robots/`` (``panda.toml`` is the reference, and an
 embedded copy is the default). Every table is typed here; an unknown key or a value of the
-wrong shape is a ConfigError naming the file and the key, never ignored.
+wrong shape is a ConfigError naming the file and the key, never ignored; a value outside its
+range (check_robot_config: positive tolerances, rates and thicknesses, shares in (0, 1], finite
+lists, a nonzero gripper scale) a ConfigValueError naming the file, line, column, key and why.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pbd.errors import ConfigError
-from pbd.tomlconfig import load_toml, typed_table
+from pbd.tomlconfig import RangeCheck, load_config, typed_table
 
 
 @dataclass(frozen=True)
@@ -190,29 +192,69 @@ def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path 
         timing=typed_table(TimingConfig, data.get("timing", {}), f"{source}: [timing]"),
         base_dir=base_dir,
     )
-    lim, t = cfg.limits, cfg.timing
-    positive = {"limits.speed_factor": lim.speed_factor, "limits.contact_speed": lim.contact_speed,
-                "limits.contact_angular_speed": lim.contact_angular_speed, "limits.reduced_speed": lim.reduced_speed,
-                "timing.rate_hz": t.rate_hz, "timing.acceleration_margin": t.acceleration_margin,
-                "timing.knot_interval": t.knot_interval, "ik.waypoint_spacing": cfg.ik.waypoint_spacing,
-                "collision.support_thickness": cfg.collision.support_thickness,
-                "collision.spindle_thickness": cfg.collision.spindle_thickness}
-    for key, value in positive.items():
-        if not value > 0:
-            raise ConfigError(f"{source}: {key} must be > 0, got {value}")
-    if lim.speed_factor > 1 or t.acceleration_margin > 1:
-        raise ConfigError(f"{source}: limits.speed_factor and timing.acceleration_margin must be <= 1")
+    return check_robot_config(cfg)
+
+
+def _numbers(c: RangeCheck, key: str, values: tuple, low: float | None, reason: str) -> None:
+    """Every entry of a list a finite number (above `low` where given)."""
+    ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and (low is None or v > low)
+             for v in values)
+    c.require(key, list(values), ok, reason)
+
+
+def _names(c: RangeCheck, obj, *keys: str) -> None:
+    for key in keys:
+        values = getattr(obj, key)
+        c.require(key, list(values), all(isinstance(v, str) and v for v in values), "must list names (strings)")
+
+
+def check_robot_config(cfg: RobotConfig) -> RobotConfig:
+    """cfg, every value in its range; else ConfigValueError (ConfigError) naming table, key, value, why."""
+    src = cfg.source
+    m = RangeCheck(src, "robot")
+    m.require("name", cfg.model.name, bool(cfg.model.name.strip()), "the robot needs a name (written into trajectories)")
+    m.require("tcp_frame", cfg.model.tcp_frame, bool(cfg.model.tcp_frame.strip()), "names no frame")
+    m.require("example_robot_data", cfg.model.example_robot_data, bool(cfg.model.urdf or cfg.model.example_robot_data),
+              "with no urdf, an example-robot-data model is needed")
+    _names(m, cfg.model, "package_dirs", "arm_joints")
+    g = RangeCheck(src, "gripper")
+    g.require("joint", cfg.gripper.joint, bool(cfg.gripper.joint.strip()), "names no joint")
+    _names(g, cfg.gripper, "mimic")
+    g.require("scale", cfg.gripper.scale, cfg.gripper.scale != 0, "must be nonzero (the gripper would not follow delta)")
+    lim = RangeCheck(src, "limits")
+    lim.share(cfg.limits, "speed_factor")
+    lim.positive(cfg.limits, "contact_speed", "reduced_speed", unit="m/s")
+    lim.positive(cfg.limits, "contact_angular_speed", unit="rad/s")
+    lim.at_least(cfg.limits, 0.0, "joint_margin", "gripper_margin", "contact_distance")
     for key in ("acceleration", "jerk"):
-        values = np.asarray(getattr(lim, key), dtype=float)
-        if values.size == 0 or not np.all(np.isfinite(values)) or np.any(values <= 0):
-            raise ConfigError(f"{source}: limits.{key} must list a positive limit per joint (arm joints, then gripper)")
+        values = getattr(cfg.limits, key)
+        lim.require(key, list(values), len(values) > 0, "must list a positive limit per joint (arm joints, then gripper)")
+        _numbers(lim, key, values, 0.0, "must list a positive limit per joint (arm joints, then gripper)")
+    ik = RangeCheck(src, "ik")
+    _numbers(ik, "posture", cfg.ik.posture, None, "must list a finite angle [rad] per arm joint")
+    ik.positive(cfg.ik, "position_tolerance", "waypoint_spacing", "path_tolerance", unit="m")
+    ik.positive(cfg.ik, "angle_tolerance", "max_joint_step", unit="rad")
+    ik.at_least(cfg.ik, 1, "max_iterations")
+    ik.at_least(cfg.ik, 0, "restarts")
+    ik.at_least(cfg.ik, 0.0, "damping", "posture_gain", "min_manipulability")
+    col = RangeCheck(src, "collision")
+    col.positive(cfg.collision, "support_thickness", "spindle_thickness", unit="m")
+    col.at_least(cfg.collision, 0.0, "margin", "self_margin")
+    col.at_least(cfg.collision, 1, "check_stride")
+    _names(col, cfg.collision, "grasp_links")
+    t = RangeCheck(src, "timing")
+    t.positive(cfg.timing, "rate_hz", unit="Hz")
+    t.positive(cfg.timing, "knot_interval", unit="s")
+    t.share(cfg.timing, "acceleration_margin")
+    t.require("knot_interval", cfg.timing.knot_interval, cfg.timing.knot_interval * cfg.timing.rate_hz >= 1,
+              f"a Ruckig piece shorter than a control cycle ({1 / cfg.timing.rate_hz:g} s)")
     return cfg
 
 
 def load_robot_config(path: str | Path) -> RobotConfig:
     """Read a robot TOML file (see config/robots/panda.toml)."""
     path = Path(path)
-    return robot_config_from_dict(load_toml(path, "robot config"), str(path), path.resolve().parent)
+    return load_config(path, "robot config", lambda data: robot_config_from_dict(data, str(path), path.resolve().parent))
 
 
 def default_robot_path() -> Path:
