@@ -124,7 +124,7 @@ def test_sidecar_sample_count_checked(demo_copy):
 def test_run_on_the_embedded_default(tmp_path):
     res = pbd("run", "--out", str(tmp_path / "work"))
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "identical to the embedded ones" in res.stdout
+    assert "agree with the embedded ones over 6253 samples" in res.stdout and "DIFFER" not in res.stdout
     assert len(list((tmp_path / "work" / "demos").glob("*.csv"))) == 6
     work = tmp_path / "work"
     last = res.stdout.strip().splitlines()[-2:]
