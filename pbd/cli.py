@@ -68,6 +68,14 @@ def _simulate_one(args):
     return simulate_demo(task, index, seed, config)
 
 
+def _leave_interrupts_to_the_parent() -> None:
+    """A worker ignores Ctrl-C: the terminal sends it to the whole process group, and the parent
+    alone reports it (one line, exit code 130) and ends the pool."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def simulate_set(task_path: str | None, demos: int, seed: int, config, jobs: int, progress=_progress):
     """Simulate demonstrations 0..demos-1, in parallel processes when jobs > 1."""
     work = [(task_path, i, seed, config) for i in range(demos)]
@@ -78,7 +86,7 @@ def simulate_set(task_path: str | None, demos: int, seed: int, config, jobs: int
             progress(i, demos, f"{d.name} ({d.meta['strategy']}): {len(d.t)} samples")
             out.append(d)
         return out
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_leave_interrupts_to_the_parent) as pool:
         for i, d in enumerate(pool.map(_simulate_one, work), 1):
             progress(i, demos, f"{d.name} ({d.meta['strategy']}): {len(d.t)} samples")
             out.append(d)
@@ -102,9 +110,12 @@ def _sim_config(args):
 
     from pbd.sim.simulator import SimulatorConfig
 
+    from pbd.io.demo import RATE_RANGE
+
+    if not RATE_RANGE[0] <= args.rate <= RATE_RANGE[1]:  # NaN fails it too
+        raise InputError(f"--rate {args.rate:g} Hz is outside the rates trackers and drives produce "
+                         f"({RATE_RANGE[0]:g}-{RATE_RANGE[1]:g} Hz); pbd validate would refuse the files")
     cfg = SimulatorConfig(rate_hz=args.rate)
-    if args.rate <= 0 or not np.isfinite(args.rate):
-        raise InputError(f"--rate must be a positive number of Hz, got {args.rate}")
     if args.drift < 0 or not 0 <= args.outliers < 1:
         raise InputError("--drift must be >= 0 m and --outliers in [0, 1)")
     return replace(cfg, sensors=replace(cfg.sensors, drift=args.drift, outlier_rate=args.outliers))
