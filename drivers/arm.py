@@ -5,7 +5,9 @@
         arm.command(q)                       # joint units; limits checked first
         state = arm.read_state()
 
-The bus is injected (canopen style): the caller opens it (drivers.bus.open_bus) and owns it.
+The bus is injected (canopen style): the caller opens it (drivers.bus.open_bus) and owns it;
+so is the clock (default: the wall clock, drivers.frame_clock.FrameClock; in lockstep with
+virtual drives, drivers.lockstep.Lockstep.master_clock()), which times feedback and heartbeats.
 Using the arm before connect() raises NotConnectedError; commanding it before enable() (and
 after any stop or disable) raises NotEnabledError; a value beyond a joint's limits raises
 LimitViolation carrying the joint, the value and the limit; nothing is sent then.
@@ -21,19 +23,23 @@ import can
 import numpy as np
 
 from drivers.config import DrivesConfig
-from drivers.errors import DriverError, NotConnectedError, NotEnabledError
+from drivers.errors import DriverError, FaultReport, HeartbeatLoss, NotConnectedError, NotEnabledError
+from drivers.frame_clock import FrameClock
 from drivers.protocol import DriveProtocol, protocol_class
 from pbd.errors import LimitViolation
 
 log = logging.getLogger(__name__)
 
+FIRST_FEEDBACK_POLL = 0.01  # [s] between requests for the drives' first feedback
+
 
 @dataclass
 class ArmState:
     """positions [joint units], velocities [joint units/s] (to within velocity_resolution), age
-    [s] since each drive's last feedback was on the bus, stamps: when it was (time.monotonic(),
-    see drivers.frame_clock), enabled per joint, faults [(joint, code, text)], events (EMCY,
-    heartbeat...)."""
+    [s] since each drive's last feedback was on the bus, stamps: when it was (on the arm's
+    clock, see drivers.frame_clock), enabled per joint, faults: FaultReport(joint, code, text)
+    per drive that reports one, and a HeartbeatLoss per drive whose heartbeat the master lost;
+    events (EMCY, heartbeat...)."""
 
     positions: np.ndarray
     velocities: np.ndarray
@@ -46,8 +52,9 @@ class ArmState:
 
 
 class ArmDriver:
-    def __init__(self, config: DrivesConfig, bus: can.BusABC):
+    def __init__(self, config: DrivesConfig, bus: can.BusABC, clock=None):
         self.config, self.bus = config, bus
+        self.clock = clock or FrameClock(f"{config.bus.interface} bus {config.bus.channel}")
         self.protocol: DriveProtocol | None = None
         self.enabled = False
         self.joints = config.names
@@ -60,17 +67,23 @@ class ArmDriver:
         if self.protocol is not None:
             return
         proto = protocol_class(self.config.protocol.family)(self.bus, self.config)
+        proto.clock = self.clock
         proto.connect()
         self.protocol = proto
-        t_end = time.monotonic() + timeout
+        t_end = time.monotonic() + timeout  # [s, wall clock]
         while time.monotonic() < t_end:
             proto.request_feedback()
-            time.sleep(0.01)
+            self.clock.pause(FIRST_FEEDBACK_POLL)
             if all(f.stamp > 0 for f in proto.feedback):
                 return
         silent = [f"{j.name} (node {j.node_id})" for j, f in zip(self.config.joints, proto.feedback) if not f.stamp]
         self.close()
         raise DriverError(f"no answer from {', '.join(silent)}")
+
+    @property
+    def is_connected(self) -> bool:
+        """Whether connect() has set the drives up (and close() has not been called since)."""
+        return self.protocol is not None
 
     def _need(self) -> DriveProtocol:
         if self.protocol is None:
@@ -150,12 +163,13 @@ class ArmDriver:
         # One snapshot: a reply that comes while the state is read would otherwise give a
         # position from the reply before with the time of this one.
         snap = proto.snapshot()
-        now = time.monotonic()
+        now = self.clock.now()
         joints = self.config.joints
         pos = np.array([j.to_joint(p) for j, (p, _, _, _) in zip(joints, snap)])
         vel = np.array([v / (j.direction * j.scale) for j, (_, v, _, _) in zip(joints, snap)])
         stamps = np.array([s for _, _, s, _ in snap])
         age = np.where(stamps > 0, now - stamps, np.inf)
-        faults = [(self.joints[i], code, text) for i, code, text in proto.faults()]
+        faults = [(HeartbeatLoss if isinstance(f, HeartbeatLoss) else FaultReport)(self.joints[f[0]], f[1], f[2])
+                  for f in proto.faults()]
         res = proto.velocity_resolution() / np.array([j.scale for j in joints])
         return ArmState(pos, vel, res, age, stamps, np.array([e for _, _, _, e in snap]), faults, list(proto.events))

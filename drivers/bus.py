@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+MIN_ELAPSED = 1e-9  # [s] the measured load of a bus just opened is not a division by zero
 
 
 @dataclass(frozen=True)
@@ -96,16 +97,18 @@ class InstrumentedBus(can.BusABC):
     """A bus that passes every frame on to listeners (logs) and counts the wire time used.
 
     inner: the bus that carries the frames; listeners: callables or can.Listener objects that
-    receive each sent and received can.Message (sent ones get channel "tx")."""
+    receive each sent and received can.Message (sent ones get channel "tx"); clock: what the
+    load is a share of (its now() [s]; default the wall clock; in lockstep virtual time)."""
 
-    def __init__(self, inner: can.BusABC, config: BusConfig, listeners=()):
+    def __init__(self, inner: can.BusABC, config: BusConfig, listeners=(), clock=None):
         self.inner, self.config = inner, config
+        self._now = clock.now if clock is not None else time.monotonic
         self.listeners = list(listeners)
         self._lock = threading.Lock()
         self.wire_time = 0.0
         self.frames_sent = self.frames_received = 0
         self.error_frames = 0
-        self.opened = time.monotonic()
+        self.opened = self._now()
         super().__init__(channel=getattr(inner, "channel_info", "inner"))
         self.channel_info = f"instrumented {inner.channel_info}"
 
@@ -142,7 +145,7 @@ class InstrumentedBus(can.BusABC):
 
     def measured_load(self) -> float:
         """Wire time used since the bus was opened, as a share of the elapsed time."""
-        return self.wire_time / max(time.monotonic() - self.opened, 1e-9)
+        return self.wire_time / max(self._now() - self.opened, MIN_ELAPSED)
 
     def shutdown(self) -> None:
         """Only this wrapper: the inner bus belongs to whoever opened it."""

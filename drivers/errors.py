@@ -1,6 +1,9 @@
-"""Driver exceptions: one root (a PbdError), subclasses that carry the joint, value and limit."""
+"""Driver exceptions: one root (a PbdError), subclasses that carry the joint, value and limit;
+and the typed fault reports the arm driver hands up (FaultReport, HeartbeatLoss)."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 from pbd.errors import InputError, PbdError
 
@@ -61,3 +64,30 @@ class DriveFault(DriverError):
 
 class ConfigMismatch(InputError):
     """The trajectory and the drive configuration do not describe the same joints."""
+
+
+class LockstepTimeout(DriverError):
+    """In lockstep (drivers.lockstep) a cycle's frames were not all handled within the
+    lockstep's timeout [s]: the simulation is stuck (a drive's thread died or a frame was lost),
+    which no busy host explains. buses: per bus, (frames handled, frames expected)."""
+
+    def __init__(self, timeout: float, buses: dict[str, tuple[int, int]]):
+        self.timeout, self.buses = float(timeout), dict(buses)
+        behind = ", ".join(f"{name} handled {done} of {want}" for name, (done, want) in buses.items())
+        super().__init__(f"lockstep: a cycle's frames were not all handled within {timeout:g} s ({behind})")
+
+
+class FaultReport(NamedTuple):
+    """A fault a drive reports (its error code and the code's meaning): who is the joint's name
+    (ArmState.faults) or the drive's index (DriveProtocol.faults)."""
+
+    who: str | int
+    code: int
+    text: str
+
+
+class HeartbeatLoss(FaultReport):
+    """No heartbeat of a drive for longer than the consumer time, seen by the master (CiA 301
+    code 0x8130): a report of the master's, not one of the drive's."""
+
+    __slots__ = ()

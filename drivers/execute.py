@@ -3,7 +3,8 @@
 The log directory gets ``bus.log`` (every frame sent and received, candump -L format through
 python-can's CanutilsLogWriter), ``joints.csv`` (commanded vs measured per cycle) and
 ``summary.json`` (duration, max following error, jitter percentiles, deadline misses, latency,
-bus load, stop reason).
+bus load, stop reason, and the clock: ``lockstep`` for virtual drives stepped with the master,
+drivers.lockstep, where jitter is 0 by construction; ``wall`` otherwise).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import numpy as np
 from drivers.arm import ArmDriver
 from drivers.bus import InstrumentedBus, open_bus
 from drivers.config import DrivesConfig
+from drivers.errors import PreflightError
 from drivers.preflight import approach, check_bus_load, check_start, check_trajectory, joint_columns, resample
 from drivers.streaming import Streamer, StreamResult, prepare_process
 from pbd.io.atomic import replacing, write_text
@@ -65,10 +67,12 @@ def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load:
 
 def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: Path | None = None,
             allow_approach: bool = False, hook=None, signals: bool = True, contact=None,
-            listeners=()) -> Execution:
+            listeners=(), lockstep=None, measure_timing: bool = False) -> Execution:
     """Run `traj` (a JointTrajectory) on the drives of `config` over `bus` (default: open
     config.bus). Raises PreflightError / BusLoadError before any motion. listeners: extra
-    receivers of every frame (e.g. a test's capture); hook: see Streamer."""
+    receivers of every frame (e.g. a test's capture); hook, measure_timing: see Streamer;
+    lockstep: the drivers.lockstep.Lockstep of the virtual drives on the bus (VirtualDrives(...,
+    lockstep=True).lockstep), to step the master with them on virtual time."""
     planned_load = check_bus_load(config)
     positions, flags = prepare(traj, config)
     if contact is not None:
@@ -79,28 +83,33 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             stack.callback(raw.shutdown)
         else:
             raw = bus
+        clock = None
+        if lockstep is not None:
+            raw = lockstep.wrap(raw, "master")
+            stack.callback(raw.shutdown)  # the wrapper only: it leaves the lockstep
+            clock = lockstep.master_clock()
         listeners = list(listeners)
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
             writer = can.CanutilsLogWriter(str(log_dir / "bus.log"), channel=config.bus.channel)
             stack.callback(writer.stop)
             listeners.append(writer)
-        ibus = InstrumentedBus(raw, config.bus, listeners)
+        ibus = InstrumentedBus(raw, config.bus, listeners, clock)
         stack.callback(ibus.shutdown)
         policy = prepare_process(config)  # before any drive is connected: it can stall the process
-        arm = stack.enter_context(ArmDriver(config, ibus))
+        arm = stack.enter_context(ArmDriver(config, ibus, clock))
         state = arm.read_state()
         n_approach = 0
         try:
             check_start(positions[0], state.positions, config)
-        except Exception:
+        except PreflightError:
             if not allow_approach:
                 raise
             move = approach(state.positions, positions[0], config)
             n_approach = len(move)
             positions = np.vstack([move, positions])
             flags = np.concatenate([np.zeros(n_approach, dtype=bool), flags])
-        streamer = Streamer(arm, config, hook=hook, policy=policy)
+        streamer = Streamer(arm, config, hook=hook, policy=policy, measure_timing=measure_timing)
         arm.enable()
         if signals:
             with streamer.signal_handlers():

@@ -1,21 +1,29 @@
 """The fixed-rate streaming loop with its safety behaviours.
 
-Each cycle (deadline k / rate on the monotonic clock; sleep until ``spin`` before it, then spin):
-read the latest feedback, run the watchdogs, send this cycle's setpoints, record. Behaviours,
-each with its stop reason:
+Each cycle (deadline k / rate on the arm's clock; drivers.frame_clock): wait for the deadline
+(wall clock: sleep until ``spin`` before it, then spin; lockstep: virtual time moves on by one
+period, drivers.lockstep), read the latest feedback, run the watchdogs, send this cycle's
+setpoints (lockstep: and wait until the drives have answered them), record. Behaviours, each
+with its stop reason (StopReason; Stop carries it with its joint and detail):
 
 - ``completed``: the last sample was sent; the arm holds it until at rest, then is disabled;
 - ``drive fault``: a drive reports a fault or an EMCY -> controlled stop of all joints;
 - ``heartbeat lost``: a drive's heartbeat is older than the timeout -> controlled stop;
 - ``feedback lost``: no feedback from a drive for feedback_timeout_cycles cycles (and as many
   periods) -> controlled stop;
-- ``path tolerance``: commanded vs measured beyond path_tolerance -> controlled stop;
+- ``path tolerance``: a setpoint vs the feedback that answers it (the pairing of the following
+  error, StreamResult.answered) beyond path_tolerance -> controlled stop; feedback that does
+  not answer its setpoint is the feedback watchdog's, not this one's;
 - ``bus-off`` / ``bus errors`` / ``send failure``: the controller left the bus, error frames
   were received, or a send raised CanOperationError -> controlled stop while frames still go
   out; a setpoint that failed is never sent again (the next cycle sends the next ramp value);
 - ``interrupt``: request_stop() (Ctrl-C, SIGTERM) -> controlled stop; a second request is a
   ``quick stop`` (the drives' own fastest stop);
 - ``protective stop``: deadline_miss_limit cycles in a row started late.
+
+The watchdogs about the host's timing (TIMING_WATCHDOGS: feedback lost, protective stop) stop
+the motion in the product; a benchmark (Streamer(measure_timing=True)) counts the cycles they
+would have stopped instead (StreamResult.counted), to measure a machine's timing.
 
 A controlled stop is IEC 60204-1 category 1: Ruckig decelerates every joint from its last
 commanded state to rest, the loop waits until the measured joints are at rest, then disables the
@@ -30,18 +38,60 @@ import os
 import signal
 import sys
 import threading
-import time
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from enum import Enum
 
 import can
 import numpy as np
 
-from drivers.arm import ArmDriver
+from drivers.arm import ArmDriver, ArmState
 from drivers.config import DrivesConfig
+from drivers.errors import HeartbeatLoss
 from drivers.stopping import StopRamp
 
 log = logging.getLogger(__name__)
+
+HOLD_LIMIT = 1.0  # [s] after the last setpoint or the ramp, how long the loop waits for rest
+SEND_FAILURE_LIMIT = 3  # failed sends in a row while finishing: the loop gives up
+HISTORY = 4  # setpoints kept, newest last: the ramp's start state and the lagged pairing need them
+SWITCH_INTERVAL = 2e-4  # [s] the interpreter lock's slice while streaming (the default is 5 ms)
+
+
+class StopReason(Enum):
+    COMPLETED = "completed"
+    DRIVE_FAULT = "drive fault"
+    HEARTBEAT_LOST = "heartbeat lost"
+    FEEDBACK_LOST = "feedback lost"
+    PATH_TOLERANCE = "path tolerance"
+    BUS_OFF = "bus-off"
+    BUS_ERRORS = "bus errors"
+    SEND_FAILURE = "send failure"
+    INTERRUPT = "interrupt"
+    PROTECTIVE_STOP = "protective stop"
+
+
+# The watchdogs about the host's timing rather than the drives: counted in a benchmark.
+TIMING_WATCHDOGS = frozenset({StopReason.FEEDBACK_LOST, StopReason.PROTECTIVE_STOP})
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Why the motion ended: reason; joint: the joint concerned (None: no one joint); detail:
+    the figures in words; quick: a second stop request made it a quick stop."""
+
+    reason: StopReason
+    detail: str = ""
+    joint: str | None = None
+    quick: bool = False
+
+    def __str__(self) -> str:
+        text = f"{self.reason.value}: {self.detail}" if self.detail else self.reason.value
+        return text + ("; quick stop (second request)" if self.quick else "")
+
+
+COMPLETED = Stop(StopReason.COMPLETED)
 
 
 def answers_after(start, end_before, window: float):
@@ -55,7 +105,7 @@ def answers_after(start, end_before, window: float):
 
 @dataclass
 class StreamResult:
-    """stop_reason: "completed" or the behaviour that stopped the motion (with detail);
+    """stop: completed, or the behaviour that stopped the motion (Stop; stop_reason in words);
     fault_cycle: the cycle the stop began (None when completed); t [s], commanded and measured
     (cycles, joints) per cycle; lateness [s] of every cycle start after its deadline;
     deadline_misses; latency [s]: from when a cycle's frames began to go out to the first
@@ -67,9 +117,11 @@ class StreamResult:
     from each drive was on the bus after the previous cycle's setpoints began to go out (bus
     timestamps, drivers.frame_clock); send_start, send_end [s]: when each cycle's frames began
     and finished going out (nan if not sent); reply_window [s]: how soon a drive answers
-    (ProtocolConfig.reply_window)."""
+    (ProtocolConfig.reply_window); clock: "lockstep" (virtual time: no lateness, every answer
+    in its cycle) or "wall"; counted: the cycles each timing watchdog would have stopped, when
+    it only measured (Streamer(measure_timing=True))."""
 
-    stop_reason: str
+    stop: Stop
     fault_cycle: int | None
     t: np.ndarray
     commanded: np.ndarray
@@ -88,6 +140,12 @@ class StreamResult:
     send_start: np.ndarray | None = None
     send_end: np.ndarray | None = None
     reply_window: float = 0.0
+    clock: str = "wall"
+    counted: dict = field(default_factory=dict)
+
+    @property
+    def stop_reason(self) -> str:
+        return str(self.stop)
 
     def answered(self) -> np.ndarray:
         """(cycles, joints): whether the feedback read at the start of each cycle is known to
@@ -104,11 +162,15 @@ class StreamResult:
             return np.ones(self.measured.shape, dtype=bool)
         after = np.full(len(self.stamps), np.nan)
         # read at cycle k: the answer to cycle k - 1, whose frames followed cycle k - 2's
-        after[2:] = answers_after(self.send_start[1:-1], self.send_end[:-2], self.reply_window)
-        if len(after) > 1:
-            after[1] = self.send_start[0]  # nothing went out before cycle 0's frames
+        # (nothing went out before cycle 0's frames)
+        after[1:] = answers_after(self.send_start[:-1], np.r_[-np.inf, self.send_end[:-2]], self.reply_window)
         with np.errstate(invalid="ignore"):
             return self.stamps > after[:, None]
+
+    def late_replies(self) -> int:
+        """Reads (cycle, drive) after the first cycle whose feedback did not answer the cycle
+        before: the answer was late, or did not come."""
+        return int((~self.answered()[1:]).sum())
 
     def following_error(self) -> np.ndarray:
         """|setpoint - the feedback that answers it| [joint units] per cycle and joint (see
@@ -138,7 +200,7 @@ class StreamResult:
         lat = self.latency[np.isfinite(self.latency)]
         pct = lambda a, q: float(np.percentile(a, q)) if len(a) else float("nan")  # noqa: E731
         return {
-            "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle,
+            "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle, "clock": self.clock,
             "cycles": int(len(self.t)), "duration": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
             "max_following_error": ferr.tolist() if len(self.t) > self.lag else [],
             # the share of cycles whose feedback the figure above could pair, per joint
@@ -148,6 +210,8 @@ class StreamResult:
             "deadline_misses": int(self.deadline_misses),
             "latency_ms": {"p50": 1e3 * pct(lat, 50), "p99": 1e3 * pct(lat, 99)},
             "bus_load": {"planned": self.planned_load, "measured": self.measured_load},
+            "late_replies": self.late_replies() if len(self.t) else 0,
+            "counted": {r.value: n for r, n in self.counted.items()},
             "at_rest": bool(self.at_rest), "events": self.events,
         }
 
@@ -182,20 +246,73 @@ def prepare_process(config: DrivesConfig) -> str:
     return f"SCHED_FIFO {prio}" + (", memory locked" if locked else ", memory not locked")
 
 
+@dataclass
+class CycleRecord:
+    """One cycle: t [s] its start; lateness [s] after its deadline; commanded: the setpoint in
+    force after it (joint units); measured, stamps [s], fresh, answered: the feedback read at
+    its start (per joint: when it was on the bus, whether it came after the previous setpoint,
+    whether it answers that setpoint); sent: whether its setpoint went out; send_start,
+    send_end [s]: when its frames began and finished going out (nan if not sent); latency [s]:
+    from the previous cycle's frames to the first feedback after them (nan: none)."""
+
+    t: float
+    lateness: float
+    commanded: np.ndarray
+    measured: np.ndarray
+    stamps: np.ndarray
+    fresh: np.ndarray
+    answered: np.ndarray
+    sent: bool = False
+    send_start: float = float("nan")
+    send_end: float = float("nan")
+    latency: float = float("nan")
+
+
+@dataclass
+class _Motion:
+    """What the loop carries from one cycle to the next."""
+
+    positions: np.ndarray
+    contact: np.ndarray
+    history: list  # the last HISTORY setpoints, newest last
+    deadline: float
+    silent: np.ndarray  # cycles since each drive's feedback last came
+    records: list = field(default_factory=list)
+    stop: Stop | None = None
+    fault_cycle: int | None = None
+    ramp: StopRamp | None = None
+    quick: bool = False
+    misses: int = 0
+    consecutive: int = 0
+    sent_at: float | None = None  # when the last setpoint that went out began to [s]
+    stamps: np.ndarray | None = None  # the previous cycle's feedback times
+    rest_count: int = 0
+    at_rest: bool = False
+    hold_cycles: int = 0
+    send_failures: int = 0
+    counted: Counter = field(default_factory=Counter)
+
+
 class Streamer:
     """Streams joint positions (cycles, joints) [joint units] at the config's rate to an
-    enabled ArmDriver. hook(k, streamer), if given, runs at the start of every cycle (tests use
-    it to inject faults at a chosen cycle)."""
+    enabled ArmDriver, on the arm's clock. hook(k, streamer), if given, runs at the start of
+    every cycle (tests use it to inject faults at a chosen cycle). measure_timing: the
+    TIMING_WATCHDOGS count the cycles they would have stopped instead of stopping (a
+    benchmark's measurement; never for motion that matters)."""
 
-    def __init__(self, arm: ArmDriver, config: DrivesConfig, hook=None, policy: str = ""):
+    def __init__(self, arm: ArmDriver, config: DrivesConfig, hook=None, policy: str = "",
+                 measure_timing: bool = False):
         self.arm, self.config = arm, config
+        self.clock = arm.clock
         self.period = 1.0 / config.protocol.rate_hz
         self.hook = hook
+        self.measure_timing = measure_timing
         self._stop_requests = 0
         self._lock = threading.Lock()
         self._bus = arm.bus
         self.errors_seen = 0
         self.lag = type(arm.protocol).feedback_lag_cycles if arm.protocol is not None else 1
+        self.window = config.protocol.reply_window * self.period  # how soon a drive answers [s]
         self._policy = policy  # from prepare_process(), if the caller ran it
 
     # -- stop requests ----------------------------------------------------------------------------
@@ -204,6 +321,10 @@ class Streamer:
         """First call: controlled stop; a second: quick stop. Safe from signal handlers."""
         with self._lock:
             self._stop_requests += 1
+
+    def _requests(self) -> int:
+        with self._lock:
+            return self._stop_requests
 
     @contextmanager
     def signal_handlers(self):
@@ -220,54 +341,189 @@ class Streamer:
             for s, h in old.items():
                 signal.signal(s, h)
 
-    # -- the loop ---------------------------------------------------------------------------------
+    # -- the watchdogs, each one behaviour --------------------------------------------------------
 
-    def _wait(self, deadline: float) -> None:
-        spin = self.config.stream.spin
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return
-            if left > spin:
-                time.sleep(left - spin)
+    def _interrupt(self) -> Stop | None:
+        return Stop(StopReason.INTERRUPT) if self._requests() else None
 
-    def _watchdogs(self, k: int, state, fresh: np.ndarray, commanded_prev) -> str | None:
-        s, cfg = self.config.stream, self.config
-        with self._lock:
-            requests = self._stop_requests
-        if requests:
-            return "interrupt"
-        if state.faults:
-            joint, code, text = state.faults[0]
-            kind = "heartbeat lost" if code == 0x8130 and "heartbeat lost" in text else "drive fault"
-            return f"{kind}: {joint} 0x{code:04X} {text}"
-        bus_state = getattr(self._bus, "state", can.BusState.ACTIVE)
-        if bus_state == can.BusState.ERROR:
-            return "bus-off: the CAN controller left the bus"
+    @staticmethod
+    def _drive_fault(state: ArmState) -> Stop | None:
+        """A fault a drive reports, before a heartbeat the master lost."""
+        reported = [f for f in state.faults if not isinstance(f, HeartbeatLoss)]
+        for reason, faults in ((StopReason.DRIVE_FAULT, reported), (StopReason.HEARTBEAT_LOST, state.faults)):
+            if faults:
+                joint, code, text = faults[0]
+                return Stop(reason, f"{joint} 0x{code:04X} {text}", joint)
+        return None
+
+    def _bus_fault(self) -> Stop | None:
+        if getattr(self._bus, "state", can.BusState.ACTIVE) == can.BusState.ERROR:
+            return Stop(StopReason.BUS_OFF, "the CAN controller left the bus")
         errors = getattr(self._bus, "error_frames", 0)
         if errors > self.errors_seen:
             self.errors_seen = errors
-            return f"bus errors: {errors} error frame(s) received"
-        # Missing feedback is counted in cycles the loop ran (a cycle the loop itself was late
-        # for gave the drive nothing new to answer): a drive whose latest feedback did not change
-        # since the previous cycle missed that cycle. And in time: a cycle less than late_factor
-        # periods late keeps the schedule, so the next ones follow it closely and give the drive
-        # no time to answer; a drive that answers within a cycle has feedback younger than
-        # feedback_timeout_cycles periods until it has really missed that many.
-        self._silent = np.where(fresh, 0, self._silent + 1)
-        if k > s.feedback_timeout_cycles:
-            over = np.flatnonzero((self._silent >= s.feedback_timeout_cycles)
-                                  & (state.age >= s.feedback_timeout_cycles * self.period))
-            if len(over):
-                j = int(over[0])
-                return (f"feedback lost: {cfg.names[j]} silent for {self._silent[j]} cycles "
-                        f"({1e3 * state.age[j]:.0f} ms)")
-        if commanded_prev is not None and k > 2:
-            err = np.abs(state.positions - commanded_prev)
-            j = int(np.argmax(err))
-            if err[j] > s.path_tolerance:
-                return f"path tolerance: {cfg.names[j]} {err[j]:.4f} from its setpoint (> {s.path_tolerance})"
+            return Stop(StopReason.BUS_ERRORS, f"{errors} error frame(s) received")
         return None
+
+    def _feedback_lost(self, m: _Motion, k: int, state: ArmState) -> Stop | None:
+        """A drive silent for feedback_timeout_cycles cycles, its feedback as many periods old.
+
+        Missing feedback is counted in cycles the loop ran (a cycle the loop itself was late
+        for gave the drive nothing new to answer), and in time: a cycle less than late_factor
+        periods late keeps the schedule, so the next ones follow it closely and give the drive
+        no time to answer; a drive that answers within a cycle has feedback younger than
+        feedback_timeout_cycles periods until it has really missed that many. In lockstep both
+        are virtual: cycles of virtual time."""
+        n = self.config.stream.feedback_timeout_cycles
+        if k <= n:
+            return None
+        over = np.flatnonzero((m.silent >= n) & (state.age >= n * self.period))
+        if not len(over):
+            return None
+        j = int(over[0])
+        joint = self.config.names[j]
+        return Stop(StopReason.FEEDBACK_LOST, f"{joint} silent for {m.silent[j]} cycles "
+                                              f"({1e3 * state.age[j]:.0f} ms)", joint)
+
+    def _path_tolerance(self, m: _Motion, k: int, state: ArmState, answered: np.ndarray) -> Stop | None:
+        """The setpoint of lag cycles before vs the feedback that answers it (the following
+        error's pairing); a joint whose feedback does not answer it is not judged."""
+        if k <= max(self.lag, 2):
+            return None
+        err = np.where(answered, np.abs(state.positions - m.history[-self.lag]), 0.0)
+        j = int(np.argmax(err))
+        tol = self.config.stream.path_tolerance
+        if err[j] <= tol:
+            return None
+        joint = self.config.names[j]
+        return Stop(StopReason.PATH_TOLERANCE, f"{joint} {err[j]:.4f} from its setpoint (> {tol})", joint)
+
+    def _deadlines(self, m: _Motion) -> Stop | None:
+        if m.consecutive >= self.config.stream.deadline_miss_limit:
+            return Stop(StopReason.PROTECTIVE_STOP, f"{m.consecutive} deadline misses in a row")
+        return None
+
+    def _timing(self, m: _Motion, stop: Stop | None) -> Stop | None:
+        """A timing watchdog's stop, or in a benchmark a count of the cycle instead."""
+        if stop is not None and self.measure_timing:
+            m.counted[stop.reason] += 1
+            return None
+        return stop
+
+    def _watchdogs(self, m: _Motion, k: int, state: ArmState, answered: np.ndarray) -> Stop | None:
+        return (self._interrupt() or self._drive_fault(state) or self._bus_fault()
+                or self._timing(m, self._feedback_lost(m, k, state))
+                or self._path_tolerance(m, k, state, answered)
+                or self._timing(m, self._deadlines(m)))
+
+    # -- one cycle, step by step ------------------------------------------------------------------
+
+    def _start_cycle(self, m: _Motion) -> tuple[float, float]:
+        """Wait for the cycle's deadline; returns (now, lateness) [s]. A late cycle is not made
+        up by a burst of setpoints (the drives would see the motion sped up): the schedule
+        starts again from now, the motion is delayed."""
+        self.clock.wait_until(m.deadline, self.config.stream.spin)
+        now = self.clock.now()
+        lateness = now - m.deadline
+        if lateness > self.config.stream.late_factor * self.period:
+            m.misses += 1
+            m.consecutive += 1
+            m.deadline = now + self.period
+        else:
+            m.consecutive = 0
+            m.deadline += self.period
+        return now, lateness
+
+    def _read_feedback(self, m: _Motion, state: ArmState) -> tuple[np.ndarray, np.ndarray, float]:
+        """(fresh, answered, latency [s]) of the feedback read now, and the silence counters.
+        Fresh: on the bus after the last setpoint began to go out (before any: changed since
+        the previous cycle); answered: it answers the previous cycle's frames (answers_after)."""
+        n = len(self.config.joints)
+        fresh = np.ones(n, dtype=bool) if m.stamps is None else state.stamps != m.stamps
+        latency = np.nan
+        if m.sent_at is not None:
+            fresh = state.stamps > m.sent_at
+            latency = float(state.stamps[fresh].min() - m.sent_at) if fresh.any() else np.nan
+        m.stamps = state.stamps
+        m.silent = np.where(fresh, 0, m.silent + 1)
+        answered = np.zeros(n, dtype=bool)
+        if m.records:
+            before = m.records[-2].send_end if len(m.records) > 1 else -np.inf
+            with np.errstate(invalid="ignore"):
+                answered = state.stamps > answers_after(m.records[-1].send_start, before, self.window)
+        return fresh, answered, latency
+
+    def _begin_stop(self, m: _Motion, k: int, stop: Stop) -> None:
+        """A controlled stop from the last commanded position, velocity and acceleration."""
+        h, dt = m.history, self.period
+        v = (h[-1] - h[-2]) / dt
+        a = (h[-1] - 2 * h[-2] + h[-3]) / dt ** 2
+        cfg = self.config
+        m.stop, m.fault_cycle = stop, k
+        m.ramp = StopRamp(h[-1], v, a, cfg.limits("acceleration"), cfg.limits("jerk"), dt)
+        log.warning("stopping at cycle %d: %s", k, stop)
+
+    def _judge(self, m: _Motion, k: int, state: ArmState, answered: np.ndarray) -> None:
+        """Run the watchdogs while moving; once stopping, a second stop request is a quick stop."""
+        if m.stop is None:
+            why = self._watchdogs(m, k, state, answered)
+            if why is not None:
+                self._begin_stop(m, k, why)
+        elif not m.quick and self._requests() >= 2:
+            m.quick = True
+            m.stop = Stop(m.stop.reason, m.stop.detail, m.stop.joint, quick=True)
+            try:
+                self.arm.quick_stop()
+            except can.CanError as exc:
+                log.warning("quick stop not sent: %s (the drives' own command timeout stops them)", exc)
+
+    @staticmethod
+    def _setpoint(m: _Motion, k: int) -> np.ndarray | None:
+        """This cycle's setpoint: none in a quick stop, the ramp's while stopping, else the
+        trajectory's (after its end: the last point, held until at rest)."""
+        if m.quick:
+            return None
+        if m.ramp is not None:
+            return m.ramp.step()
+        return m.positions[min(k, len(m.positions) - 1)]
+
+    def _send(self, m: _Motion, k: int, setpoint: np.ndarray | None, rec: CycleRecord) -> None:
+        """Send the setpoint (a send that fails is a stop, and is never repeated), then let the
+        clock settle (lockstep: the drives have answered it)."""
+        if setpoint is not None:
+            # Feedback is fresh when it was on the bus after this: a drive quick to answer can
+            # do so before command() returns.
+            rec.send_start = self.clock.now()
+            try:
+                self.arm.command(setpoint, bool(m.contact[min(k, len(m.contact) - 1)]))
+                rec.sent = True
+                m.sent_at, m.send_failures = rec.send_start, 0
+            except can.CanOperationError as exc:
+                m.send_failures += 1
+                m.sent_at = None
+                if m.stop is None:
+                    self._begin_stop(m, k, Stop(StopReason.SEND_FAILURE, str(exc)))
+            rec.send_end = self.clock.now()  # a failed send's frames may have gone out in part
+            if not rec.sent:
+                rec.send_start = np.nan
+            m.history = m.history[1:] + [np.asarray(setpoint, dtype=float)]
+        rec.commanded = m.history[-1]
+        self.clock.settle()
+
+    def _finished(self, m: _Motion, k: int, state: ArmState) -> bool:
+        """After the trajectory or the ramp: whether the measured joints are at rest (or the
+        loop has waited HOLD_LIMIT, or sends keep failing)."""
+        done = m.quick or (m.ramp is not None and m.ramp.done) or (m.stop is None and k >= len(m.positions))
+        if not done:
+            return False
+        s = self.config.stream
+        moving = np.abs(state.velocities) > s.rest_velocity + state.velocity_resolution
+        m.rest_count = m.rest_count + 1 if not moving.any() else 0
+        m.hold_cycles += 1
+        m.at_rest = m.at_rest or m.rest_count >= s.rest_cycles
+        return m.at_rest or m.hold_cycles > int(HOLD_LIMIT / self.period) or m.send_failures >= SEND_FAILURE_LIMIT
+
+    # -- the loop ---------------------------------------------------------------------------------
 
     def run(self, positions: np.ndarray, contact: np.ndarray | None = None) -> StreamResult:
         # A full garbage collection can stall every thread for tens of milliseconds: keep the
@@ -276,7 +532,7 @@ class Streamer:
         # that receive feedback are not held up behind the loop's spin.
         was_enabled, interval = gc.isenabled(), sys.getswitchinterval()
         gc.disable()
-        sys.setswitchinterval(min(interval, 2e-4))
+        sys.setswitchinterval(min(interval, SWITCH_INTERVAL))
         # prepare_process() (collection, realtime, memory lock) belongs before connecting: the
         # drives' watchdogs notice while it runs; without it the loop runs with normal scheduling.
         policy = self._policy or "normal (prepare_process() not called)"
@@ -295,131 +551,48 @@ class Streamer:
     def _run(self, positions: np.ndarray, contact: np.ndarray | None) -> StreamResult:
         positions = np.asarray(positions, dtype=float)
         n = len(positions)
-        contact = np.zeros(n, dtype=bool) if contact is None else np.asarray(contact, dtype=bool)
-        cfg, s = self.config, self.config.stream
-        dt = self.period
-        acc, jerk = cfg.limits("acceleration"), cfg.limits("jerk")
-        t_rec, cmd_rec, meas_rec, late_rec, lat_rec, sent_rec, fresh_rec = [], [], [], [], [], [], []
-        start_rec, end_rec, stamp_rec = [], [], []
-        reason, fault_cycle, ramp = None, None, None
-        quick = False
-        misses = consecutive = 0
-        history = [positions[0]] * 4  # the last commanded setpoints, newest last
-
-        def ramp_from_history() -> StopRamp:
-            """A controlled stop from the last commanded position, velocity and acceleration."""
-            v = (history[-1] - history[-2]) / dt
-            a = (history[-1] - 2 * history[-2] + history[-3]) / dt ** 2
-            return StopRamp(history[-1], v, a, acc, jerk, dt)
-        sent_at = None
-        rest_count, at_rest = 0, False
-        hold_cycles = 0
-        send_failures = 0
-        deadline = time.monotonic() + dt
+        m = _Motion(positions, np.zeros(n, dtype=bool) if contact is None else np.asarray(contact, dtype=bool),
+                    [positions[0]] * HISTORY, self.clock.now() + self.period,
+                    np.zeros(len(self.config.joints), dtype=int))
         k = 0
-        self._silent = np.zeros(len(cfg.joints), dtype=int)
-        stamps = None  # the previous cycle's feedback arrival times
         while True:
-            self._wait(deadline)
-            now = time.monotonic()
-            lateness = now - deadline
-            late_rec.append(lateness)
-            if lateness > s.late_factor * dt:
-                misses += 1
-                consecutive += 1
-                # A late cycle is not made up by a burst of setpoints (the drives would see the
-                # motion sped up): the schedule starts again from now, the motion is delayed.
-                deadline = now + dt
-            else:
-                consecutive = 0
-                deadline += dt
+            now, lateness = self._start_cycle(m)
             if self.hook is not None:
                 self.hook(k, self)
+                self.clock.settle()  # lockstep: what the hook set off is answered first
             state = self.arm.read_state()
-            fresh = np.ones(len(cfg.joints), dtype=bool) if stamps is None else state.stamps != stamps
-            stamps = state.stamps
-            if sent_at is not None:
-                fresh = state.stamps > sent_at
-                lat_rec.append(float(state.stamps[fresh].min() - sent_at) if fresh.any() else np.nan)
-            if reason is None:
-                lag = self.lag
-                why = self._watchdogs(k, state, fresh, history[-1 - lag] if k > lag else None)
-                if why is None and consecutive >= s.deadline_miss_limit:
-                    why = f"protective stop: {consecutive} deadline misses in a row"
-                if why is not None:
-                    reason, fault_cycle = why, k
-                    ramp = ramp_from_history()
-                    log.warning("stopping at cycle %d: %s", k, why)
-            elif not quick:
-                with self._lock:
-                    if self._stop_requests >= 2:
-                        quick = True
-                        reason += "; quick stop (second request)"
-                        try:
-                            self.arm.quick_stop()
-                        except can.CanError:
-                            pass
-            # This cycle's setpoint.
-            if quick:
-                setpoint = None
-            elif ramp is not None:
-                setpoint = ramp.step()
-            elif k < n:
-                setpoint = positions[k]
-            else:
-                setpoint = positions[-1]  # completed: hold the last point until at rest
-            sent = False
-            starting = ending = np.nan
-            if setpoint is not None:
-                # Feedback is fresh when it was on the bus after this: a drive quick to answer can
-                # do so before command() returns.
-                starting = time.monotonic()
-                try:
-                    self.arm.command(setpoint, bool(contact[min(k, n - 1)]))
-                    ending = time.monotonic()
-                    sent_at = starting
-                    send_failures = 0
-                    sent = True
-                except can.CanOperationError as exc:
-                    ending = time.monotonic()  # some of the cycle's frames may have gone out
-                    send_failures += 1
-                    sent_at = None
-                    if reason is None:
-                        reason, fault_cycle = f"send failure: {exc}", k
-                        ramp = ramp_from_history()
-                history = history[1:] + [np.asarray(setpoint, dtype=float)]
-            t_rec.append(now)
-            sent_rec.append(sent)
-            start_rec.append(starting if sent else np.nan)
-            end_rec.append(ending)
-            cmd_rec.append(history[-1])
-            meas_rec.append(state.positions)
-            fresh_rec.append(fresh)
-            stamp_rec.append(state.stamps)
+            fresh, answered, latency = self._read_feedback(m, state)
+            self._judge(m, k, state, answered)
+            rec = CycleRecord(now, lateness, m.history[-1], state.positions, state.stamps, fresh, answered,
+                              latency=latency)
+            self._send(m, k, self._setpoint(m, k), rec)
+            m.records.append(rec)
             k += 1
-            # Finishing: after the trajectory or the ramp, wait until the measured joints rest.
-            finishing = quick or (ramp is not None and ramp.done) or (reason is None and k >= n)
-            if finishing:
-                moving = np.abs(state.velocities) > s.rest_velocity + state.velocity_resolution
-                rest_count = rest_count + 1 if not moving.any() else 0
-                hold_cycles += 1
-                if rest_count >= s.rest_cycles:
-                    at_rest = True
-                if at_rest or hold_cycles > int(1.0 / dt) or send_failures >= 3:
-                    break
-        if reason is None:
-            reason = "completed"
+            if self._finished(m, k, state):
+                break
+        self._disable()
+        return self._result(m)
+
+    def _disable(self) -> None:
         try:
             self.arm.disable()
         except can.CanError as exc:
             log.warning("disable failed: %s (the drives' own command timeout stops them)", exc)
             self.arm.enabled = False
-        measured_load = getattr(self._bus, "measured_load", lambda: float("nan"))()
-        return StreamResult(reason, fault_cycle, np.array(t_rec), np.array(cmd_rec), np.array(meas_rec),
-                            np.array(late_rec), misses, np.array(lat_rec), at_rest,
-                            events=list(self.arm.read_state().events) if self.arm.protocol else [],
-                            measured_load=measured_load, sent=np.array(sent_rec), lag=self.lag,
-                            fresh=np.array(fresh_rec, dtype=bool).reshape(len(fresh_rec), len(cfg.joints)),
-                            stamps=np.array(stamp_rec, dtype=float).reshape(len(stamp_rec), len(cfg.joints)),
-                            send_start=np.array(start_rec), send_end=np.array(end_rec),
-                            reply_window=cfg.protocol.reply_window * dt)
+
+    def _result(self, m: _Motion) -> StreamResult:
+        recs, nj = m.records, len(self.config.joints)
+
+        def col(name, dtype=float):
+            return np.array([getattr(r, name) for r in recs], dtype=dtype)
+
+        def table(name, dtype=float):
+            return np.array([getattr(r, name) for r in recs], dtype=dtype).reshape(len(recs), nj)
+
+        return StreamResult(m.stop or COMPLETED, m.fault_cycle, col("t"), table("commanded"), table("measured"),
+                            col("lateness"), m.misses, col("latency"), m.at_rest, events=list(self.arm.read_state().events) if self.arm.protocol else [],
+                            measured_load=getattr(self._bus, "measured_load", lambda: float("nan"))(),
+                            sent=col("sent", bool), lag=self.lag, fresh=table("fresh", bool),
+                            stamps=table("stamps"), send_start=col("send_start"), send_end=col("send_end"),
+                            reply_window=self.window, clock="lockstep" if self.clock.lockstep else "wall",
+                            counted=dict(m.counted))

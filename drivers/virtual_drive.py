@@ -1,6 +1,10 @@
 """What every simulated drive shares: first-order joint dynamics, the drive's own watchdogs
 (command timeout, following error), and fault injection. The protocol-specific device sides
 (drivers.cia402.device, drivers.mit.device) build on it.
+
+Every time [s] a drive uses comes from its clock: the wall clock (drivers.frame_clock.FrameClock,
+time.monotonic()) when it runs beside a timing run, or virtual time (drivers.lockstep) when it
+is stepped with the master; frames' bus times, its timers and its late replies alike.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from drivers.frame_clock import FrameClock
+from drivers.lockstep import LockstepClock
 
 
 @dataclass
@@ -34,17 +39,17 @@ class JointDynamics:
     """A position-controlled joint: the actual position follows the target with a first-order
     lag tau [s]; in a quick stop it coasts to rest with time constant stop_tau [s].
 
-    Time runs on time.monotonic(). While the joint follows setpoints it is stepped at each
-    setpoint's bus time (when the frame was on the bus, drivers.frame_clock), not when the
-    simulating thread got to it: frames a held-up thread handles in a burst are then still
-    4 ms apart for the joint, as they were for a real drive."""
+    Time runs on the drive's clock from t0 [s] (default time.monotonic()). While the joint
+    follows setpoints it is stepped at each setpoint's bus time (when the frame was on the bus,
+    drivers.frame_clock), not when the simulating thread got to it: frames a held-up thread
+    handles in a burst are then still 4 ms apart for the joint, as they were for a real drive."""
 
-    def __init__(self, position: float, tau: float = 0.002, stop_tau: float = 0.02):
+    def __init__(self, position: float, tau: float = 0.002, stop_tau: float = 0.02, t0: float | None = None):
         self.position = float(position)
         self.velocity = 0.0
         self.target = float(position)
         self.tau, self.stop_tau = tau, stop_tau
-        self.t = time.monotonic()
+        self.t = time.monotonic() if t0 is None else t0
         # Where a hand put the joint (teaching), newest last: [(time [s], position)], and the
         # position before the oldest kept; a sample at a SYNC's bus time reads from these.
         self._moves: deque[tuple[float, float]] = deque(maxlen=64)
@@ -97,9 +102,11 @@ class JointDynamics:
 class VirtualDriveBase:
     """Common device-side behaviour; subclasses provide the protocol."""
 
-    def __init__(self, spec, protocol, position: float, rng: random.Random):
+    def __init__(self, spec, protocol, position: float, rng: random.Random,
+                 clock: FrameClock | LockstepClock | None = None):
         self.spec, self.protocol = spec, protocol
-        self.dyn = JointDynamics(position)
+        self.clock = clock or FrameClock(f"virtual drive {spec.name}")
+        self.dyn = JointDynamics(position, t0=self.clock.now())
         self.faults = Faults()
         self.rng = rng
         self.lock = threading.RLock()
@@ -107,13 +114,13 @@ class VirtualDriveBase:
         self.beyond_since: float | None = None
         self.frames_sent = 0
         # A real drive answers within a fraction of a millisecond of the frame (CiA 402: it
-        # samples at the SYNC's arrival). This one runs in a thread the scheduler can hold up:
-        # a frame it gets to later than reply_deadline [s] after it was on the bus is applied
-        # but not answered, since the answer would reach the master after newer frames and pass
-        # for the answer to one of them. A missing answer is what the feedback watchdog is for.
+        # samples at the SYNC's arrival). On the wall clock this one runs in a thread the
+        # scheduler can hold up: a frame it gets to later than reply_deadline [s] after it was
+        # on the bus is applied but not answered, since the answer would reach the master after
+        # newer frames and pass for the answer to one of them. A missing answer is what the
+        # feedback watchdog is for. (In lockstep every frame is handled at its own time.)
         self.reply_deadline = protocol.reply_window / protocol.rate_hz
         self.late_frames = 0  # frames applied but not answered, for being handled too late
-        self.clock = FrameClock(f"virtual drive {spec.name}")
 
     # fault injection ------------------------------------------------------------------------------
 
@@ -129,24 +136,25 @@ class VirtualDriveBase:
 
     def move_externally(self, position: float, at: float | None = None) -> None:
         """A hand moves the joint (compliant mode, teaching): the actual position becomes this,
-        at time `at` [s, time.monotonic(); default now]."""
+        at time `at` [s, the drive's clock; default now]."""
         with self.lock:
-            self.dyn.moved_to(position, time.monotonic() if at is None else at)
+            self.dyn.moved_to(position, self.clock.now() if at is None else at)
 
     def _too_late(self, at: float) -> bool:
-        """Whether a frame on the bus at `at` [s, time.monotonic()] is handled too late to be
+        """Whether a frame on the bus at `at` [s, the drive's clock] is handled too late to be
         answered (see reply_deadline); counts it in late_frames if so."""
-        late = time.monotonic() - at > self.reply_deadline
+        late = self.clock.now() - at > self.reply_deadline
         self.late_frames += late
         return late
 
     def _reply(self, send, *args) -> None:
-        """Send a reply through `send`, unless silent, dropped, or later when delayed."""
+        """Send a reply through `send`, unless silent, dropped, or later (on the drive's clock)
+        when delayed."""
         if self.faults.silent or (self.faults.drop and self.rng.random() < self.faults.drop):
             return
         self.frames_sent += 1
         if self.faults.delay > 0:
-            threading.Timer(self.faults.delay, send, args).start()
+            self.clock.after(self.faults.delay, send, *args)
         else:
             send(*args)
 
@@ -161,7 +169,8 @@ class VirtualDriveBase:
         return now - self.beyond_since >= self.protocol.following_error_time
 
     def tick(self, now: float) -> None:  # pragma: no cover - protocol specific
-        """Called about every millisecond by the group's watchdog thread. It steps the joint
+        """Called about every millisecond on the wall clock (by the group's watchdog thread), at
+        every step of virtual time in lockstep. It steps the joint
         only when it is not following setpoints (the setpoints step it then, at their bus
         times: a tick stepping on while the thread that handles them was held up would run the
         joint ahead of setpoints already on the bus)."""

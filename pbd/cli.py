@@ -380,39 +380,44 @@ def _drives_config(args):
     return replace(cfg, bus=bus)
 
 
-def _dry_run_watchdog(cfg):
-    """cfg, its watchdogs widened where the drives are simulated in this process
-    (:func:`drivers.virtual.in_process_watchdogs`); unchanged on hardware."""
+def _dry_run_watchdog(cfg, lockstep: bool = False):
+    """cfg for a run on it: in lockstep (drivers.lockstep: virtual time) the shipped watchdogs
+    stand, as on hardware; drives simulated in this process on the wall clock get them widened
+    (:func:`drivers.virtual.in_process_watchdogs`)."""
     from drivers.virtual import in_process_watchdogs
 
-    return in_process_watchdogs(cfg)
+    return cfg if lockstep else in_process_watchdogs(cfg)
 
 
-def _virtual_drives(cfg, positions):
-    """Simulated drives on the same virtual channel, when the bus is python-can's virtual one."""
+def _virtual_drives(cfg, positions, lockstep: bool = False):
+    """Simulated drives on the same virtual channel, when the bus is python-can's virtual one
+    (lockstep: stepped with the master on virtual time, drivers.lockstep; the context's value
+    then has .lockstep for execute()); None on hardware."""
     from contextlib import nullcontext
 
     if cfg.bus.interface != "virtual":
         return nullcontext()
     from drivers.virtual import VirtualDrives
 
-    return VirtualDrives(cfg, positions)
+    return VirtualDrives(cfg, positions, lockstep=lockstep)
 
 
 def cmd_execute(args) -> int:
     from drivers.execute import execute, prepare
     from pbd.io.trajectory import read_trajectory
 
-    cfg = _dry_run_watchdog(_drives_config(args))
+    cfg = _dry_run_watchdog(_drives_config(args), lockstep=True)
     traj = read_trajectory(args.trajectory)
     log_dir = Path(args.log) if args.log else None
     start = prepare(traj, cfg)[0][0]
     if cfg.bus.interface == "virtual":
-        _say(f"dry run: virtual {cfg.protocol.family} drives on python-can's virtual bus '{cfg.bus.channel}' "
-             f"in this process (feedback watched over {cfg.stream.feedback_timeout_cycles} cycles, setpoints over "
-             f"{cfg.protocol.command_timeout:g} s, heartbeats over {cfg.protocol.heartbeat_timeout:g} s)")
-    with _virtual_drives(cfg, start):
-        run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach)
+        _say(f"dry run: virtual {cfg.protocol.family} drives on python-can's virtual bus '{cfg.bus.channel}', "
+             f"in lockstep with the streamer on virtual time (feedback watched over "
+             f"{cfg.stream.feedback_timeout_cycles} cycles, setpoints over {cfg.protocol.command_timeout:g} s, "
+             f"heartbeats over {cfg.protocol.heartbeat_timeout:g} s; no jitter by construction)")
+    with _virtual_drives(cfg, start, lockstep=True) as drives:
+        run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach,
+                      lockstep=getattr(drives, "lockstep", None))
     s = run.result.summary()
     ferr = float(np.nanmax(s["max_following_error"])) if s["max_following_error"] else float("nan")
     _say(f"stop reason: {s['stop_reason']} after {s['cycles']} cycles ({s['duration']:.2f} s at "
@@ -667,12 +672,12 @@ def cmd_run(args) -> int:
     from drivers.execute import execute, prepare
     from pbd.io.trajectory import read_trajectory
 
-    drives = _dry_run_watchdog(load_drives_config(default_drives_path("cia402")))
+    drives = _dry_run_watchdog(load_drives_config(default_drives_path("cia402")), lockstep=True)
     traj = read_trajectory(out / "trajectory.csv")
-    with _virtual_drives(drives, prepare(traj, drives)[0][0]):
-        run = execute(traj, drives, log_dir=out / "execute")
+    with _virtual_drives(drives, prepare(traj, drives)[0][0], lockstep=True) as virtual:
+        run = execute(traj, drives, log_dir=out / "execute", lockstep=getattr(virtual, "lockstep", None))
     sm = run.result.summary()
-    _say(f"7. execute (virtual CiA 402 drives in this process, {drives.protocol.rate_hz:g} Hz, feedback watched over "
+    _say(f"7. execute (virtual CiA 402 drives in lockstep, {drives.protocol.rate_hz:g} Hz, feedback watched over "
          f"{drives.stream.feedback_timeout_cycles} cycles): {sm['stop_reason']}, "
          f"{sm['cycles']} cycles, max following error {np.nanmax(sm['max_following_error']):.4f} rad, jitter p99 "
          f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")

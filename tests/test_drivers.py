@@ -1,7 +1,13 @@
-"""Drivers (issue 6): the bus layer, both protocols against their virtual device sides on
-python-can's virtual bus, and every safety behaviour of the streamer, each injected fault
-asserting the stop reason, that nothing after the fault goes beyond the stopping ramp, and that
-the joints end at rest."""
+"""Drivers: the bus layer, both protocols against their virtual device sides on python-can's
+virtual bus, and every safety behaviour of the streamer, each injected fault asserting the stop
+reason, that nothing after the fault goes beyond the stopping ramp, and that the joints end at
+rest.
+
+Runs are in lockstep (drivers.lockstep): the virtual drives and the streamer are stepped
+together on virtual time, so what is asserted is the drives' behaviour, not the host's
+scheduling, and the shipped watchdogs (3 cycles of feedback, 0.05 s for a setpoint, 0.1 s for a
+heartbeat) stand. The device tests of late frames run on the wall clock, which is what they are
+about."""
 
 from __future__ import annotations
 
@@ -24,10 +30,11 @@ from drivers.arm import ArmDriver
 from drivers.bus import BusConfig, cycle_load, frame_time, open_bus
 from drivers.cia402 import statemachine as sm
 from drivers.config import load_drives_config
-from drivers.errors import BusLoadError, NotConnectedError, NotEnabledError, PreflightError
+from drivers.errors import BusLoadError, LockstepTimeout, NotConnectedError, NotEnabledError, PreflightError
 from drivers.execute import execute
 from drivers.mit import codec
 from drivers.preflight import check_trajectory
+from drivers.streaming import COMPLETED, Stop, StopReason
 from drivers.virtual import FaultyBus, VirtualDrives, in_process_watchdogs
 from pbd.cli import main
 from pbd.errors import LimitViolation
@@ -39,32 +46,24 @@ Q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785, 0.02])
 
 
 def config(family: str, **stream):
-    """The shipped drives config on a fresh virtual channel.
-
-    The virtual drives share this interpreter with the streamer, so a stall of the process
-    (tens of milliseconds, now and then on a loaded machine) can look like a silent drive, a
-    missing setpoint or a lost heartbeat. Tests therefore run with the watchdogs of a dry run
-    (:func:`drivers.virtual.in_process_watchdogs`: feedback over 25 cycles, 0.2 s for a
-    setpoint, 0.4 s for a heartbeat; the tests of missing feedback itself keep the shipped 3
-    cycles, :func:`feedback_config`); what those watchdogs do is tested against these values."""
+    """The shipped drives config (its watchdogs as shipped) on a fresh virtual channel."""
     cfg = load_drives_config(ROOT / "config" / "drives" / f"panda_{family}.toml")
-    cfg = in_process_watchdogs(replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}")))
+    cfg = replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}"))
     return replace(cfg, stream=replace(cfg.stream, **stream))
 
 
-def feedback_config(family: str, rate_hz: float = 100.0):
-    """For the tests of missing feedback: the shipped 3 cycles, with the shipped protocol
-    slowed down to ``rate_hz`` (every time constant stretched alike, so the same number of
-    cycles). What is tested is counted in cycles; the longer cycle keeps a stall of this
-    process (the drives' threads share it) from looking like three silent cycles, which at
-    250 Hz a 12 ms stall on a loaded 2-core machine did."""
-    cfg = config(family, feedback_timeout_cycles=3)
-    p = cfg.protocol
-    k = p.rate_hz / rate_hz
-    return replace(cfg, protocol=replace(p, rate_hz=rate_hz, heartbeat_period=k * p.heartbeat_period,
-                                         heartbeat_timeout=k * p.heartbeat_timeout,
-                                         command_timeout=k * p.command_timeout,
-                                         following_error_time=k * p.following_error_time))
+@contextmanager
+def lockstep_arm(cfg, start=Q0, **drives):
+    """Virtual drives in lockstep and a connected ArmDriver stepped with them: (drives, arm)."""
+    with VirtualDrives(cfg, start, lockstep=True, **drives) as vd:
+        raw = open_bus(cfg.bus)
+        bus = vd.master_bus(raw)
+        try:
+            with ArmDriver(cfg, bus, vd.master_clock()) as arm:
+                yield vd, arm
+        finally:
+            bus.shutdown()
+            raw.shutdown()
 
 
 def motion(cfg, seconds: float = 1.6, amplitude: float = 0.3) -> JointTrajectory:
@@ -112,23 +111,28 @@ def resolution(cfg) -> np.ndarray:
     return np.array([codec.resolution(cfg.protocol.mit) / j.scale for j in cfg.joints])
 
 
+SETTLE = 0.05  # [s] of virtual time the drives get after a run before they are looked at
+
+
 def run(cfg, traj, hook=None, bus=None, start=None, **kw):
+    """Execute traj on virtual drives in lockstep: (execution, capture, rest [rad/s], final positions)."""
     cap = Capture(cfg)
-    with VirtualDrives(cfg, traj.positions[0] if start is None else start) as vd:
+    with VirtualDrives(cfg, traj.positions[0] if start is None else start, lockstep=True) as vd:
         master = bus or open_bus(cfg.bus)
         try:
-            ex = execute(traj, cfg, bus=master, hook=hook, signals=kw.pop("signals", False), listeners=[cap], **kw)
+            ex = execute(traj, cfg, bus=master, hook=hook, signals=kw.pop("signals", False), listeners=[cap],
+                         lockstep=vd.lockstep, **kw)
         finally:
             master.shutdown()
-        time.sleep(0.05)
+        vd.wait(SETTLE)
         rest = max(abs(d.dyn.velocity) / d.spec.scale for d in vd.drives)
         final = vd.joint_positions()
     return ex, cap, rest, final
 
 
-def assert_ramp_stop(ex, cap, rest, cfg, reason: str):
+def assert_ramp_stop(ex, cap, rest, cfg, reason: StopReason, joint: str | None = None):
     res = ex.result
-    assert res.stop_reason.startswith(reason), res.stop_reason
+    assert res.stop.reason is reason and res.stop.joint == joint, res.stop_reason
     f = res.fault_cycle
     assert f is not None and f > 0
     dt = 1.0 / cfg.protocol.rate_hz
@@ -227,14 +231,16 @@ def test_mit_reply_round_trip():
 @pytest.mark.parametrize("family", FAMILIES)
 def test_arm_fails_loudly_before_connect_and_beyond_limits(family):
     cfg = config(family)
-    with VirtualDrives(cfg, Q0):
-        bus = open_bus(cfg.bus)
-        arm = ArmDriver(cfg, bus)
+    with VirtualDrives(cfg, Q0, lockstep=True) as vd:
+        bus = vd.master_bus(open_bus(cfg.bus))
+        arm = ArmDriver(cfg, bus, vd.master_clock())
+        assert not arm.is_connected
         with pytest.raises(NotConnectedError):
             arm.command(Q0)
         with pytest.raises(NotConnectedError):
             arm.read_state()
         with arm:
+            assert arm.is_connected
             with pytest.raises(NotEnabledError):
                 arm.command(Q0)
             arm.enable()
@@ -247,31 +253,38 @@ def test_arm_fails_loudly_before_connect_and_beyond_limits(family):
             bad[3] = np.nan
             with pytest.raises(LimitViolation):
                 arm.command(bad)
+        assert not arm.is_connected
         bus.shutdown()
+        bus.inner.shutdown()
 
 
 def test_drive_command_timeout_and_master_heartbeat_loss():
-    """The drive's own watchdogs: no setpoint -> RPDO timeout; no master heartbeat -> heartbeat error."""
+    """The drive's own watchdogs: no setpoint for the command timeout -> RPDO timeout, and no
+    sooner; no master heartbeat for the consumer time -> heartbeat error, and no sooner."""
     cfg = config("cia402")
-    with VirtualDrives(cfg, Q0) as vd:
-        bus = open_bus(cfg.bus)
-        with ArmDriver(cfg, bus) as arm:
-            arm.enable()
-            time.sleep(3 * cfg.protocol.command_timeout)
-            assert vd.drives[0].state == sm.FAULT
-            assert vd.drives[0].node.sdo[0x603F].raw == 0x8250
-            arm.request_feedback()
-            time.sleep(0.02)
-            assert any(code == 0x8250 for _, code, _ in arm.read_state().faults)
-            arm.enable()  # fault reset and enable again
-            assert vd.drives[0].state == sm.OPERATION_ENABLED
-            arm.protocol._heartbeat_task.stop()
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end and vd.drives[0].state != sm.FAULT:
-                arm.command(Q0)
-                time.sleep(0.004)
-            assert vd.drives[0].node.sdo[0x603F].raw == 0x8130
-        bus.shutdown()
+    p = cfg.protocol
+    period = 1.0 / p.rate_hz
+    with lockstep_arm(cfg) as (vd, arm):
+        arm.enable()
+        vd.wait(p.command_timeout - 2 * period)
+        assert vd.drives[0].state == sm.OPERATION_ENABLED
+        vd.wait(3 * period)
+        assert vd.drives[0].state == sm.FAULT
+        assert vd.drives[0].node.sdo[0x603F].raw == 0x8250
+        arm.request_feedback()
+        vd.wait(period)
+        assert any(code == 0x8250 for _, code, _ in arm.read_state().faults)
+        arm.enable()  # fault reset and enable again
+        assert vd.drives[0].state == sm.OPERATION_ENABLED
+        arm.protocol._heartbeat_task.stop()
+        cycles = 0
+        while vd.drives[0].state != sm.FAULT and cycles < 2 * p.heartbeat_timeout / period:
+            arm.command(Q0)
+            vd.wait(period)
+            cycles += 1
+        assert vd.drives[0].node.sdo[0x603F].raw == 0x8130
+        # the last heartbeat went out before the producer stopped: a timeout, plus at most a period of it
+        assert p.heartbeat_timeout - p.heartbeat_period <= cycles * period <= p.heartbeat_timeout + 2 * period
 
 
 def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it():
@@ -284,7 +297,7 @@ def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it()
     measured = np.c_[np.r_[0.0, 0.0, 0.01, 0.01, 0.03, 0.04], np.r_[0, 0, 0, 0, 0.005, 0]]
     fresh = np.ones((6, 2), dtype=bool)
     fresh[3, 0] = False
-    res = StreamResult("completed", None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True,
+    res = StreamResult(COMPLETED, None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True,
                        lag=1, fresh=fresh)
     err = res.following_error()
     assert err.shape == (5, 2) and np.isnan(err[2, 0])  # cycle 3's stale value answers no setpoint
@@ -292,10 +305,10 @@ def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it()
     assert res.max_following_error() == pytest.approx([0.0, 0.005])
     assert res.summary()["max_following_error"] == pytest.approx([0.0, 0.005])
     # without freshness (older results) every cycle counts, the stale one included
-    old = StreamResult("completed", None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True, lag=1)
+    old = StreamResult(COMPLETED, None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True, lag=1)
     assert old.max_following_error() == pytest.approx([0.01, 0.005])
     # a joint whose feedback never came has no figure, rather than a made-up one
-    silent = StreamResult("completed", None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True,
+    silent = StreamResult(COMPLETED, None, t, commanded, measured, np.zeros(6), 0, np.full(6, np.nan), True,
                           lag=1, fresh=np.c_[np.ones(6, bool), np.zeros(6, bool)])
     assert np.isnan(silent.max_following_error()[1])
 
@@ -410,7 +423,7 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     # answer is a late one to cycle 4, 0.8 ms after them (0.3 ms after cycle 5 began)
     stamps[6, 0] = end[4] + 0.0033
     stamps[6, 1], measured[6, 1] = end[4] + 0.0008, commanded[4, 1]
-    res = StreamResult("completed", None, start, commanded, measured, np.zeros(n), 0, np.full(n, np.nan), True,
+    res = StreamResult(COMPLETED, None, start, commanded, measured, np.zeros(n), 0, np.full(n, np.nan), True,
                        lag=1, stamps=stamps, send_start=start, send_end=end, reply_window=w)
     ok = res.answered()
     want = np.ones((n, 2), dtype=bool)
@@ -424,7 +437,7 @@ def test_an_answer_is_paired_only_when_its_time_tells_which_frames_it_answers():
     assert abs(commanded[5, 1] - measured[6, 1]) == pytest.approx(0.01)
     # cycle 6 began a full period after cycle 5: the answers read at cycle 7 are paired again
     assert ok[7].all()
-    one = StreamResult("interrupt", 0, start[:1], commanded[:1], measured[:1], np.zeros(1), 0, np.full(1, np.nan),
+    one = StreamResult(Stop(StopReason.INTERRUPT), 0, start[:1], commanded[:1], measured[:1], np.zeros(1), 0, np.full(1, np.nan),
                        True, lag=1, stamps=stamps[:1], send_start=start[:1], send_end=end[:1], reply_window=w)
     assert one.answered().shape == (1, 2) and not one.answered().any()  # a run stopped at its first cycle
     assert res.summary()["following_error_cycles"] == pytest.approx([6 / 7, 6 / 7])
@@ -475,8 +488,10 @@ def _answered_position(cfg, family: str, msg: can.Message) -> float:
 @contextmanager
 def _enabled_arm_and_probe(family: str):
     """An enabled arm on virtual drives, and a probe bus on the same channel that keeps the
-    timestamps it is given (so a frame can be sent as an old one): (cfg, drive 0, its node id, probe)."""
-    cfg = config(family)
+    timestamps it is given (so a frame can be sent as an old one): (cfg, drive 0, its node id, probe).
+    On the wall clock, which these tests are about, with the watchdogs widened for drives in
+    this process (in_process_watchdogs)."""
+    cfg = in_process_watchdogs(config(family))
     with VirtualDrives(cfg, Q0) as vd:
         master, probe = open_bus(cfg.bus), open_bus(cfg.bus, preserve_timestamps=True)
         try:
@@ -547,35 +562,72 @@ def test_virtual_drive_moves_on_the_bus_times_of_its_setpoints(family):
         assert _drive_ok(drive, family)
 
 
+def _bare_streamer(cfg):
+    """A Streamer whose watchdogs can be called one by one (no arm behind it)."""
+    from types import SimpleNamespace
+
+    from drivers.frame_clock import FrameClock
+    from drivers.streaming import Streamer
+
+    return Streamer(SimpleNamespace(bus=None, protocol=None, clock=FrameClock()), cfg)
+
+
+def _state(cfg, age=None, positions=None):
+    from types import SimpleNamespace
+
+    n = len(cfg.joints)
+    return SimpleNamespace(faults=[], age=np.zeros(n) if age is None else age,
+                           positions=np.zeros(n) if positions is None else positions)
+
+
 def test_feedback_lost_needs_the_cycles_and_their_time():
     """Cycles that follow a late one closely (the schedule is kept below late_factor periods)
     give a drive no time to answer: three of them without new feedback are not three missed
     cycles. Three cycles and three periods are."""
     from types import SimpleNamespace
 
-    from drivers.streaming import Streamer
-
-    cfg = feedback_config("mit")
-    streamer = Streamer(SimpleNamespace(bus=None, protocol=None), cfg)
+    cfg = config("mit")
+    streamer = _bare_streamer(cfg)
     period, n = streamer.period, cfg.stream.feedback_timeout_cycles
 
-    def state(age_j0: float):
-        age = np.full(len(cfg.joints), 0.2 * period)
-        age[0] = age_j0
-        return SimpleNamespace(faults=[], age=age, positions=np.zeros(len(cfg.joints)))
+    def age(age_j0: float):
+        a = np.full(len(cfg.joints), 0.2 * period)
+        a[0] = age_j0
+        return a
 
-    streamer._silent = np.zeros(len(cfg.joints), dtype=int)
-    fresh = np.ones(len(cfg.joints), dtype=bool)
-    fresh[0] = False
-    # joint 0's feedback unchanged for n bunched cycles, 1.2 periods old: not lost
-    for k in range(10, 10 + n):
-        assert streamer._watchdogs(k, state(1.2 * period), fresh, None) is None
-    # one more cycle, and now n periods old: lost
-    why = streamer._watchdogs(10 + n, state(n * period + 1e-4), fresh, None)
-    assert why is not None and why.startswith(f"feedback lost: {cfg.names[0]} silent for {n + 1} cycles")
+    m = SimpleNamespace(silent=np.zeros(len(cfg.joints), dtype=int))
+    m.silent[0] = n  # joint 0's feedback unchanged for n bunched cycles, 1.2 periods old: not lost
+    assert streamer._feedback_lost(m, 10, _state(cfg, age(1.2 * period))) is None
+    # n cycles, and n periods old: lost
+    why = streamer._feedback_lost(m, 10, _state(cfg, age(n * period + 1e-4)))
+    assert why.reason is StopReason.FEEDBACK_LOST and why.joint == cfg.names[0]
+    assert str(why).startswith(f"feedback lost: {cfg.names[0]} silent for {n} cycles")
     # and old feedback alone, with the cycles not yet counted, is not lost either
-    streamer._silent[:] = 0
-    assert streamer._watchdogs(20, state(10 * period), fresh, None) is None
+    m.silent[0] = n - 1
+    assert streamer._feedback_lost(m, 20, _state(cfg, age(10 * period))) is None
+
+
+def test_path_tolerance_judges_only_feedback_that_answers_its_setpoint():
+    """Feedback that does not answer its setpoint (stale: the drive's answer did not come, or
+    came too late to be told from an answer to older frames) is the feedback watchdog's: it may
+    be a cycle's motion or more behind, and must not pass for a path error."""
+    from types import SimpleNamespace
+
+    cfg = config("cia402")
+    streamer = _bare_streamer(cfg)
+    tol = cfg.stream.path_tolerance
+    setpoint = np.zeros(len(cfg.joints))
+    m = SimpleNamespace(history=[setpoint] * 4)
+    off = setpoint.copy()
+    off[6] = 1.5 * tol  # panda_joint7 1.5 tolerances from its setpoint
+    stale = np.ones(len(cfg.joints), dtype=bool)
+    stale[6] = False
+    assert streamer._path_tolerance(m, 10, _state(cfg, positions=off), stale) is None
+    why = streamer._path_tolerance(m, 10, _state(cfg, positions=off), np.ones(len(cfg.joints), dtype=bool))
+    assert why.reason is StopReason.PATH_TOLERANCE and why.joint == "panda_joint7"
+    # the setpoint judged is the one the following error pairs with it (lag cycles back)
+    m.history = [setpoint, setpoint, setpoint, off]
+    assert streamer._path_tolerance(m, 10, _state(cfg, positions=off), np.ones(len(cfg.joints), dtype=bool)) is None
 
 
 # --- full trajectories ----------------------------------------------------------------------------
@@ -590,14 +642,12 @@ def test_default_trajectory_executes_and_the_log_decodes(family, default_traject
     traj = read_trajectory(default_trajectory_file)
     ex, cap, rest, final = run(cfg, _at(traj, cfg), log_dir=tmp_path / "log")
     res = ex.result
-    assert res.stop_reason == "completed" and res.at_rest
+    assert res.stop == COMPLETED and res.at_rest and res.clock == "lockstep"
     ferr = res.max_following_error()
-    assert np.all(ferr < cfg.limits("following_error_window")), ferr
-    # Only feedback known to answer its setpoint counts (StreamResult.answered); enough cycles
-    # must have it for the figure to say something (idle: 97 % and more; with two busy loops on
-    # the two cores: 63 % and more; tools/eval_following_error.py).
-    share = res.answered().mean(axis=0)
-    assert np.all(share > 0.25), share
+    assert np.all(ferr < 0.25 * cfg.limits("following_error_window")), ferr
+    # In lockstep every cycle's feedback answers its setpoint (StreamResult.answered): the
+    # following error is judged on all of them, and no cycle was late.
+    assert res.answered()[1:].all() and res.late_replies() == 0 and res.deadline_misses == 0
     # The candump log, read back with python-can, carries the commanded trajectory.
     log_cap = Capture(cfg)
     for msg in can.LogReader(str(tmp_path / "log" / "bus.log")):
@@ -625,6 +675,93 @@ def _at(traj, cfg):
     return JointTrajectory(cfg.names, cfg.protocol.rate_hz, t, P, V)
 
 
+@pytest.mark.parametrize("family", FAMILIES)
+def test_a_lockstep_dry_run_is_the_same_run_after_run(family):
+    """Lockstep judges the drives, not the host: two runs of one motion measure the same
+    positions at the same virtual times, to the last bit, and every cycle's feedback answers
+    its setpoint with the following error well inside the drives' window."""
+    cfg = config(family)
+    traj = motion(cfg)
+    a, b = (run(replace(cfg, bus=replace(cfg.bus, channel=f"test-{uuid.uuid4().hex[:8]}")), traj)[0].result
+            for _ in range(2))
+    assert a.stop == b.stop == COMPLETED
+    assert np.array_equal(a.measured, b.measured) and np.array_equal(a.t - a.t[0], b.t - b.t[0])
+    assert np.array_equal(a.max_following_error(), b.max_following_error())
+    assert a.answered()[1:].all()
+    assert np.all(a.max_following_error() < 0.25 * cfg.limits("following_error_window"))
+
+
+# [s, wall] a stall of the master's process longer than every watchdog about time: the drives'
+# command timeout (0.05 s), the heartbeat timeout (0.1 s), three cycles of feedback (12 ms)
+HOST_STALL = 0.3
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_a_stalled_host_trips_no_watchdog_in_lockstep(family):
+    """The streaming thread held up for HOST_STALL of wall time, twice: in lockstep no virtual
+    time passes meanwhile, so no drive misses a setpoint or a heartbeat, no feedback is late
+    and no cycle either (on the wall clock this is a drive fault or lost feedback)."""
+    cfg = config(family)
+
+    def stall(k, s):
+        if k in (100, 101):
+            time.sleep(HOST_STALL)
+
+    ex, cap, rest, _ = run(cfg, motion(cfg), hook=stall)
+    res = ex.result
+    assert res.stop == COMPLETED and res.at_rest, res.stop_reason
+    assert res.deadline_misses == 0 and res.late_replies() == 0
+
+
+def test_a_stuck_lockstep_is_a_clear_error_within_its_timeout():
+    """A drive whose thread is stuck (its lock held elsewhere) answers no cycle: the cycle's
+    wait ends after the lockstep's timeout with a LockstepTimeout naming the bus behind."""
+    cfg = config("cia402")
+    traj = motion(cfg, seconds=0.6)
+    release = threading.Event()
+    with VirtualDrives(cfg, traj.positions[0], lockstep=True, lockstep_timeout=0.3) as vd:
+
+        def hold():
+            with vd.drives[0].lock:
+                release.wait(10.0)
+
+        def stick(k, s):
+            if k == 50:
+                threading.Thread(target=hold, daemon=True).start()
+                while not release.is_set() and vd.drives[0].lock.acquire(blocking=False):
+                    vd.drives[0].lock.release()  # until the holder has it
+
+        bus = open_bus(cfg.bus)
+        try:
+            with pytest.raises(LockstepTimeout, match="virtual drives handled") as info:
+                execute(traj, cfg, bus=bus, hook=stick, signals=False, lockstep=vd.lockstep)
+        finally:
+            release.set()
+            bus.shutdown()
+    assert info.value.timeout == 0.3
+    done, want = info.value.buses["virtual drives"]
+    assert done < want
+
+
+def test_an_emcy_is_taken_under_the_feedback_lock():
+    """The EMCY callback, like the TPDO one, changes a drive's feedback only under
+    feedback_lock: read_state() never sees a fault without its code."""
+    from types import SimpleNamespace
+
+    from drivers.cia402.master import CiA402Protocol
+
+    cfg = config("cia402")
+    proto = CiA402Protocol(None, cfg)
+    on_emcy = proto._emcy_callback(2)
+    with proto.feedback_lock:
+        t = threading.Thread(target=on_emcy, args=(SimpleNamespace(code=0x5000),), daemon=True)
+        t.start()
+        t.join(0.2)
+        assert t.is_alive() and proto.feedback[2].fault is None  # waiting for the lock
+    t.join(5.0)
+    assert proto.feedback[2].fault == (0x5000, "device hardware") and proto._last_emcy[2] == 0x5000
+
+
 # --- pre-flight rejections --------------------------------------------------------------------------
 
 
@@ -646,12 +783,12 @@ def _bad(cfg, edit):
 
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("case, edit, match", [
-    ("non-finite", lambda P: P.__setitem__((40, 2), np.nan), "non-finite value, joint panda_joint3, sample 40"),
-    ("position", lambda P: P.__setitem__((50, 3), 0.2), "above the upper position limit, joint panda_joint4, sample 50"),
-    ("velocity", lambda P: P.__setitem__((slice(60, None), 0), P[60:, 0] + 0.05), "velocity limit.*panda_joint1"),
+    ("non-finite", lambda P: P.__setitem__((40, 2), np.nan), "sample 40 .*panda_joint3 position is nan"),
+    ("position", lambda P: P.__setitem__((50, 3), 0.2), "sample 50 .*panda_joint4 position 0.2 above its upper limit"),
+    ("velocity", lambda P: P.__setitem__((slice(60, None), 0), P[60:, 0] + 0.05), "panda_joint1 velocity .* beyond its limit"),
     ("acceleration", lambda P: P.__setitem__((slice(60, None), 1), P[60:, 1] + 0.0035 * np.arange(len(P) - 60)),
-     "acceleration limit.*panda_joint2"),
-    ("jerk", lambda P: _bang_bang(P, 7), "jerk limit.*panda_finger_joint1"),
+     "panda_joint2 acceleration .* beyond its limit"),
+    ("jerk", lambda P: _bang_bang(P, 7), "panda_finger_joint1 jerk .* beyond its limit"),
 ])
 def test_preflight_rejects_before_any_frame(family, case, edit, match):
     cfg = config(family)
@@ -670,7 +807,7 @@ def test_preflight_rejects_non_increasing_time():
     tr = motion(cfg)
     t = tr.t.copy()
     t[30] = t[29]
-    with pytest.raises(PreflightError, match="non-increasing time, sample 30"):
+    with pytest.raises(PreflightError, match="sample 30 .*time .* is not after the previous sample"):
         check_trajectory(t, tr.positions, cfg)
 
 
@@ -682,7 +819,7 @@ def test_far_start_is_refused_then_approached(family):
     with pytest.raises(PreflightError, match="first point is far.*panda_joint1.*--approach"):
         run(cfg, traj, start=start)
     ex, cap, rest, final = run(cfg, traj, start=start, allow_approach=True)
-    assert ex.result.stop_reason == "completed" and ex.approach_cycles > 0
+    assert ex.result.stop == COMPLETED and ex.approach_cycles > 0
     # The approach stays within approach_speed x the limits.
     v = np.abs(np.diff(ex.planned[:ex.approach_cycles], axis=0)) * cfg.protocol.rate_hz
     assert np.all(v <= cfg.stream.approach_speed * cfg.limits("velocity") * (1 + 1e-6))
@@ -700,27 +837,29 @@ def at(cycle, action):
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_drive_stops_replying(family):
-    cfg = feedback_config(family)
+    cfg = config(family)
     vd_holder = {}
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint3"].inject(silent=True), vd_holder)
-    assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint3")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.FEEDBACK_LOST, "panda_joint3")
+    # the shipped 3 cycles: stopped 3 cycles after the last answer (read at cycle 100)
+    assert ex.result.fault_cycle == 100 + cfg.stream.feedback_timeout_cycles
 
 
 def _run_injected(cfg, action, holder, cycle=100, bus_wrap=None, **kw):
-    """Run the test motion; at `cycle` call action(virtual_drives, streamer)."""
+    """Run the test motion in lockstep; at `cycle` call action(virtual_drives, streamer)."""
     traj = motion(cfg)
     cap = Capture(cfg)
-    with VirtualDrives(cfg, traj.positions[0]) as vd:
+    with VirtualDrives(cfg, traj.positions[0], lockstep=True) as vd:
         inner = open_bus(cfg.bus)
         master = bus_wrap(inner) if bus_wrap else inner
         holder["bus"] = master
         try:
             ex = execute(traj, cfg, bus=master, hook=at(cycle, lambda s: action(vd, s)), signals=kw.pop("signals", False),
-                         listeners=[cap], **kw)
+                         listeners=[cap], lockstep=vd.lockstep, **kw)
         finally:
             master.shutdown()
         # A silent or disconnected drive is stopped by its own watchdog; give it that time.
-        time.sleep(2 * cfg.protocol.command_timeout + 0.05)
+        vd.wait(2 * cfg.protocol.command_timeout + SETTLE)
         rest = max(abs(d.dyn.velocity) / d.spec.scale for d in vd.drives)
     return ex, cap, rest, vd
 
@@ -728,14 +867,19 @@ def _run_injected(cfg, action, holder, cycle=100, bus_wrap=None, **kw):
 def test_heartbeat_loss():
     cfg = config("cia402")
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint2"].inject(no_heartbeat=True), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "heartbeat lost: panda_joint2")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.HEARTBEAT_LOST, "panda_joint2")
+    # the last heartbeat before the loss is at most a heartbeat period old at cycle 100
+    p = cfg.protocol
+    lost = (ex.result.fault_cycle - 100) / p.rate_hz
+    assert p.heartbeat_timeout - p.heartbeat_period <= lost <= p.heartbeat_timeout + 2 / p.rate_hz
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_drive_fault_with_emcy(family):
     cfg = config(family)
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint5"].raise_fault(), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "drive fault: panda_joint5")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.DRIVE_FAULT, "panda_joint5")
+    assert ex.result.fault_cycle == 100  # the fault is read in the cycle it came (lockstep)
     if family == "cia402":
         assert any("EMCY panda_joint5: 0x5000" in e for e in ex.result.events)
 
@@ -744,8 +888,8 @@ def test_drive_fault_with_emcy(family):
 def test_following_error_detected_by_the_drive(family):
     cfg = config(family)
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint1"].inject(jammed=True), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "drive fault: panda_joint1")
-    assert "following error" in ex.result.stop_reason
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.DRIVE_FAULT, "panda_joint1")
+    assert "following error" in ex.result.stop.detail
 
 
 def test_path_tolerance_watchdog():
@@ -753,21 +897,24 @@ def test_path_tolerance_watchdog():
     # Drives with a wide window do not fault; the master's path-tolerance watchdog must stop.
     cfg = replace(cfg, joints=tuple(replace(j, following_error_window=1.0) for j in cfg.joints))
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint4"].inject(jammed=True), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "path tolerance: panda_joint4")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.PATH_TOLERANCE, "panda_joint4")
+    # stopped at the first cycle whose answered feedback was beyond the tolerance
+    err = np.abs(ex.result.commanded[:-1, 3] - ex.result.measured[1:, 3])
+    assert err[ex.result.fault_cycle - 1] > cfg.stream.path_tolerance >= err[:ex.result.fault_cycle - 1].max()
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_delayed_replies(family):
-    cfg = feedback_config(family)
+    cfg = config(family)
     # replies late by six cycles
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint6"].inject(delay=6 / cfg.protocol.rate_hz), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint6")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.FEEDBACK_LOST, "panda_joint6")
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_dropped_frames(family):
     """One lost reply is tolerated; losing them for more than three cycles is not."""
-    cfg = feedback_config(family)
+    cfg = config(family)
 
     def brief(k, s, vd):
         if k == 100:
@@ -776,13 +923,33 @@ def test_dropped_frames(family):
             vd["panda_joint7"].inject(drop=0.0)
 
     traj = motion(cfg)
-    with VirtualDrives(cfg, traj.positions[0]) as vd:
+    with VirtualDrives(cfg, traj.positions[0], lockstep=True) as vd:
         bus = open_bus(cfg.bus)
-        ex = execute(traj, cfg, bus=bus, hook=lambda k, s: brief(k, s, vd), signals=False)
+        ex = execute(traj, cfg, bus=bus, hook=lambda k, s: brief(k, s, vd), signals=False, lockstep=vd.lockstep)
         bus.shutdown()
-    assert ex.result.stop_reason == "completed"
+    assert ex.result.stop == COMPLETED
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: vd["panda_joint7"].inject(drop=1.0), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "feedback lost: panda_joint7")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.FEEDBACK_LOST, "panda_joint7")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_a_benchmark_counts_lost_feedback_where_the_product_stops(family):
+    """measure_timing (tools/bench_streaming.py): the timing watchdogs count the cycles they
+    would have stopped, and the motion goes on to its end; every cycle without an answer is a
+    late reply."""
+    cfg = config(family)
+    traj = motion(cfg)
+    with VirtualDrives(cfg, traj.positions[0], lockstep=True) as vd:
+        bus = open_bus(cfg.bus)
+        ex = execute(traj, cfg, bus=bus, hook=at(100, lambda s: vd["panda_joint7"].inject(drop=1.0)), signals=False,
+                     lockstep=vd.lockstep, measure_timing=True)
+        bus.shutdown()
+    res, n = ex.result, cfg.stream.feedback_timeout_cycles
+    assert res.stop == COMPLETED  # (not at rest: joint 7's last velocity is never renewed)
+    dropped = len(res.t) - 101  # the answers to cycles 100 on
+    assert res.counted == {StopReason.FEEDBACK_LOST: dropped - n + 1}
+    assert res.late_replies() == dropped
+    assert res.summary()["counted"] == {"feedback lost": dropped - n + 1}
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -790,7 +957,7 @@ def test_bus_errors(family):
     cfg = config(family)
     holder = {}
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: holder["bus"].error_frames(2), holder, bus_wrap=FaultyBus)
-    assert_ramp_stop(ex, cap, rest, cfg, "bus errors")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.BUS_ERRORS)
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -799,7 +966,7 @@ def test_bus_off(family):
     holder = {}
     ex, cap, rest, vd = _run_injected(cfg, lambda vd, s: holder["bus"].bus_off(), holder, bus_wrap=FaultyBus)
     res = ex.result
-    assert res.stop_reason.startswith("bus-off"), res.stop_reason
+    assert res.stop.reason is StopReason.BUS_OFF, res.stop_reason
     # No frame can go out: the drives stop on their own command timeout, and nothing was resent.
     assert not res.sent[res.fault_cycle:].any()
     assert rest < 1e-3
@@ -810,8 +977,8 @@ def test_send_failure_enobufs(family):
     cfg = config(family)
     holder = {}
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: holder["bus"].fail_sends(1), holder, bus_wrap=FaultyBus)
-    assert_ramp_stop(ex, cap, rest, cfg, "send failure")
-    assert "No buffer space" in ex.result.stop_reason
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.SEND_FAILURE)
+    assert "No buffer space" in ex.result.stop.detail
     f = ex.result.fault_cycle
     assert not ex.result.sent[f] and ex.result.sent[f + 1]  # the failed setpoint is not resent
 
@@ -820,7 +987,7 @@ def test_send_failure_enobufs(family):
 def test_interrupt_is_a_controlled_stop(family):
     cfg = config(family)
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: s.request_stop(), {})
-    assert_ramp_stop(ex, cap, rest, cfg, "interrupt")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.INTERRUPT)
     assert ex.result.at_rest
 
 
@@ -832,6 +999,7 @@ def test_second_interrupt_is_a_quick_stop():
         s.request_stop()
 
     ex, cap, rest, vd = _run_injected(cfg, twice, {})
+    assert ex.result.stop.reason is StopReason.INTERRUPT and ex.result.stop.quick
     assert "quick stop" in ex.result.stop_reason
     assert rest < 1e-3
 
@@ -840,46 +1008,57 @@ def test_sigterm_in_the_main_thread():
     assert threading.current_thread() is threading.main_thread()
     cfg = config("cia402")
     ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: os.kill(os.getpid(), signal.SIGTERM), {}, signals=True)
-    assert_ramp_stop(ex, cap, rest, cfg, "interrupt")
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.INTERRUPT)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is removed afterwards
 
 
 def test_deadline_misses_are_a_protective_stop():
+    """The master held up 2.5 periods (of virtual time) in four cycles in a row: three late
+    cycles in a row stop it, at the third."""
     cfg = config("cia402", deadline_miss_limit=3)
     period = 1.0 / cfg.protocol.rate_hz
+    ex, cap, rest, _ = _run_injected(cfg, lambda vd, s: None, {})  # the same motion, undisturbed
+    assert ex.result.deadline_misses == 0 and ex.result.stop == COMPLETED
 
-    def slow(k, s):
-        if 100 <= k < 104:
-            time.sleep(2.5 * period)
+    def slow(vd):
+        def hook(k, s):
+            if 100 <= k < 104:
+                vd.lockstep.stall(2.5 * period)
+        return hook
 
+    ex, cap, rest, _ = _run_stalled(cfg, slow)
+    assert_ramp_stop(ex, cap, rest, cfg, StopReason.PROTECTIVE_STOP)
+    assert ex.result.stop.detail == "3 deadline misses in a row" and ex.result.fault_cycle == 103
+    assert np.all(ex.result.lateness[101:104] == pytest.approx(1.5 * period))
+
+
+def _run_stalled(cfg, make_hook):
+    """The test motion in lockstep with hook make_hook(virtual_drives) at every cycle."""
     traj = motion(cfg)
     cap = Capture(cfg)
-    with VirtualDrives(cfg, traj.positions[0]) as vd:
+    with VirtualDrives(cfg, traj.positions[0], lockstep=True) as vd:
         bus = open_bus(cfg.bus)
-        ex = execute(traj, cfg, bus=bus, hook=slow, signals=False, listeners=[cap])
+        ex = execute(traj, cfg, bus=bus, hook=make_hook(vd), signals=False, listeners=[cap], lockstep=vd.lockstep)
         bus.shutdown()
-        time.sleep(0.05)
+        vd.wait(SETTLE)
         rest = max(abs(d.dyn.velocity) / d.spec.scale for d in vd.drives)
-    assert_ramp_stop(ex, cap, rest, cfg, "protective stop: 3 deadline misses")
+    return ex, cap, rest, vd
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_after_a_stop_motion_needs_an_explicit_enable(family):
     cfg = config(family)
     traj = motion(cfg, seconds=0.6)
-    with VirtualDrives(cfg, traj.positions[0]):
-        bus = open_bus(cfg.bus)
-        with ArmDriver(cfg, bus) as arm:
-            arm.enable()
-            from drivers.streaming import Streamer
+    with lockstep_arm(cfg, traj.positions[0]) as (vd, arm):
+        arm.enable()
+        from drivers.streaming import Streamer
 
-            res = Streamer(arm, cfg, hook=at(40, lambda s: s.request_stop())).run(traj.positions)
-            assert res.stop_reason == "interrupt"
-            with pytest.raises(NotEnabledError):
-                arm.command(arm.read_state().positions)
-            arm.enable()
+        res = Streamer(arm, cfg, hook=at(40, lambda s: s.request_stop())).run(traj.positions)
+        assert res.stop == Stop(StopReason.INTERRUPT)
+        with pytest.raises(NotEnabledError):
             arm.command(arm.read_state().positions)
-        bus.shutdown()
+        arm.enable()
+        arm.command(arm.read_state().positions)
 
 
 def test_mit_contact_segments_use_the_lower_stiffness():

@@ -1,8 +1,12 @@
 """Benchmark: 500 Hz streaming of 7 joints + gripper with the virtual drives in a separate
 process, over a python-can-remote bridge on 127.0.0.1 (so drives and streamer do not share one
-interpreter). Prints cycle jitter p50 / p99 / max, deadline misses, command-to-feedback
+interpreter): the timing mode, on the wall clock (dry runs and tests use lockstep instead,
+drivers.lockstep). Prints cycle jitter p50 / p99 / max, deadline misses, late replies (reads
+whose feedback did not answer the cycle before, StreamResult.late_replies), command-to-feedback
 latency, and the worst-case bus load the configuration needs on 1 Mbit/s classic CAN and on
-CAN FD with a 5 Mbit/s data phase.
+CAN FD with a 5 Mbit/s data phase. Here the timing watchdogs measure (Streamer's
+measure_timing: lost feedback and deadline misses are counted, the run goes on); in the
+product they stop the motion.
 
     pip install python-can-remote && python tools/bench_streaming.py [--seconds 30] [--family mit]
 
@@ -25,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+RATE_HZ = 500.0  # [Hz] the streaming rate benchmarked
 
 
 def free_port() -> int:
@@ -66,10 +70,10 @@ def main() -> None:
     print("worst-case bus load of 7 joints + gripper at 500 Hz:")
     for fam in ("cia402", "mit"):
         c = load_drives_config(ROOT / "config" / "drives" / f"panda_{fam}.toml")
-        classic = cycle_load(protocol_class(fam).cycle_frames(c), 500.0, BusConfig(bitrate=1_000_000))
+        classic = cycle_load(protocol_class(fam).cycle_frames(c), RATE_HZ, BusConfig(bitrate=1_000_000))
         fd_cfg = replace(c, bus=replace(c.bus, fd=True))
         fd_frames = [(n, True) for n, _ in protocol_class(fam).cycle_frames(fd_cfg)]
-        fd = cycle_load(fd_frames, 500.0, BusConfig(bitrate=1_000_000, fd=True, data_bitrate=5_000_000))
+        fd = cycle_load(fd_frames, RATE_HZ, BusConfig(bitrate=1_000_000, fd=True, data_bitrate=5_000_000))
         print(f"  {fam:7s}: 1 Mbit/s classic CAN {100 * classic:5.1f} %   CAN FD 1/5 Mbit/s {100 * fd:5.1f} %")
     port = free_port()
     url = f"ws://127.0.0.1:{port}/"
@@ -88,11 +92,11 @@ def main() -> None:
         time.sleep(1.0)
         fd = a.family == "mit"
         # The bridge (JSON over a websocket, three Python processes on this machine's cores) now
-        # and then holds a reply back for several cycles, which a real bus does not: the watchdog
-        # gets 10 cycles here instead of 3, and the late replies are counted and printed.
+        # and then holds a reply back for several cycles, which a real bus does not: the
+        # shipped watchdogs count those cycles here (measure_timing) and the run goes on.
         cfg = replace(cfg, bus=replace(cfg.bus, interface="remote", channel=url, fd=fd),
-                      protocol=replace(cfg.protocol, rate_hz=500.0),
-                      stream=replace(cfg.stream, feedback_timeout_cycles=10, realtime_priority=a.priority))
+                      protocol=replace(cfg.protocol, rate_hz=RATE_HZ),
+                      stream=replace(cfg.stream, realtime_priority=a.priority))
         ages = []
         q0 = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785, 0.02])
         drives = subprocess.Popen([sys.executable, "-m", "drivers.virtual", "--drives", str(src), "--interface", "remote",
@@ -102,20 +106,24 @@ def main() -> None:
         if pin is not None:
             os.sched_setaffinity(0, {cores[-1]})
         assert drives.stdout.readline().strip() == "ready"
-        traj = motion(cfg.names, 500.0, a.seconds, q0)
+        traj = motion(cfg.names, RATE_HZ, a.seconds, q0)
         t0 = time.perf_counter()
-        run = execute(traj, cfg, signals=False, hook=lambda k, st: ages.append(st.arm.read_state().age.max()))
+        run = execute(traj, cfg, signals=False, hook=lambda k, st: ages.append(st.arm.read_state().age.max()),
+                      measure_timing=True)
         wall = time.perf_counter() - t0
         res = run.result
         s = res.summary()
         late = res.lateness
-        period = 1 / 500.0
+        period = 1 / RATE_HZ
         print(f"{a.family} over python-can-remote (drives in another process), {a.seconds:g} s at 500 Hz "
               f"({len(res.t)} cycles, {wall:.1f} s wall): stop reason {s['stop_reason']}")
         print(f"cycle jitter: p50 {s['jitter_us']['p50']:.0f} us, p99 {s['jitter_us']['p99']:.0f} us, "
               f"max {s['jitter_us']['max']:.0f} us (target p99 <= 300 us)")
         print(f"deadline misses: {int((late > period).sum())} cycles late by more than one period, "
               f"{int((late > 2 * period).sum())} by more than two (target 0)")
+        counted = ", ".join(f"{r.value} {n} cycles" for r, n in res.counted.items()) or "none"
+        print(f"late replies: {res.late_replies()} of {(len(res.t) - 1) * len(cfg.joints)} reads; "
+              f"the timing watchdogs would have stopped: {counted}")
         print(f"command-to-feedback latency: p50 {s['latency_ms']['p50']:.2f} ms, p99 {s['latency_ms']['p99']:.2f} ms; "
               f"max following error {np.nanmax(s['max_following_error']):.4f} rad")
         a3 = np.array(ages[5:])

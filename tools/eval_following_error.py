@@ -5,9 +5,11 @@ streamer could pair a setpoint with the feedback that answers it (StreamResult.a
     pbd run --out /tmp/r
     python tools/eval_following_error.py /tmp/r/trajectory.csv [--runs 5] [--family cia402] [--log]
 
-The virtual drives share this process, as in a dry run; run it beside a load (e.g. two
-``python3 -c "while True: pass"``) to see what a busy machine does to the figures. --log
-writes the candump and CSV logs as `pbd execute --log` does (more work on the receiving thread).
+The virtual drives share this process, in lockstep with the streamer as in a dry run
+(drivers.lockstep: every cycle paired, the same figures run after run, however busy the
+machine); --timing runs them on the wall clock instead (watchdogs widened as for drives in this
+process), and beside a load (e.g. ``../shared/tools/under-load 2 -- ...``) shows what a busy
+machine does to the pairing. --log writes the candump and CSV logs as `pbd execute --log` does.
 """
 
 from __future__ import annotations
@@ -28,14 +30,17 @@ from drivers.virtual import VirtualDrives, in_process_watchdogs
 from pbd.io.trajectory import read_trajectory
 
 
-def one_run(traj, family: str, log: bool) -> dict:
+def one_run(traj, family: str, log: bool, timing: bool = False) -> dict:
     cfg = load_drives_config(default_drives_path(family))
-    cfg = in_process_watchdogs(replace(cfg, bus=replace(cfg.bus, channel=f"eval-{uuid.uuid4().hex[:8]}")))
+    cfg = replace(cfg, bus=replace(cfg.bus, channel=f"eval-{uuid.uuid4().hex[:8]}"))
+    if timing:
+        cfg = in_process_watchdogs(cfg)
     start = prepare(traj, cfg)[0][0]
-    with tempfile.TemporaryDirectory() as tmp, VirtualDrives(cfg, start):
+    with tempfile.TemporaryDirectory() as tmp, VirtualDrives(cfg, start, lockstep=not timing) as drives:
         bus = open_bus(cfg.bus)
         try:
-            res = execute(traj, cfg, bus=bus, signals=False, log_dir=Path(tmp) / "log" if log else None).result
+            res = execute(traj, cfg, bus=bus, signals=False, log_dir=Path(tmp) / "log" if log else None,
+                          lockstep=drives.lockstep).result
         finally:
             bus.shutdown()
     arm = np.arange(len(cfg.joints) - 1)  # the gripper finger is in metres: its own line
@@ -54,10 +59,11 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--family", choices=["cia402", "mit"], action="append", help="default: both")
     p.add_argument("--log", action="store_true", help="write the execution logs too")
+    p.add_argument("--timing", action="store_true", help="the drives on the wall clock, not in lockstep")
     a = p.parse_args(argv)
     traj = read_trajectory(a.trajectory)
     for family in a.family or ["cia402", "mit"]:
-        runs = [one_run(traj, family, a.log) for _ in range(a.runs)]
+        runs = [one_run(traj, family, a.log, a.timing) for _ in range(a.runs)]
         for i, r in enumerate(runs):
             print(f"{family:6s} run {i + 1}: {r['stop']}, max following error {r['arm']:.4f} rad "
                   f"({100 * r['arm_window']:.0f} % of the window), finger {1e3 * r['finger']:.3f} mm, "

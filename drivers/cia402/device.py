@@ -3,7 +3,8 @@
 It answers SDO (the LocalNode's server), takes its PDO mapping from its own dictionary when
 NMT starts it, runs the power state machine on the controlword, follows the target position of
 each SYNC with first-order dynamics, answers each SYNC with its TPDO (not one it gets to later
-than the protocol's reply_window: drivers.virtual_drive), produces heartbeats, and
+than the protocol's reply_window: drivers.virtual_drive), produces heartbeats every producer
+time (0x1017, on the drive's clock: the wall clock or lockstep's virtual time), and
 watches what a real drive watches: the master's heartbeat (consumer time, 0x1016), the
 setpoint stream (a command timeout) and the following error (0x6065/0x6066); each of those
 faults it with an EMCY and a quick stop.
@@ -12,9 +13,9 @@ faults it with an EMCY and a quick stop.
 from __future__ import annotations
 
 import logging
-import time
 
 import canopen
+from canopen.nmt import NMT_STATES
 
 from drivers.cia402 import od
 from drivers.cia402.statemachine import (
@@ -29,12 +30,20 @@ from drivers.virtual_drive import VirtualDriveBase
 
 log = logging.getLogger(__name__)
 
+NMT_CODE = {name: code for code, name in NMT_STATES.items()}  # the state byte a heartbeat carries
+
 
 class VirtualCiA402Drive(VirtualDriveBase):
-    def __init__(self, network: canopen.Network, spec, protocol, position: float, rng):
-        super().__init__(spec, protocol, position, rng)
+    def __init__(self, network: canopen.Network, spec, protocol, position: float, rng, clock=None):
+        super().__init__(spec, protocol, position, rng, clock)
         self.network = network
         self.node = canopen.LocalNode(spec.node_id, od.cia402_dictionary(spec.node_id))
+        # The heartbeat producer runs on the drive's clock, not on canopen's send_periodic
+        # thread (which only knows the wall clock): the NmtSlave starts and stops it, on a write
+        # of 0x1017 and on its state changes, through these.
+        self._heartbeat = None
+        self.node.nmt.start_heartbeat = self._start_heartbeat
+        self.node.nmt.stop_heartbeat = self._stop_heartbeat
         network.add_node(self.node)
         self.state = SWITCH_ON_DISABLED
         self.controlword = 0
@@ -58,7 +67,23 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.pdo_ready = True
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
-        self.master_heartbeat = time.monotonic()
+        self.master_heartbeat = self.clock.monotonic(timestamp)
+
+    def _start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        self._stop_heartbeat()
+        if heartbeat_time_ms > 0:
+            self._heartbeat = self.clock.every(heartbeat_time_ms / 1e3, self._beat,
+                                               f"heartbeat node {self.spec.node_id}")
+
+    def _stop_heartbeat(self) -> None:
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
+            self._heartbeat = None
+
+    def _beat(self, now: float) -> None:
+        """One heartbeat (NMT state), unless its loss is injected."""
+        if not self.faults.no_heartbeat:
+            self.network.send_message(0x700 + self.spec.node_id, [NMT_CODE[self.node.nmt.state]])
 
     # -- RPDO / SYNC -------------------------------------------------------------------------------
 
@@ -75,7 +100,7 @@ class VirtualCiA402Drive(VirtualDriveBase):
             self.state, self.controlword = new, cw
             if self.state == OPERATION_ENABLED:
                 self._pending_target = target
-            self.last_command = time.monotonic()
+            self.last_command = self.clock.now()
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         with self.lock:
@@ -132,9 +157,6 @@ class VirtualCiA402Drive(VirtualDriveBase):
         with self.lock:
             if self._mode() != "follow":
                 self._step(now)  # stopping or holding: the drive's own loop runs without SYNC
-            # The heartbeat producer runs in the NmtSlave; an injected loss stops it.
-            if self.faults.no_heartbeat and self.node.nmt._send_task is not None:
-                self.node.nmt.stop_heartbeat()
             if self.state not in (OPERATION_ENABLED, QUICK_STOP_ACTIVE):
                 return
             consumer = self.node.sdo[od.CONSUMER_HEARTBEAT][1].raw & 0xFFFF
@@ -146,12 +168,12 @@ class VirtualCiA402Drive(VirtualDriveBase):
                 self._fault(0x8250)
 
 
-def attach(bus, config, positions, rng):
-    """Virtual drives for every joint of `config` on `bus` (motor-unit start positions);
-    returns (drives, close)."""
+def attach(bus, config, positions, rng, clock=None):
+    """Virtual drives for every joint of `config` on `bus` (motor-unit start positions), on
+    `clock` (default: each its own wall clock); returns (drives, close)."""
     network = canopen.Network(bus)
     network.connect()
-    drives = [VirtualCiA402Drive(network, spec, config.protocol, float(p), rng)
+    drives = [VirtualCiA402Drive(network, spec, config.protocol, float(p), rng, clock)
               for spec, p in zip(config.joints, positions)]
     for d in drives:
         d.node.nmt.state = "PRE-OPERATIONAL"

@@ -5,13 +5,13 @@ communication cycle, the following-error window and time, the drive's heartbeat 
 and its consumer time for the master's heartbeat; PDO mapping: RPDO1 = controlword + target
 position, TPDO1 = statusword + position actual, both synchronous (every SYNC). Then NMT start,
 the master's heartbeat producer, and per cycle: every RPDO, then one SYNC; the drives answer the
-SYNC with their TPDO. EMCY messages and the drives' heartbeats are watched.
+SYNC with their TPDO. EMCY messages and the drives' heartbeats are watched. Times [s] are the
+protocol's clock's (drivers.frame_clock): the wall clock on hardware, virtual time in lockstep.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 import time
 
 import can
@@ -31,7 +31,7 @@ from drivers.cia402.statemachine import (
     OPERATION_ENABLED,
     state_of,
 )
-from drivers.errors import DriveFault, DriverError
+from drivers.errors import DriveFault, DriverError, FaultReport, HeartbeatLoss
 from drivers.protocol import DriveProtocol
 
 log = logging.getLogger(__name__)
@@ -45,33 +45,34 @@ EMCY_TEXT = {
     0x8611: "following error",
     0x8612: "reference limit",
 }
+HEARTBEAT_ERROR = 0x8130  # CiA 301: life guard or heartbeat error
+RESET_PAUSE = 0.01  # [s] after a fault reset, before the next controlword
+STEP_PAUSE = 0.005  # [s] between the controlwords of enabling, and between SYNCs while waiting
+SDO_TIMEOUT = 0.5  # [s] for each SDO answer during set-up
+STATE_TIMEOUT = 0.5  # [s] for every drive to reach a power state
 
 
 class HeartbeatProducer:
-    """The master's heartbeat (NMT state operational) every period [s], on its own thread; a
-    send that fails is noted in events, not raised into the thread (a bus-off is the streamer's
-    to handle)."""
+    """The master's heartbeat (NMT state operational) every period [s] on `clock` (a thread
+    on the wall clock, virtual time in lockstep); a send that fails is noted in events, not
+    raised (a bus-off is the streamer's to handle)."""
 
-    def __init__(self, bus, cob_id: int, period: float, events: list):
+    def __init__(self, bus, cob_id: int, period: float, events: list, clock):
         self.bus, self.period, self.events = bus, period, events
         self.msg = can.Message(arbitration_id=cob_id, data=[0x05], is_extended_id=False)
-        self._stop = threading.Event()
         self.failures = 0
-        self._thread = threading.Thread(target=self._run, name=f"heartbeat 0x{cob_id:X}", daemon=True)
-        self._thread.start()
+        self._task = clock.every(period, self._beat, f"heartbeat 0x{cob_id:X}")
 
-    def _run(self) -> None:
-        while not self._stop.wait(self.period):
-            try:
-                self.bus.send(self.msg)
-            except can.CanError as exc:
-                self.failures += 1
-                if self.failures == 1:
-                    self.events.append(f"master heartbeat not sent: {exc}")
+    def _beat(self, now: float) -> None:
+        try:
+            self.bus.send(self.msg)
+        except can.CanError as exc:
+            self.failures += 1
+            if self.failures == 1:
+                self.events.append(f"master heartbeat not sent: {exc}")
 
     def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
+        self._task.stop()
 
 
 class CiA402Protocol(DriveProtocol):
@@ -94,7 +95,7 @@ class CiA402Protocol(DriveProtocol):
         self.network.connect()
         for i, jd in enumerate(cfg.joints):
             node = canopen.RemoteNode(jd.node_id, od.cia402_dictionary(jd.node_id))
-            node.sdo.RESPONSE_TIMEOUT = 0.5
+            node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT
             self.network.add_node(node)
             self.nodes.append(node)
             self.network.subscribe(0x700 + jd.node_id, self._heartbeat_callback(i))
@@ -132,7 +133,7 @@ class CiA402Protocol(DriveProtocol):
                 raise DriverError(f"{jd.name} (node {jd.node_id}): set-up over SDO failed: {exc}") from None
             tp.add_callback(self._tpdo_callback(i))
         self._heartbeat_task = HeartbeatProducer(self.bus, 0x700 + proto.master_node_id, proto.heartbeat_period,
-                                                 self.events)
+                                                 self.events, self.clock)
         self.network.nmt.state = "OPERATIONAL"
 
     # -- callbacks (notifier thread) ---------------------------------------------------------------
@@ -163,28 +164,31 @@ class CiA402Protocol(DriveProtocol):
         def on_emcy(entry):
             if entry.code == 0:
                 return
-            self._last_emcy[i] = entry.code
             text = EMCY_TEXT.get(entry.code, "emergency")
+            with self.feedback_lock:  # as a TPDO: read_state() sees the fault with its code
+                self._last_emcy[i] = entry.code
+                self.feedback[i].fault = (entry.code, text)
             self.events.append(f"EMCY {self.config.joints[i].name}: 0x{entry.code:04X} {text}")
-            self.feedback[i].fault = (entry.code, text)
         return on_emcy
 
     def _heartbeat_callback(self, i: int):
         def on_heartbeat(can_id, data, timestamp):
-            self._heartbeat_seen[i] = time.monotonic()
+            self._heartbeat_seen[i] = self.clock.monotonic(timestamp)  # when it was on the bus
         return on_heartbeat
 
     def heartbeat_age(self) -> np.ndarray:
-        """Seconds since each drive's last heartbeat (inf before the first)."""
-        now = time.monotonic()
+        """Seconds since each drive's last heartbeat was on the bus (inf before the first)."""
+        now = self.clock.now()
         return np.array([now - t if t else np.inf for t in self._heartbeat_seen])
 
-    def faults(self):
-        out = super().faults()
+    def faults(self) -> list[FaultReport]:
+        """The drives' own faults, then a HeartbeatLoss for each drive without a fault whose
+        last heartbeat is older than heartbeat_timeout."""
+        out = [FaultReport(*f) for f in super().faults()]
         age = self.heartbeat_age()
         for i, a in enumerate(age):
             if np.isfinite(a) and a > self.config.protocol.heartbeat_timeout and not self.feedback[i].fault:
-                out.append((i, 0x8130, f"heartbeat lost ({1e3 * a:.0f} ms)"))
+                out.append(HeartbeatLoss(i, HEARTBEAT_ERROR, f"heartbeat lost ({1e3 * a:.0f} ms)"))
         return out
 
     # -- cycle ------------------------------------------------------------------------------------
@@ -199,12 +203,13 @@ class CiA402Protocol(DriveProtocol):
         self.network.sync.transmit()
 
     def _wait_state(self, want: str, timeout: float) -> None:
+        """SYNC after SYNC until every drive reports `want`, for `timeout` [s, wall clock]."""
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             if all(f.status == want for f in self.feedback):
                 return
             self.network.sync.transmit()
-            time.sleep(0.005)
+            self.clock.pause(STEP_PAUSE)
         bad = [self.config.joints[i].name for i, f in enumerate(self.feedback) if f.status != want]
         raise DriverError(f"drives did not reach {want}: {', '.join(bad)}")
 
@@ -212,16 +217,17 @@ class CiA402Protocol(DriveProtocol):
         faulted = [i for i, f in enumerate(self.feedback) if f.fault]
         if faulted:
             self._write(CW_FAULT_RESET, positions)
-            time.sleep(0.01)
+            self.clock.pause(RESET_PAUSE)
             self._write(CW_DISABLE_VOLTAGE, positions)
-            for i in faulted:
-                self.feedback[i].fault = None
-                self._last_emcy.pop(i, None)
+            with self.feedback_lock:
+                for i in faulted:
+                    self.feedback[i].fault = None
+                    self._last_emcy.pop(i, None)
         for cw in (CW_SHUTDOWN, CW_SWITCH_ON):
             self._write(cw, positions)
-            time.sleep(0.005)
+            self.clock.pause(STEP_PAUSE)
         self._write(CW_ENABLE_OPERATION, positions)
-        self._wait_state(OPERATION_ENABLED, 0.5)
+        self._wait_state(OPERATION_ENABLED, STATE_TIMEOUT)
         for i, f in enumerate(self.feedback):
             if f.fault:
                 jd = self.config.joints[i]

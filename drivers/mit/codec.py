@@ -23,6 +23,8 @@ SPECIAL = {ENABLE: "enable", DISABLE: "disable", SET_ZERO: "zero", CLEAR_ERROR: 
 REPLY_BASE = 0x100
 
 STATE_DISABLED, STATE_ENABLED = 0x0, 0x1
+STATE_ERROR_MIN = 0x8  # states from here on are errors (ERROR_TEXT)
+STATE_COMM_LOST, STATE_OVERLOAD = 0xD, 0xE
 ERROR_TEXT = {
     0x8: "over-voltage",
     0x9: "under-voltage",

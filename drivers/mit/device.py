@@ -18,8 +18,8 @@ REFERENCE_KP = 120.0  # the stiffness at which the joint's time constant is dyn.
 
 
 class VirtualMITDrive(VirtualDriveBase):
-    def __init__(self, bus: can.BusABC, spec, protocol, position: float, rng):
-        super().__init__(spec, protocol, position, rng)
+    def __init__(self, bus: can.BusABC, spec, protocol, position: float, rng, clock=None):
+        super().__init__(spec, protocol, position, rng, clock)
         self.bus = bus
         self.ranges = protocol.mit
         self.state = codec.STATE_DISABLED
@@ -43,9 +43,9 @@ class VirtualMITDrive(VirtualDriveBase):
                 self.kp = self.kd = 0.0
                 self.last_command = now
                 self.beyond_since = None
-            elif kind == "disable" and self.state < 0x8:
+            elif kind == "disable" and self.state < codec.STATE_ERROR_MIN:
                 self.state = codec.STATE_DISABLED
-            elif kind == "clear" and self.state >= 0x8:
+            elif kind == "clear" and self.state >= codec.STATE_ERROR_MIN:
                 self.state = codec.STATE_DISABLED
             elif kind == "zero":
                 self.dyn.position = self.dyn.target = 0.0
@@ -59,7 +59,7 @@ class VirtualMITDrive(VirtualDriveBase):
 
     def _mode(self) -> str:
         if self.state != codec.STATE_ENABLED:
-            return "stop" if self.state >= 0x8 else "hold"
+            return "stop" if self.state >= codec.STATE_ERROR_MIN else "hold"
         if self.kp <= 0.0:
             return "stop" if self.kd > 0 else "hold"
         return "follow"
@@ -69,7 +69,7 @@ class VirtualMITDrive(VirtualDriveBase):
             self.dyn.tau = 0.002 * REFERENCE_KP / self.kp
         self.dyn.step(self._mode(), now, self.faults.jammed)
         if self.state == codec.STATE_ENABLED and self.kp > 0 and self.following_error_exceeded(now):
-            self.state = 0xE
+            self.state = codec.STATE_OVERLOAD
 
     def _send_reply(self, at: float | None = None) -> None:
         """at [s]: the bus time of the frame answered (the joint is sampled then)."""
@@ -91,13 +91,15 @@ class VirtualMITDrive(VirtualDriveBase):
             if self._mode() != "follow":
                 self._step(now)  # following, the commands step the joint (at their bus times)
             if self.state == codec.STATE_ENABLED and now - self.last_command > self.protocol.command_timeout:
-                self.state = 0xD  # communication lost: the firmware damps the joint to rest
+                self.state = codec.STATE_COMM_LOST  # communication lost: the firmware damps the joint to rest
                 self.kp, self.kd = 0.0, self.protocol.stop_kd
 
 
-def attach(bus, config, positions, rng):
-    """Virtual actuators for every joint of `config` on `bus`; returns (drives, close)."""
-    drives = [VirtualMITDrive(bus, spec, config.protocol, float(p), rng) for spec, p in zip(config.joints, positions)]
+def attach(bus, config, positions, rng, clock=None):
+    """Virtual actuators for every joint of `config` on `bus`, on `clock` (default: each its
+    own wall clock); returns (drives, close)."""
+    drives = [VirtualMITDrive(bus, spec, config.protocol, float(p), rng, clock)
+              for spec, p in zip(config.joints, positions)]
     notifier = can.Notifier(bus, [d.on_message for d in drives], 0.05)
 
     def close():

@@ -21,6 +21,10 @@ from drivers.protocol import DriveProtocol
 
 log = logging.getLogger(__name__)
 
+CLEAR_PAUSE = 0.01  # [s] after clearing errors, before enabling
+ENABLE_TIMEOUT = 0.5  # [s] for every actuator to report itself enabled
+POLL_PAUSE = 0.002  # [s] between looks at the replies while enabling
+
 
 class MITProtocol(DriveProtocol):
     feedback_lag_cycles = 2
@@ -43,19 +47,18 @@ class MITProtocol(DriveProtocol):
         r = codec.unpack_reply(bytes(msg.data), self.ranges)
         stamp = self.clock.monotonic(msg.timestamp)
         fb = self.feedback[i]
+        faulted = r["state"] >= codec.STATE_ERROR_MIN
         with self.feedback_lock:  # read_state() sees a reply whole, its time with its values
             fb.position, fb.velocity, fb.torque = r["position"], r["velocity"], r["torque"]
             fb.temperature = r["t_rotor"]
             fb.stamp = stamp
             fb.enabled = r["state"] == codec.STATE_ENABLED
             fb.status = "enabled" if fb.enabled else codec.ERROR_TEXT.get(r["state"], "disabled")
-        if r["state"] >= 0x8:
-            if fb.fault is None:
-                self.events.append(f"{self.config.joints[i].name}: error 0x{r['state']:X} "
-                                   f"{codec.ERROR_TEXT.get(r['state'], '')}")
-            fb.fault = (r["state"], codec.ERROR_TEXT.get(r["state"], "fault"))
-        else:
-            fb.fault = None
+            new = faulted and fb.fault is None
+            fb.fault = (r["state"], codec.ERROR_TEXT.get(r["state"], "fault")) if faulted else None
+        if new:
+            self.events.append(f"{self.config.joints[i].name}: error 0x{r['state']:X} "
+                               f"{codec.ERROR_TEXT.get(r['state'], '')}")
 
     def velocity_resolution(self) -> np.ndarray:
         return np.full(len(self.config.joints), 2 * self.ranges.v_max / 4095)
@@ -71,11 +74,11 @@ class MITProtocol(DriveProtocol):
     def enable(self, positions: np.ndarray) -> None:
         if self.faults():
             self._all(codec.CLEAR_ERROR)
-            time.sleep(0.01)
+            self.clock.pause(CLEAR_PAUSE)
         self._all(codec.ENABLE)
-        t_end = time.monotonic() + 0.5
+        t_end = time.monotonic() + ENABLE_TIMEOUT  # wall clock: how long the actuators may take
         while time.monotonic() < t_end and not all(f.enabled for f in self.feedback):
-            time.sleep(0.002)
+            self.clock.pause(POLL_PAUSE)
         if not all(f.enabled for f in self.feedback):
             bad = [j.name for j, f in zip(self.config.joints, self.feedback) if not f.enabled]
             raise DriverError(f"actuators did not enable: {', '.join(bad)}")
