@@ -23,7 +23,8 @@ from drivers.arm import ArmDriver
 from drivers.bus import InstrumentedBus, open_bus
 from drivers.config import DrivesConfig
 from drivers.errors import PreflightError
-from drivers.preflight import approach, check_bus_load, check_start, check_trajectory, joint_columns, resample
+from drivers.preflight import (approach, check_bus_load, check_start, check_stream, check_trajectory, joint_columns,
+                               joint_units, resample)
 from drivers.streaming import Streamer, StreamResult, prepare_process
 from pbd.io.atomic import replacing, write_text
 
@@ -39,15 +40,19 @@ class Execution:
 
 
 def prepare(traj, config: DrivesConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The trajectory's positions in the drives' joint order at the cycle rate, checked; and
-    its contact flags (none in the file: all False)."""
+    """The trajectory's positions in the drives' joint order at the cycle rate, checked (every
+    sample as written; at another rate, every cycle of the resampled stream too: see
+    drivers.preflight); and its contact flags (none in the file: all False)."""
     P, V = joint_columns(traj.joints, traj.positions, traj.velocities, config)
+    where = {"source": getattr(traj, "source", ""), "lines": getattr(traj, "lines", ()),
+             "units": joint_units(traj, config.names)}
+    check_trajectory(traj.t, P, config, V, **where)
     rate = config.protocol.rate_hz
     if abs(traj.rate_hz - rate) > 1e-9:
         log.info("resampling the trajectory from %g Hz to the drives' %g Hz", traj.rate_hz, rate)
-        P, V = resample(traj.t, P, V, rate)
-    t = np.arange(len(P)) / rate
-    check_trajectory(t, P, config)
+        stream, _ = resample(traj.t, P, V, rate)
+        check_stream(stream, traj.t, config, file_positions=P, **where)
+        P = stream
     return P, np.zeros(len(P), dtype=bool)
 
 

@@ -783,12 +783,12 @@ def _bad(cfg, edit):
 
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("case, edit, match", [
-    ("non-finite", lambda P: P.__setitem__((40, 2), np.nan), "non-finite value, joint panda_joint3, sample 40"),
-    ("position", lambda P: P.__setitem__((50, 3), 0.2), "above the upper position limit, joint panda_joint4, sample 50"),
-    ("velocity", lambda P: P.__setitem__((slice(60, None), 0), P[60:, 0] + 0.05), "velocity limit.*panda_joint1"),
+    ("non-finite", lambda P: P.__setitem__((40, 2), np.nan), "sample 40 .*panda_joint3 position is nan"),
+    ("position", lambda P: P.__setitem__((50, 3), 0.2), "sample 50 .*panda_joint4 position 0.2 above its upper limit"),
+    ("velocity", lambda P: P.__setitem__((slice(60, None), 0), P[60:, 0] + 0.05), "panda_joint1 velocity .* beyond its limit"),
     ("acceleration", lambda P: P.__setitem__((slice(60, None), 1), P[60:, 1] + 0.0035 * np.arange(len(P) - 60)),
-     "acceleration limit.*panda_joint2"),
-    ("jerk", lambda P: _bang_bang(P, 7), "jerk limit.*panda_finger_joint1"),
+     "panda_joint2 acceleration .* beyond its limit"),
+    ("jerk", lambda P: _bang_bang(P, 7), "panda_finger_joint1 jerk .* beyond its limit"),
 ])
 def test_preflight_rejects_before_any_frame(family, case, edit, match):
     cfg = config(family)
@@ -807,7 +807,7 @@ def test_preflight_rejects_non_increasing_time():
     tr = motion(cfg)
     t = tr.t.copy()
     t[30] = t[29]
-    with pytest.raises(PreflightError, match="non-increasing time, sample 30"):
+    with pytest.raises(PreflightError, match="sample 30 .*time .* is not after the previous sample"):
         check_trajectory(t, tr.positions, cfg)
 
 

@@ -5,6 +5,11 @@ CSV: ``t`` [s] in uniform steps of 1 / rate_hz from 0, one position column per j
 the same stem: format, rate_hz, joints, robot, limits, task_frame, grasp, gripper, source_plan
 (and ``samples``, the number of data lines, as for demonstrations). Files are written to
 temporary names and renamed, so a failed run never leaves a half-written trajectory.
+
+The reader takes UTF-8 (a byte-order mark is allowed) and counts lines as editors do (at "\n";
+the header is line 1, so without blank lines sample i is line i + 2; each sample's line is kept
+in ``JointTrajectory.lines``). Whatever the bytes, a bad file is a TrajectoryFormatError naming
+the file, the line, the column and why; never another exception.
 """
 
 from __future__ import annotations
@@ -24,7 +29,8 @@ FORMAT = "pbd-trajectory/1"
 
 @dataclass
 class JointTrajectory:
-    """t (n,) [s]; positions, velocities (n, n_joints) [rad or m, per s]; meta: the sidecar fields."""
+    """t (n,) [s]; positions, velocities (n, n_joints) [rad or m, per s]; meta: the sidecar fields;
+    source: the CSV it was read from ("" in memory); lines: each sample's 1-based line in it."""
 
     joints: list
     rate_hz: float
@@ -32,6 +38,8 @@ class JointTrajectory:
     positions: np.ndarray
     velocities: np.ndarray
     meta: dict = field(default_factory=dict)
+    source: str = ""
+    lines: tuple[int, ...] = ()
 
     @property
     def duration(self) -> float:
@@ -64,14 +72,14 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
     column and reason."""
     csv_path, json_path = stem_paths(path)
     try:
-        meta = json.loads(json_path.read_text())
-    except FileNotFoundError:
-        raise TrajectoryFormatError(json_path, "sidecar JSON not found (no such file)") from None
+        meta = json.loads(_text(json_path, "sidecar JSON"))
     except json.JSONDecodeError as exc:
         raise TrajectoryFormatError(json_path, f"not valid JSON ({exc.msg})", exc.lineno) from None
+    except (ValueError, RecursionError) as exc:  # an integer of more than 4300 digits; nesting too deep
+        raise TrajectoryFormatError(json_path, f"not valid JSON ({type(exc).__name__}: {exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise TrajectoryFormatError(json_path, f"format is {meta.get('format') if isinstance(meta, dict) else None!r}, "
-                                               f"expected {FORMAT!r}")
+        raise TrajectoryFormatError(json_path, f"format is {_shown(meta.get('format') if isinstance(meta, dict) else None)}"
+                                               f", expected {json.dumps(FORMAT)}")
     joints = meta.get("joints")
     if not isinstance(joints, list) or not joints or not all(isinstance(j, str) and j for j in joints):
         raise TrajectoryFormatError(json_path, "'joints' must be a non-empty list of joint names")
@@ -79,14 +87,13 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
         raise TrajectoryFormatError(json_path, "'joints' names a joint twice")
     try:
         rate = float(meta.get("rate_hz"))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         rate = math.nan
     if not (math.isfinite(rate) and rate > 0):
-        raise TrajectoryFormatError(json_path, f"'rate_hz' must be a positive number, got {meta.get('rate_hz')!r}")
-    try:
-        lines = csv_path.read_text().splitlines()
-    except FileNotFoundError:
-        raise TrajectoryFormatError(csv_path, "trajectory CSV not found (no such file)") from None
+        raise TrajectoryFormatError(json_path, f"'rate_hz' must be a positive number, got {_shown(meta.get('rate_hz'))}")
+    lines = [line.removesuffix("\r") for line in _text(csv_path, "trajectory CSV").split("\n")]
+    if lines[-1] == "":
+        lines.pop()  # the newline that ends the last line
     expected = ["t", *joints, *(f"{j}.v" for j in joints)]
     if not lines:
         raise TrajectoryFormatError(csv_path, "empty file: no header", 1)
@@ -98,10 +105,11 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
               (f"unexpected {extra}" if extra else "")
         raise TrajectoryFormatError(csv_path, f"header must be t, the joints, then <joint>.v in the sidecar's order "
                                               f"({why or 'wrong order'})", 1)
-    rows = []
+    rows, numbers = [], []
     for n, line in enumerate(lines[1:], start=2):
         if not line.strip():
             continue
+        numbers.append(n)
         cells = line.split(",")
         if len(cells) != len(expected):
             raise TrajectoryFormatError(csv_path, f"{len(cells)} fields, expected {len(expected)}", n)
@@ -118,6 +126,8 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
     if not rows:
         raise TrajectoryFormatError(csv_path, "no samples", 2)
     samples = meta.get("samples")
+    if samples is not None and (isinstance(samples, bool) or not isinstance(samples, int)):
+        raise TrajectoryFormatError(json_path, f"'samples' must be the number of data lines, got {_shown(samples)}")
     if samples is not None and samples != len(rows):
         raise TrajectoryFormatError(csv_path, f"{len(rows)} samples but the sidecar records {samples} "
                                               f"(truncated or padded copy?)")
@@ -127,8 +137,29 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
     bad = np.flatnonzero(np.abs(t - k / rate) > 1e-6 + 1e-9 * k)
     if len(bad):
         i = int(bad[0])
-        raise TrajectoryFormatError(csv_path, f"t = {t[i]!r} but samples must be 1/rate_hz = {1 / rate:g} s apart "
-                                              f"from 0 (expected {i / rate:g})", i + 2, "t")
+        raise TrajectoryFormatError(csv_path, f"t = {float(t[i]):.9g} but samples must be 1/rate_hz = {1 / rate:g} s "
+                                              f"apart from 0 (expected {i / rate:g})", numbers[i], "t")
     n = len(joints)
     extra = {k_: v for k_, v in meta.items() if k_ not in ("format", "rate_hz", "joints", "samples")}
-    return JointTrajectory(list(joints), rate, t, data[:, 1:1 + n], data[:, 1 + n:], extra)
+    return JointTrajectory(list(joints), rate, t, data[:, 1:1 + n], data[:, 1 + n:], extra, str(csv_path),
+                           tuple(numbers))
+
+
+def _shown(value, most: int = 40) -> str:
+    """A sidecar value as JSON writes it, cut to `most` characters."""
+    text = json.dumps(value)
+    return text if len(text) <= most else text[:most] + "..."
+
+
+def _text(path: Path, what: str) -> str:
+    """The file's text (UTF-8, a byte-order mark dropped); TrajectoryFormatError if it cannot be read."""
+    try:
+        return path.read_bytes().decode("utf-8-sig")
+    except FileNotFoundError:
+        raise TrajectoryFormatError(path, f"{what} not found (no such file)") from None
+    except UnicodeDecodeError as exc:
+        line = path.read_bytes()[:exc.start].count(b"\n") + 1
+        raise TrajectoryFormatError(path, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})",
+                                    line) from None
+    except OSError as exc:
+        raise TrajectoryFormatError(path, f"cannot read the {what} ({exc.strerror or exc})") from None
