@@ -120,10 +120,11 @@ def value_position(text: str, table: str, key: str, index: int | None = None) ->
 
 
 def read_text(path: str | Path, what: str) -> str:
-    """The file's text; ConfigError if it is missing, unreadable or not UTF-8."""
+    """The file's text (UTF-8, a byte-order mark allowed: editors on Windows write one); ConfigError
+    if it is missing, unreadable or not UTF-8."""
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise ConfigError(f"{path}: {what} not found") from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -172,3 +172,12 @@ def test_a_bad_drives_value_on_the_command_line_is_one_line_exit_2_and_nothing_s
     assert code == 2
     assert err.count("\n") == 1 and expect in err and err.startswith(f"pbd {command}: {path}:"), err
     assert not out.exists()
+
+
+def test_a_config_saved_with_a_byte_order_mark_reads_as_without_one(tmp_path):
+    """Editors on Windows save UTF-8 with a byte-order mark; tomllib alone refuses it."""
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + CIA402.read_bytes())
+    from dataclasses import replace
+
+    assert replace(load_drives_config(path), source="") == replace(load_drives_config(CIA402), source="")
