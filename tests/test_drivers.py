@@ -314,28 +314,29 @@ def test_following_error_pairs_each_setpoint_with_the_feedback_that_answers_it()
 
 
 def test_frame_clock_puts_bus_timestamps_on_the_monotonic_clock(caplog, monkeypatch):
+    """The conversion is arithmetic on two clocks, so both are frozen here (a busy host cannot
+    move them between two reads): the system clock that stamps frames and the monotonic one."""
     from drivers.frame_clock import FrameClock
 
+    now = {"system": 1.7e9, "monotonic": 500.0}  # [s]
+    monkeypatch.setattr(time, "time", lambda: now["system"])
+    monkeypatch.setattr(time, "monotonic", lambda: now["monotonic"])
     clock = FrameClock("test bus")
-    before = time.monotonic()
-    t = clock.monotonic(time.time() - 0.010)  # a frame on the bus 10 ms ago
-    assert before - 0.012 < t < time.monotonic() - 0.009
-    assert clock.monotonic(time.time() + 0.0005) <= time.monotonic()  # a hair early: now, never later
-    assert abs(clock.monotonic(None) - time.monotonic()) < 0.005  # no timestamp: now
+    assert clock.monotonic(now["system"] - 0.010) == pytest.approx(499.990, abs=1e-6)  # on the bus 10 ms ago
+    assert clock.monotonic(now["system"] + 0.0005) == 500.0  # a hair early: now, never later
+    assert clock.monotonic(None) == 500.0  # no timestamp: now
     assert not caplog.records and clock.foreign == 0
     # the system clock stepped an hour ahead between two frames: the next frame's delay is
     # still its own (each frame is converted with the clocks of its moment)
-    stamp = time.time() - 0.010
-    monkeypatch.setattr(time, "time", lambda real=time.time: real() + 3600.0)
-    assert clock.monotonic(time.time() - 0.010) == pytest.approx(time.monotonic() - 0.010, abs=0.002)
+    stamp = now["system"] - 0.010
+    now["system"] += 3600.0
+    assert clock.monotonic(now["system"] - 0.010) == pytest.approx(499.990, abs=1e-6)
     # a frame stamped before the step now looks an hour old: not a bus time, timed when handled
-    assert abs(clock.monotonic(stamp) - time.monotonic()) < 0.005 and clock.foreign == 1
-    monkeypatch.undo()
+    assert clock.monotonic(stamp) == 500.0 and clock.foreign == 1
     # an adapter counting from its own start: every frame timed when handled, said once
     other = FrameClock("usb adapter")
     with caplog.at_level("WARNING"):
-        assert abs(other.monotonic(12.5) - time.monotonic()) < 0.005
-        assert abs(other.monotonic(12.6) - time.monotonic()) < 0.005
+        assert other.monotonic(12.5) == 500.0 and other.monotonic(12.6) == 500.0
     assert other.foreign == 2
     assert sum("usb adapter" in r.getMessage() for r in caplog.records) == 1
 
