@@ -1,17 +1,34 @@
 """Executing a trajectory file on the drives: pre-flight, optional approach, streaming, logs.
 
 The log directory gets ``bus.log`` (every frame sent and received, candump -L format through
-python-can's CanutilsLogWriter), ``joints.csv`` (commanded vs measured per cycle) and
-``summary.json`` (duration, max following error, jitter percentiles, deadline misses, latency,
-bus load, stop reason, and the clock: ``lockstep`` for virtual drives stepped with the master,
-drivers.lockstep, where jitter is 0 by construction; ``wall`` otherwise).
+python-can's CanutilsLogWriter), ``joints.csv`` (commanded vs measured per cycle; ``t`` [s] from
+the first cycle) and ``summary.json`` (StreamResult.summary: duration, following error, stop
+reason, the clock, jitter, deadline misses, latency, bus load). Which time they are on depends
+on the clock:
+
+- ``wall`` (drives on a real bus, the timing mode): bus.log has the frames' python-can
+  timestamps (the system clock), the timing figures are measurements;
+- ``lockstep`` (virtual drives stepped with the master, drivers.lockstep): nothing is measured,
+  virtual time moves one period per cycle. bus.log is on joints.csv's time base: virtual time
+  [s] from the first cycle (the set-up frames before it are negative), a frame the master sent
+  at the time it was sent, a frame it received at the time its clock gives it (the answer
+  delay after the cycle), written in time order; the cycles' setpoint frames are at joints.csv's
+  ``t``. joints.csv's ``lateness_us`` is empty and summary.json's timing figures are null with
+  the reason (``not_measured``); the measured bus load is the wire time (worst-case stuffing,
+  drivers.bus.frame_time) of the frames on virtual time between the first and the last cycle
+  over that time, i.e. what the streaming cycles put on the wire, without the set-up frames
+  that take no virtual time.
 """
 
 from __future__ import annotations
 
+import copy
 import csv
+import heapq
+import itertools
 import json
 import logging
+import threading
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,11 +37,12 @@ import can
 import numpy as np
 
 from drivers.arm import ArmDriver
-from drivers.bus import InstrumentedBus, open_bus
+from drivers.bus import BusConfig, InstrumentedBus, frame_time, open_bus
 from drivers.config import DrivesConfig
 from drivers.errors import PreflightError
 from drivers.preflight import (approach, check_bus_load, check_start, check_stream, check_trajectory, joint_columns,
                                joint_units, resample)
+from drivers.lockstep import SLACK
 from drivers.streaming import Streamer, StreamResult, prepare_process
 from pbd.io.atomic import replacing, write_text
 
@@ -56,14 +74,86 @@ def prepare(traj, config: DrivesConfig) -> tuple[np.ndarray, np.ndarray]:
     return P, np.zeros(len(P), dtype=bool)
 
 
+class LockstepFrames(can.Listener):
+    """Every frame the master sends or receives in lockstep, on virtual time: the wire time
+    per virtual instant (for the bus load of the streaming cycles, load()) and, given a
+    writer (a CanutilsLogWriter), the log on joints.csv's time base (the module's docstring).
+
+    clock: the master's LockstepClock; a sent frame (is_rx False) is at now(), a received one
+    at monotonic() (the answer delay after the cycle). Frames are noted in the order the
+    threads get to them, an answer possibly before the rest of its cycle's frames: they are
+    held until virtual time has passed them, and until the origin (start(), the first cycle's
+    time) is known, then written in time order (the order noted among equal times), each a
+    copy with its timestamp [s] from the origin. stop() writes what is held (the origin unknown,
+    no cycle ran: from the first frame's time) and closes the writer."""
+
+    def __init__(self, clock, bus: BusConfig, writer: can.Listener | None = None):
+        self.clock, self.bus, self.writer = clock, bus, writer
+        self.origin: float | None = None
+        self._wire: dict[int, float] = {}  # [ns] virtual time -> wire time [s] of its frames
+        self._held: list = []  # heap of (time, order, message)
+        self._order = itertools.count()
+        self._lock = threading.Lock()  # frames come from the receiving thread and the streaming one
+
+    def on_message_received(self, msg: can.Message) -> None:
+        t = self.clock.monotonic(msg.timestamp) if msg.is_rx else self.clock.now()
+        with self._lock:
+            if not msg.is_error_frame:
+                key = round(1e9 * t)
+                self._wire[key] = self._wire.get(key, 0.0) + frame_time(len(msg.data), self.bus, msg.is_fd,
+                                                                        msg.is_extended_id)
+            if self.writer is not None:
+                heapq.heappush(self._held, (t, next(self._order), msg))
+                self._flush(self.clock.now())
+
+    def start(self, t0: float) -> None:
+        """The origin [s, virtual]: the first cycle's time (joints.csv's t = 0)."""
+        with self._lock:
+            self.origin = t0
+            self._flush(self.clock.now())
+
+    def _flush(self, until: float) -> None:
+        """Write the held frames up to `until` [s, virtual]: no frame noted later is earlier."""
+        if self.origin is None:
+            return
+        while self._held and self._held[0][0] <= until + SLACK:
+            t, _, msg = heapq.heappop(self._held)
+            out = copy.copy(msg)
+            out.timestamp = t - self.origin
+            self.writer.on_message_received(out)
+
+    def load(self, t0: float, t1: float) -> float:
+        """The wire time of the frames on virtual time in [t0, t1) [s] as a share of t1 - t0
+        (nan if t1 <= t0)."""
+        if not t1 > t0 + SLACK:
+            return float("nan")
+        lo, hi = round(1e9 * t0), round(1e9 * t1)
+        with self._lock:
+            wire = sum(w for k, w in self._wire.items() if lo <= k < hi)
+        return wire / (t1 - t0)
+
+    def stop(self) -> None:
+        if self.writer is None:
+            return
+        with self._lock:
+            if self.origin is None and self._held:
+                self.origin = self._held[0][0]
+            self._flush(float("inf"))
+        self.writer.stop()
+
+
 def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load: float) -> None:
+    """joints.csv and summary.json (bus.log is written while streaming); lateness_us is empty in
+    lockstep (not measured)."""
     log_dir.mkdir(parents=True, exist_ok=True)
+    timed = res.clock != "lockstep"
     with replacing(log_dir / "joints.csv") as (fh,):
         w = csv.writer(fh)
         w.writerow(["t", *(f"{n}.cmd" for n in names), *(f"{n}.meas" for n in names), "lateness_us"])
         t0 = res.t[0] if len(res.t) else 0.0
         for t, c, m, late in zip(res.t, res.commanded, res.measured, res.lateness):
-            w.writerow([f"{t - t0:.6f}", *(f"{v:.9g}" for v in c), *(f"{v:.9g}" for v in m), f"{1e6 * late:.1f}"])
+            w.writerow([f"{t - t0:.6f}", *(f"{v:.9g}" for v in c), *(f"{v:.9g}" for v in m),
+                        f"{1e6 * late:.1f}" if timed else ""])
     summary = res.summary()
     summary["bus_load"]["planned"] = planned_load
     summary["joints"] = names
@@ -94,11 +184,17 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             stack.callback(raw.shutdown)  # the wrapper only: it leaves the lockstep
             clock = lockstep.master_clock()
         listeners = list(listeners)
+        writer = frames = None
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
             writer = can.CanutilsLogWriter(str(log_dir / "bus.log"), channel=config.bus.channel)
+        if clock is not None:  # lockstep: the log and the bus load on virtual time
+            frames = writer = LockstepFrames(clock, config.bus, writer)
+        if writer is not None:
             stack.callback(writer.stop)
             listeners.append(writer)
+        if frames is not None:
+            hook = _starting(frames, hook)
         ibus = InstrumentedBus(raw, config.bus, listeners, clock)
         stack.callback(ibus.shutdown)
         policy = prepare_process(config)  # before any drive is connected: it can stall the process
@@ -122,7 +218,22 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
         else:
             res = streamer.run(positions, flags)
         res.planned_load = planned_load
+        if frames is not None and len(res.t):
+            # the streaming cycles (the last one's time also has the disabling frames after it)
+            res.measured_load, res.load_over_cycles = frames.load(res.t[0], res.t[-1]), True
         if log_dir is not None:
             write_logs(log_dir, res, config.names, planned_load)
     return Execution(res, positions, n_approach, log_dir)
 
+
+
+def _starting(frames: LockstepFrames, hook):
+    """The streamer's hook that gives `frames` the first cycle's time, then calls `hook`."""
+
+    def first(k, streamer):
+        if k == 0:
+            frames.start(streamer.clock.now())
+        if hook is not None:
+            hook(k, streamer)
+
+    return first

@@ -75,6 +75,10 @@ class StopReason(Enum):
 # The watchdogs about the host's timing rather than the drives: counted in a benchmark.
 TIMING_WATCHDOGS = frozenset({StopReason.FEEDBACK_LOST, StopReason.PROTECTIVE_STOP})
 
+# In lockstep (virtual time) the host's timing is not measured: these summary figures are null.
+NOT_MEASURED = "lockstep (virtual time): no timing measured"
+TIMING_FIGURES = ("jitter_us", "deadline_misses", "latency_ms")
+
 
 @dataclass(frozen=True)
 class Stop:
@@ -142,6 +146,7 @@ class StreamResult:
     reply_window: float = 0.0
     clock: str = "wall"
     counted: dict = field(default_factory=dict)
+    load_over_cycles: bool = False  # measured_load is over the streaming cycles (drivers.execute)
 
     @property
     def stop_reason(self) -> str:
@@ -196,20 +201,34 @@ class StreamResult:
         return out
 
     def summary(self) -> dict:
+        """The run's figures (summary.json). On the wall clock the timing figures are
+        measurements; in lockstep (clock "lockstep") virtual time moves one period per cycle,
+        so jitter_us, deadline_misses and latency_ms are null (their members too) and
+        not_measured gives the reason and the figures (null on the wall clock). The measured
+        bus load is the wire time of the frames (worst-case stuffing) over the time given by
+        bus_load.measured_over; in lockstep it is given only over the streaming cycles
+        (load_over_cycles, drivers.execute), else null: the set-up frames take no virtual time."""
         ferr = self.max_following_error()
         lat = self.latency[np.isfinite(self.latency)]
         pct = lambda a, q: float(np.percentile(a, q)) if len(a) else float("nan")  # noqa: E731
+        timed = self.clock != "lockstep"
+        over = "the streaming cycles" if self.load_over_cycles else "the run since the bus opened"
+        measured_load = self.measured_load if timed or self.load_over_cycles else None
         return {
             "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle, "clock": self.clock,
+            "not_measured": None if timed else {"reason": NOT_MEASURED, "figures": list(TIMING_FIGURES)},
             "cycles": int(len(self.t)), "duration": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
             "max_following_error": ferr.tolist() if len(self.t) > self.lag else [],
             # the share of cycles whose feedback the figure above could pair, per joint
             "following_error_cycles": self.answered()[self.lag:].mean(axis=0).tolist() if len(self.t) > self.lag else [],
             "jitter_us": {"p50": 1e6 * pct(self.lateness, 50), "p99": 1e6 * pct(self.lateness, 99),
-                          "max": 1e6 * float(self.lateness.max()) if len(self.lateness) else float("nan")},
-            "deadline_misses": int(self.deadline_misses),
-            "latency_ms": {"p50": 1e3 * pct(lat, 50), "p99": 1e3 * pct(lat, 99)},
-            "bus_load": {"planned": self.planned_load, "measured": self.measured_load},
+                          "max": 1e6 * float(self.lateness.max()) if len(self.lateness) else float("nan")}
+            if timed else dict.fromkeys(("p50", "p99", "max")),
+            "deadline_misses": int(self.deadline_misses) if timed else None,
+            "latency_ms": {"p50": 1e3 * pct(lat, 50), "p99": 1e3 * pct(lat, 99)} if timed
+            else dict.fromkeys(("p50", "p99")),
+            "bus_load": {"planned": self.planned_load, "measured": measured_load,
+                         "measured_over": f"{over} ({'wall clock' if timed else 'virtual time'})"},
             "late_replies": self.late_replies() if len(self.t) else 0,
             "counted": {r.value: n for r, n in self.counted.items()},
             "at_rest": bool(self.at_rest), "events": self.events,

@@ -422,11 +422,15 @@ def cmd_execute(args) -> int:
     ferr = float(np.nanmax(s["max_following_error"])) if s["max_following_error"] else float("nan")
     _say(f"stop reason: {s['stop_reason']} after {s['cycles']} cycles ({s['duration']:.2f} s at "
          f"{cfg.protocol.rate_hz:g} Hz{', after a %d-cycle approach' % run.approach_cycles if run.approach_cycles else ''})")
-    _say(f"max following error {ferr:.5f}; cycle jitter p50 {s['jitter_us']['p50']:.0f} us, p99 "
-         f"{s['jitter_us']['p99']:.0f} us, max {s['jitter_us']['max']:.0f} us; {s['deadline_misses']} deadline misses; "
-         f"command-to-feedback p50 {s['latency_ms']['p50']:.2f} ms")
-    _say(f"bus load: planned {100 * run.result.planned_load:.1f} % (worst case), measured "
-         f"{100 * run.result.measured_load:.1f} %; at rest: {'yes' if s['at_rest'] else 'NOT CONFIRMED'}"
+    timing = s["not_measured"]["reason"] if s["not_measured"] else (
+        f"cycle jitter p50 {s['jitter_us']['p50']:.0f} us, p99 {s['jitter_us']['p99']:.0f} us, max "
+        f"{s['jitter_us']['max']:.0f} us; {s['deadline_misses']} deadline misses; "
+        f"command-to-feedback p50 {s['latency_ms']['p50']:.2f} ms")
+    _say(f"max following error {ferr:.5f}; {timing}")
+    load = s["bus_load"]
+    measured = "not measured" if load["measured"] is None else f"{100 * load['measured']:.1f} %"
+    _say(f"bus load: planned {100 * run.result.planned_load:.1f} % (worst case), measured {measured} over "
+         f"{load['measured_over']}; at rest: {'yes' if s['at_rest'] else 'NOT CONFIRMED'}"
          + (f"; logs in {log_dir}/" if log_dir else ""))
     if s["stop_reason"] == "interrupt":
         raise Interrupted(f"interrupted: the arm was brought to a controlled stop after {s['cycles']} cycles")
@@ -679,8 +683,10 @@ def cmd_run(args) -> int:
     sm = run.result.summary()
     _say(f"7. execute (virtual CiA 402 drives in lockstep, {drives.protocol.rate_hz:g} Hz, feedback watched over "
          f"{drives.stream.feedback_timeout_cycles} cycles): {sm['stop_reason']}, "
-         f"{sm['cycles']} cycles, max following error {np.nanmax(sm['max_following_error']):.4f} rad, jitter p99 "
-         f"{sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses -> {out / 'execute'}/")
+         f"{sm['cycles']} cycles, max following error {np.nanmax(sm['max_following_error']):.4f} rad, "
+         + (sm["not_measured"]["reason"] if sm["not_measured"] else
+            f"jitter p99 {sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses")
+         + f" -> {out / 'execute'}/")
     _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
     _say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
     from pbd.run_report import write_report

@@ -2,6 +2,11 @@
 (what ``pbd run`` writes): the regression table, the noise-removal table with its baselines, and
 pictures -- each segment's demonstrated vs derived path, spindle configurations in the task
 plane along the command, the joint trajectories against their limits, the streaming jitter.
+
+The jitter is drawn for an execution log on the wall clock (the timing mode); a lockstep one
+(summary.json's clock "lockstep": virtual time, nothing measured) gets a sentence saying so
+instead of a histogram of zeros. Logs written before summary.json said which timing it had
+(its timing figures as zeros, no not_measured) are read by their clock.
 """
 
 from __future__ import annotations
@@ -128,6 +133,12 @@ def plot_jitter(lateness_us: np.ndarray, period_us: float, path: Path) -> Path:
     return _save(fig, path, dpi=110)
 
 
+def timing_measured(summary: dict) -> bool:
+    """Whether an execution's summary.json has measured timing: not in lockstep (its clock; a
+    log from before the clock was recorded ran on the wall clock)."""
+    return summary.get("clock", "wall") != "lockstep" and not summary.get("not_measured")
+
+
 def _md_tables_to_html(md: str) -> str:
     """Markdown (headings, paragraphs, pipe tables, `code`) to HTML: enough for our reports."""
     out, table = [], []
@@ -185,7 +196,7 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
     if (exe / "joints.csv").exists() and (exe / "summary.json").exists():
         summary = json.loads((exe / "summary.json").read_text())
         data = np.genfromtxt(exe / "joints.csv", delimiter=",", names=True)
-        if "lateness_us" in data.dtype.names:
+        if timing_measured(summary) and "lateness_us" in data.dtype.names:
             period = 1e6 * float(np.median(np.diff(data["t"]))) if len(data) > 1 else 0.0
             pics["jitter"] = plot_jitter(data["lateness_us"], period, out_dir / "jitter.png")
     rep = traj.meta.get("report", {})
@@ -195,16 +206,30 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
                   f"{1e3 * rep['max_position_deviation']:.3f} mm / {np.degrees(rep['max_angle_deviation']):.3f} deg, "
                   f"min clearance {1e3 * rep['min_clearance']:.1f} mm, min manipulability "
                   f"{rep['min_manipulability']:.3f}.", ""]
+    notes = {}  # pictures not drawn: name -> the sentence in their place
     if summary:
+        if timing_measured(summary):
+            timing = (f"jitter p99 {summary['jitter_us']['p99']:.0f} us, {summary['deadline_misses']} deadline "
+                      f"misses.")
+        else:
+            from drivers.streaming import NOT_MEASURED
+
+            reason = (summary.get("not_measured") or {}).get("reason", NOT_MEASURED)
+            timing = f"{reason}."
+            notes["jitter"] = (f"No jitter histogram ({reason}): the execution was stepped on virtual time, one "
+                               f"period per cycle, so its cycle times say nothing about the host; the timing "
+                               f"mode (tools/bench_streaming.py) measures them.")
+            (out_dir / "jitter.png").unlink(missing_ok=True)  # a histogram of an earlier run would mislead
         lines += [f"Execution on virtual drives: {summary['stop_reason']}, {summary['cycles']} cycles, max following "
-                  f"error {np.nanmax(summary['max_following_error']):.4f}, jitter p99 {summary['jitter_us']['p99']:.0f} us, "
-                  f"{summary['deadline_misses']} deadline misses.", ""]
+                  f"error {np.nanmax(summary['max_following_error']):.4f}, {timing}", ""]
     body = [(run_dir / "model.md").read_text(), (run_dir / "plan.md").read_text()]
     md = "\n".join(lines) + "\n" + "\n\n".join(body) + "\n\n## Pictures\n\n" + "\n".join(
-        f"![{k}]({p.name})" for k, p in pics.items()) + "\n"
+        f"![{k}]({p.name})" for k, p in pics.items()) + "\n" + "".join(
+        f"\n### {k}\n\n{text}\n" for k, text in notes.items())
     write_text(out_dir / "report.md", md)
     imgs = "".join(f'<h3>{k}</h3><img alt="{k}" src="data:image/png;base64,'
                    f'{base64.b64encode(p.read_bytes()).decode()}" style="max-width:100%">' for k, p in pics.items())
+    imgs += "".join(f"<h3>{k}</h3><p>{html.escape(text)}</p>" for k, text in notes.items())
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>pbd run report</title><style>"
             "body{font-family:sans-serif;margin:2em;max-width:1400px} table{border-collapse:collapse;font-size:11px}"
             "td,th{border:1px solid #ccc;padding:2px 4px} code{font-size:10px}</style></head><body>"

@@ -129,14 +129,75 @@ def test_run_on_the_embedded_default(tmp_path):
     work = tmp_path / "work"
     last = res.stdout.strip().splitlines()[-2:]
     assert last == [f"report: {work / 'report' / 'report.html'}", f"preview page: {work / 'preview.html'}"]
+    # the execute step ran in lockstep: no timing figures, in the printed line nor in the report
+    step7 = next(line for line in res.stdout.splitlines() if line.startswith("7. execute"))
+    assert "lockstep (virtual time): no timing measured" in step7 and "jitter" not in step7
     page = (work / "report" / "report.html").read_text()
-    assert page.count("<table>") >= 2 and page.count("data:image/png;base64,") == 4
+    assert page.count("<table>") >= 2 and page.count("data:image/png;base64,") == 3
+    assert "No jitter histogram (lockstep (virtual time): no timing measured)" in page
     md = (work / "report" / "report.md").read_text()
-    for name in ("segments", "configurations", "joints", "jitter"):
+    for name in ("segments", "configurations", "joints"):
         assert f"]({name}.png)" in md and (work / "report" / f"{name}.png").stat().st_size > 10_000
+    assert "](jitter.png)" not in md and not (work / "report" / "jitter.png").exists()
     assert (work / "preview.html").stat().st_size > 100_000
     summary = json.loads((work / "execute" / "summary.json").read_text())
-    assert summary["stop_reason"] == "completed"
+    assert summary["stop_reason"] == "completed" and summary["clock"] == "lockstep"
+
+
+def _run_dir(tmp_path, plan_file, trajectory_file, clock: str) -> Path:
+    """A run directory with the default plan and trajectory and an execution log on `clock`
+    (drivers.execute.write_logs of a made-up run: 400 cycles at 250 Hz, on the wall clock with
+    lateness up to 180 us)."""
+    import numpy as np
+
+    from drivers.execute import write_logs
+    from drivers.streaming import COMPLETED, StreamResult
+
+    run = tmp_path / clock
+    run.mkdir()
+    shutil.copy(plan_file, run / "plan.json")
+    shutil.copy(trajectory_file, run / "trajectory.csv")
+    shutil.copy(trajectory_file.with_suffix(".json"), run / "trajectory.json")
+    (run / "model.md").write_text("# model\n")
+    (run / "plan.md").write_text("# plan\n")
+    n = 400
+    lateness = np.zeros(n) if clock == "lockstep" else np.random.default_rng(0).uniform(0.0, 1.8e-4, n)
+    res = StreamResult(COMPLETED, None, 1.0 + np.arange(n) / 250.0, np.zeros((n, 2)), np.full((n, 2), 1e-4),
+                       lateness, 0, np.full(n, 1e-3), True, clock=clock)
+    write_logs(run / "execute", res, ["a", "b"], 0.4)
+    return run
+
+
+def test_the_report_draws_the_jitter_of_a_timing_mode_log_and_says_why_not_for_a_lockstep_one(
+        tmp_path, task, default_plan_file, default_trajectory_file):
+    """The run report's jitter histogram is a measurement: drawn for an execution on the wall
+    clock, and for a lockstep one (virtual time) a sentence in its place, not a histogram of
+    zeros; an old lockstep summary.json (zeros, no not_measured) reads the same way."""
+    from pbd.run_report import write_report
+
+    timed = _run_dir(tmp_path, default_plan_file, default_trajectory_file, "wall")
+    page, md = write_report(timed, task)
+    html, text = page.read_text(), md.read_text()
+    assert html.count("data:image/png;base64,") == 4 and "](jitter.png)" in text
+    assert (timed / "report" / "jitter.png").stat().st_size > 10_000
+    p99 = json.loads((timed / "execute" / "summary.json").read_text())["jitter_us"]["p99"]
+    assert 150 < p99 < 180 and f"jitter p99 {p99:.0f} us, 0 deadline misses." in text
+    assert "No jitter histogram" not in text
+
+    virtual = _run_dir(tmp_path, default_plan_file, default_trajectory_file, "lockstep")
+    for old in (False, True):
+        if old:  # a summary.json written before lockstep runs said which timing they had
+            summary = json.loads((virtual / "execute" / "summary.json").read_text())
+            del summary["not_measured"]
+            summary.update(jitter_us={"p50": 0.0, "p99": 0.0, "max": 0.0}, deadline_misses=0)
+            (virtual / "execute" / "summary.json").write_text(json.dumps(summary))
+            shutil.copy(timed / "report" / "jitter.png", virtual / "report" / "jitter.png")  # a stale picture
+        page, md = write_report(virtual, task)
+        html, text = page.read_text(), md.read_text()
+        assert html.count("data:image/png;base64,") == 3 and "](jitter.png)" not in text
+        assert not (virtual / "report" / "jitter.png").exists()
+        assert "No jitter histogram (lockstep (virtual time): no timing measured)" in html
+        assert "max following error 0.0001, lockstep (virtual time): no timing measured." in text
 
 
 def test_simulate_second_geometry_writes_valid_files(tmp_path):

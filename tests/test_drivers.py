@@ -89,6 +89,10 @@ class Capture:
             self.frames.append(msg)
 
     def setpoints(self) -> dict[int, list[float]]:
+        return {i: [v for _, v in frames] for i, frames in self.timed_setpoints().items()}
+
+    def timed_setpoints(self) -> dict[int, list[tuple[float, float]]]:
+        """Per joint: (the frame's timestamp [s], its setpoint [joint units])."""
         out = {i: [] for i in range(len(self.cfg.joints))}
         ids = {j.node_id: i for i, j in enumerate(self.cfg.joints)}
         for m in self.frames:
@@ -96,12 +100,12 @@ class Capture:
                 i = ids.get(m.arbitration_id - 0x200)
                 if i is not None and len(m.data) == 6 and m.data[0] & 0x0F == 0x0F:
                     counts = int.from_bytes(bytes(m.data[2:6]), "little", signed=True)
-                    out[i].append(self.cfg.joints[i].to_joint(counts))
+                    out[i].append((m.timestamp, self.cfg.joints[i].to_joint(counts)))
             else:
                 i = ids.get(m.arbitration_id)
                 if i is not None and bytes(m.data) not in codec.SPECIAL:
                     p = codec.unpack_command(bytes(m.data), self.cfg.protocol.mit)[0]
-                    out[i].append(self.cfg.joints[i].to_joint(p))
+                    out[i].append((m.timestamp, self.cfg.joints[i].to_joint(p)))
         return out
 
 
@@ -664,6 +668,89 @@ def test_default_trajectory_executes_and_the_log_decodes(family, default_traject
         assert np.all(np.abs(seq[-n:] - want[-n:]) <= 0.5 * res_j[i] + 1e-12)
     assert (tmp_path / "log" / "joints.csv").exists() and (tmp_path / "log" / "summary.json").exists()
     assert np.abs(final - traj.positions[-1][[traj.joints.index(n) for n in cfg.names]]).max() < 2 * res_j.max() + 1e-3
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bus_log_and_joints_csv_of_a_lockstep_run_are_on_one_time_base(family, tmp_path):
+    """In lockstep bus.log is on joints.csv's time, virtual time from the first cycle: decoded
+    from the log, each cycle's setpoint frames are at that cycle's t (within a microsecond)
+    and carry its commanded positions; the set-up frames come before 0, in time order."""
+    cfg = config(family)
+    ex, *_ = run(cfg, motion(cfg, seconds=0.8), log_dir=tmp_path)
+    res = ex.result
+    rows = np.genfromtxt(tmp_path / "joints.csv", delimiter=",", names=True)
+    t = rows["t"][res.sent]
+    log_cap = Capture(cfg)
+    stamps = []
+    for msg in can.LogReader(str(tmp_path / "bus.log")):
+        stamps.append(msg.timestamp)
+        log_cap(msg)  # the frames the master sent (T)
+    assert np.all(np.diff(stamps) >= 0) and min(stamps) < 0
+    res_j = resolution(cfg)
+    for i, frames in log_cap.timed_setpoints().items():
+        times, values = np.array(frames).T
+        streamed = times >= -1e-6  # from the first cycle on: one frame a cycle, at its t
+        assert np.abs(times[streamed] - t).max() < 1e-6, (cfg.names[i], times[streamed][:3], t[:3])
+        assert np.all(np.abs(values[streamed] - res.commanded[res.sent][:, i]) <= 0.5 * res_j[i] + 1e-12)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_a_lockstep_summary_records_its_clock_and_no_timing_figures(family, tmp_path):
+    """summary.json of a lockstep run: clock "lockstep", the timing figures null with the
+    reason (not zeros), joints.csv's lateness empty; the bus load measured over the streaming
+    cycles only, without the set-up frames that take no virtual time: MIT's is its planned
+    worst case, CiA 402's that plus the heartbeats (one 1-byte frame per drive and the master
+    per heartbeat period), which the plan leaves out."""
+    import json
+
+    cfg = config(family)
+    run(cfg, motion(cfg, seconds=0.8), log_dir=tmp_path)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["clock"] == "lockstep"
+    assert s["not_measured"] == {"reason": "lockstep (virtual time): no timing measured",
+                                 "figures": ["jitter_us", "deadline_misses", "latency_ms"]}
+    assert s["jitter_us"] == {"p50": None, "p99": None, "max": None} and s["deadline_misses"] is None
+    assert s["latency_ms"] == {"p50": None, "p99": None}
+    lateness = np.genfromtxt(tmp_path / "joints.csv", delimiter=",", names=True)["lateness_us"]
+    assert np.isnan(lateness).all()
+    load = s["bus_load"]
+    assert load["measured_over"] == "the streaming cycles (virtual time)"
+    heartbeats = 0.0
+    if family == "cia402":
+        heartbeats = (len(cfg.joints) + 1) * frame_time(1, cfg.bus) / cfg.protocol.heartbeat_period
+    assert load["measured"] == pytest.approx(load["planned"] + heartbeats, abs=2e-3)
+    if family == "mit":
+        assert load["measured"] == pytest.approx(load["planned"], rel=1e-9)
+
+
+def test_a_wall_clock_summary_keeps_its_timing_figures():
+    """On the wall clock the timing figures are measurements: given, and no not_measured."""
+    from drivers.streaming import StreamResult
+
+    n = 5
+    lateness = np.array([0.0, 1e-5, 2e-5, 3e-5, 4e-4])
+    res = StreamResult(COMPLETED, None, np.arange(n) * 0.004, np.zeros((n, 2)), np.zeros((n, 2)), lateness, 1,
+                       np.full(n, 1e-3), True, measured_load=0.3, clock="wall")
+    s = res.summary()
+    assert s["clock"] == "wall" and s["not_measured"] is None
+    assert s["jitter_us"]["max"] == pytest.approx(400.0) and s["deadline_misses"] == 1
+    assert s["latency_ms"]["p50"] == pytest.approx(1.0)
+    assert s["bus_load"]["measured"] == 0.3 and s["bus_load"]["measured_over"] == "the run since the bus opened (wall clock)"
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_pbd_execute_on_virtual_drives_says_no_timing_was_measured(family, tmp_path, capsys):
+    """pbd execute --bus virtual prints that lockstep measured no timing in place of jitter,
+    deadline misses and latency, and the bus load over the streaming cycles."""
+    cfg = config(family)
+    write_trajectory(motion(cfg, seconds=0.8), tmp_path / "t.csv")
+    drives = str(ROOT / "config" / "drives" / f"panda_{family}.toml")
+    assert main(["execute", str(tmp_path / "t.csv"), "--drives", drives, "--channel", cfg.bus.channel]) == 0
+    out = capsys.readouterr().out.splitlines()
+    line = next(x for x in out if x.startswith("max following error"))
+    assert line.endswith("; lockstep (virtual time): no timing measured"), line
+    assert not any("jitter p" in x or "deadline misses" in x or "command-to-feedback" in x for x in out)
+    assert any(x.startswith("bus load: planned") and "over the streaming cycles (virtual time)" in x for x in out), out
 
 
 def _at(traj, cfg):
