@@ -8,7 +8,8 @@ time:
 
 - virtual time [s] starts at START and moves only when the master starts a cycle
   (LockstepClock.wait_until: to the cycle's deadline, by exactly one period unless the master
-  itself was made late, Lockstep.stall) or when a test waits (Lockstep.advance_to). Every
+  itself was made late, Lockstep.stall; teaching, pbd.teach.robot: by one sampling period)
+  or when a test waits (Lockstep.advance_to). Every
   periodic action (the drives' own timers, the heartbeats of master and drives) and every
   delayed action (a late reply) runs on it, when virtual time reaches it;
 - within a cycle the master's frames are on the bus at the cycle's time, the drives' answers

@@ -7,15 +7,16 @@ timers run about every millisecond (wall clock) or at every step of virtual time
 
 Two ways to run them:
 
-- lockstep (``lockstep=True``; dry runs, ``pbd run``, the tests): drives and master are
-  stepped together on virtual time (drivers.lockstep): every cycle's setpoints reach the
-  drives and their answers come back before the next cycle, whatever the host's load, and
-  every watchdog about time counts virtual time. The master side needs ``master_bus(bus)``
-  and ``master_clock()`` (drivers.execute.execute(..., lockstep=drives.lockstep) does it);
-- timing (the default; teaching, and in a process of its own for benchmarks, ``python -m
-  drivers.virtual``): the wall clock, so the host's scheduling shows, as jitter and late
-  replies. In the streamer's own process a stall of the process looks like a silent drive:
-  in_process_watchdogs() widens the watchdogs for that.
+- lockstep (``lockstep=True``; dry runs of execution and teaching, ``pbd run``, the tests):
+  drives and master are stepped together on virtual time (drivers.lockstep): every cycle's
+  setpoints reach the drives and their answers come back before the next cycle, whatever the
+  host's load, and every watchdog about time counts virtual time. The master side needs
+  ``master_bus(bus)`` and ``master_clock()`` (drivers.execute.execute(...,
+  lockstep=drives.lockstep) does it; so does pbd.cli's teaching);
+- timing (the default; in a process of its own for benchmarks, ``python -m drivers.virtual``):
+  the wall clock, so the host's scheduling shows, as jitter and late replies. In the streamer's
+  own process a stall of the process looks like a silent drive: in_process_watchdogs() widens
+  the watchdogs for that.
 
 Also ``FaultyBus``: a bus wrapper for the master side that fails sends (CanOperationError, e.g.
 ENOBUFS), goes bus-off, or delivers error frames, as a real controller does.

@@ -502,42 +502,45 @@ def cmd_teach(args) -> int:
 
 
 def _teach_from_robot(args, task):
+    """Teaching on the drives of --drives. On python-can's virtual bus the simulated drives are
+    stepped with the master on virtual time (drivers.lockstep), with the config's watchdogs;
+    --follow has a Follower move them along a demonstration. On hardware: the wall clock."""
     import sys as _sys
 
     from drivers.arm import ArmDriver
     from drivers.bus import open_bus
-    from pbd.teach.robot import Annotator, Follower, QueueLines, record
+    from pbd.teach.robot import Annotator, Follower, record
     from robot.config import load_default_robot, load_robot_config
     from robot.kinematics import RobotModel
 
     cfg = _drives_config(args)
     robot = RobotModel(load_robot_config(args.robot) if args.robot else load_default_robot())
-    follower, lines = None, None
+    follower = None
     if args.follow:
         if cfg.bus.interface != "virtual":
             raise InputError("--follow moves virtual drives: it needs --bus virtual")
-        from drivers.virtual import VirtualDrives
         from pbd.io.demo import read_demo
 
-        lines = QueueLines()
-        follower = Follower(read_demo(args.follow, task), robot, cfg.names, lines)
-        context = VirtualDrives(cfg, follower.start_positions())
+        follower = Follower(read_demo(args.follow, task), robot, cfg.names)
     else:
-        context = _virtual_drives(cfg, None)
         _say("teaching: move the arm by hand; type the new contact formation's label and Enter at each change, "
              "q to finish")
-    with context as drives:
-        bus = open_bus(cfg.bus)
+    with _virtual_drives(cfg, follower.start_positions() if follower else None, lockstep=True) as drives:
+        raw = open_bus(cfg.bus)
+        bus = drives.master_bus(raw) if drives is not None else raw
         try:
-            with ArmDriver(cfg, bus) as arm:
-                annot = Annotator(lines if lines is not None else _sys.stdin)
+            with ArmDriver(cfg, bus, drives.master_clock() if drives is not None else None) as arm:
+                annot = Annotator(None if follower else _sys.stdin, clock=arm.clock.now)
                 if follower is not None:
-                    follower.start(drives)
-                _say(f"teaching: recording at {args.rate:g} Hz (Ctrl-C ends it and keeps what was recorded)")
+                    follower.start(drives, annot)
+                where = " (virtual drives in lockstep, on virtual time)" if arm.clock.lockstep else ""
+                _say(f"teaching: recording at {args.rate:g} Hz{where} (Ctrl-C ends it and keeps what was recorded)")
                 rec = record(arm, robot, task, rate_hz=args.rate, annotator=annot, duration=args.duration,
                              name=args.name or (Path(args.follow).stem + "_taught" if args.follow else "taught"))
         finally:
-            bus.shutdown()
+            if bus is not raw:
+                bus.shutdown()  # the lockstep wrapper only
+            raw.shutdown()
     if rec.out_of_plane > 0.005:
         _say(f"warning: the spindle left the task plane by {1e3 * rec.out_of_plane:.1f} mm")
     return rec.demo, rec.ended

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -20,7 +21,8 @@ import pytest
 
 from pbd.cli import default_demos_dir, main
 from pbd.io.atomic import replacing, write_text
-from pbd.io.demo import read_demo, write_demo
+from pbd.io.demo import read_demo, write_demo, write_new_demo
+from teaching_session import teach
 from tracker_export import write_export
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -62,6 +64,9 @@ def test_teaching_twice_into_one_directory_keeps_both_recordings(tmp_path, task,
 
 @pytest.mark.slow
 def test_a_teaching_session_interrupted_after_2_s_leaves_a_demonstration_that_pbd_validate_accepts(tmp_path, task):
+    """A real SIGINT to `pbd teach --follow` (virtual drives in lockstep, virtual time kept from
+    running ahead of the wall clock): at most the 2 s before it are recorded (fewer on a busy
+    host, where virtual time falls behind), and kept."""
     out = tmp_path / "taught"
     proc = subprocess.Popen([sys.executable, "-u", "-m", "pbd.cli", "teach", "--from", "robot", "--follow",
                              str(default_demos_dir() / "demo1.csv"), "--out", str(out)],
@@ -76,12 +81,69 @@ def test_a_teaching_session_interrupted_after_2_s_leaves_a_demonstration_that_pb
     finally:
         if proc.poll() is None:
             proc.kill()
-    lines = [line for line in err.strip().splitlines() if not line.startswith("WARNING ")]  # e.g. samples left out
+    lines = err.strip().splitlines()
     assert proc.returncode == 130 and len(lines) == 1, err
     assert "interrupted (Ctrl-C)" in lines[0] and "are kept in" in lines[0]
     assert main(["validate", str(out)]) == 0
     got = read_demo(out / "demo1_taught.csv", task)
-    assert 1.0 < got.t[-1] < 3.0 and got.source == "robot"
+    assert 0.2 < got.t[-1] < 2.5 and got.source == "robot"
+
+
+FAULT_AT = 1.0  # [s of virtual time] into the session
+
+
+def _drive_fault(vd, arm, faulty):
+    vd.lockstep.after(FAULT_AT, vd["panda_joint2"].raise_fault, 0x5000)
+
+
+def _heartbeat_lost(vd, arm, faulty):
+    vd.lockstep.after(FAULT_AT, lambda: vd["panda_joint2"].inject(no_heartbeat=True))
+
+
+def _bus_off(vd, arm, faulty):
+    vd.lockstep.after(FAULT_AT, faulty.bus_off)
+
+
+def _silent(vd, arm, faulty):
+    for d in vd.drives:
+        vd.lockstep.after(FAULT_AT, lambda d=d: d.inject(silent=True))
+
+
+@pytest.mark.parametrize("inject, ended", [
+    (_drive_fault, r"drive fault: panda_joint2 0x5000 "),
+    (_heartbeat_lost, r"drive fault: panda_joint2 0x8130 heartbeat lost \(1[0-2]\d ms\)"),
+    (_bus_off, r"bus lost: bus-off: the controller left the bus"),
+    (_silent, r"bus lost: no complete sample for 0\.5\d s"),
+], ids=["drive fault", "heartbeat lost", "bus-off", "drives silent"])
+def test_a_teaching_session_a_fault_ends_keeps_what_it_recorded_as_a_valid_demonstration(tmp_path, task, panda,
+                                                                                       demo1, inject, ended):
+    """In lockstep each fault ends the session at its own virtual time: the samples before it
+    (FAULT_AT less the three first, to a heartbeat timeout after it) are the recording."""
+    rec = teach(demo1, panda, task, inject=inject)
+    assert rec.ended is not None and re.match(ended, rec.ended), rec.ended
+    assert FAULT_AT - 0.05 < rec.demo.t[-1] < FAULT_AT + 0.15
+    csv_path, _ = write_new_demo(rec.demo, tmp_path)
+    assert main(["validate", str(tmp_path)]) == 0
+    assert len(read_demo(csv_path, task)) == len(rec.demo)
+
+
+def test_a_drive_fault_while_teaching_is_one_line_that_says_what_was_kept(tmp_path, task, capsys, monkeypatch):
+    from pbd.teach.robot import Follower
+
+    start = Follower.start
+
+    def start_then_fault(self, drives, lines=None, delay=0.1):
+        start(self, drives, lines, delay)
+        drives.lockstep.after(FAULT_AT, drives["panda_joint2"].raise_fault, 0x5000)
+
+    monkeypatch.setattr(Follower, "start", start_then_fault)
+    out = tmp_path / "taught"
+    assert main(["teach", "--from", "robot", "--follow", str(default_demos_dir() / "demo1.csv"),
+                 "--out", str(out)]) == 1
+    line = _one_line(capsys)
+    assert re.match(r"pbd teach: drive fault: panda_joint2 0x5000 .*: the \d+ samples recorded over 0\.9\d s "
+                    r"are kept in .*demo1_taught\.csv$", line), line
+    assert main(["validate", str(out)]) == 0
 
 
 # --- a write that fails or is killed midway leaves the previous file ------------------------

@@ -1,16 +1,22 @@
-"""Teaching (issue 7): tracker exports with units checked, and kinesthetic teaching on the
-robot over the virtual bus, compared with the demonstration the virtual arm was moved along."""
+"""Teaching: tracker exports with units checked, and kinesthetic teaching on the robot over the
+virtual bus, compared with the demonstration the virtual arm was moved along. The sessions on
+the robot run in lockstep (drivers.lockstep: drives, master and the Follower on virtual time,
+the shipped watchdogs), so what they assert does not hang on the host's scheduling."""
 
 from __future__ import annotations
 
 import math
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from drivers.errors import LockstepTimeout
 from pbd.cli import default_demos_dir, main
 from pbd.io.demo import read_demo
+from teaching_session import teach
 from tracker_export import write_export
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -105,3 +111,79 @@ def test_teaching_on_the_robot_reproduces_the_demonstration(tmp_path, task, demo
     seq = [lab for k, lab in enumerate(got.label) if lab and (k == 0 or got.label[k - 1] != lab)]
     want = [lab for k, lab in enumerate(demo1.label) if lab and (k == 0 or demo1.label[k - 1] != lab)]
     assert seq == want
+
+
+@pytest.fixture(scope="module")
+def taught(task, demo1, panda):
+    """demo1 taught in lockstep at 200 Hz (pbd.teach.robot.record), as fast as the host goes."""
+    return teach(demo1, panda, task)
+
+
+def test_a_teaching_dry_run_records_the_same_samples_run_after_run(task, demo1, panda, taught):
+    again = teach(demo1, panda, task)
+    assert taught.ended is None and again.ended is None
+    assert np.array_equal(again.demo.t, taught.demo.t) and np.array_equal(again.demo.q, taught.demo.q)
+    assert again.demo.label == taught.demo.label
+    # One sample every period from start to end, and demo1 reproduced.
+    assert np.allclose(np.diff(taught.demo.t), 1 / 200.0, rtol=0, atol=1e-9)
+    assert taught.demo.t[-1] == pytest.approx(demo1.t[-1], abs=0.1)
+    dpos, dang, ddelta = _nearest(taught.demo.q, demo1.q)
+    assert dpos.max() <= 0.5e-3 and math.degrees(dang.max()) <= 0.2 and ddelta.max() <= 0.5e-3
+
+
+HOST_STALL = 0.3  # [s, wall] twice: beyond the 0.1 s heartbeat timeout and, together, LOST_AFTER
+
+
+def test_a_stalled_teaching_loop_trips_nothing_in_lockstep(task, demo1, panda, taught):
+    """The teaching loop's thread held up for HOST_STALL of wall time at two samples in a row:
+    no virtual time passes meanwhile, so nothing trips and every sample is the one an
+    unstalled session takes (on the wall clock the Follower moves on meanwhile and the
+    session ends: no complete sample for 0.6 s)."""
+
+    def stall(vd, arm, faulty):
+        sample, calls = arm.sample_compliant, [0]
+
+        def stalled():
+            calls[0] += 1
+            if calls[0] in (100, 101):
+                time.sleep(HOST_STALL)
+            sample()
+
+        arm.sample_compliant = stalled
+
+    got = teach(demo1, panda, task, inject=stall)
+    assert got.ended is None
+    assert np.array_equal(got.demo.t, taught.demo.t) and np.array_equal(got.demo.q, taught.demo.q)
+    assert got.demo.label == taught.demo.label
+
+
+def test_a_stuck_drive_thread_is_a_lockstep_timeout_not_an_end_of_the_session(task, demo1, panda):
+    """A drive whose lock is held elsewhere handles no SYNC: the sample's wait ends after the
+    lockstep's timeout with a LockstepTimeout (the simulation is stuck), not with a recording
+    that blames the bus."""
+    release = threading.Event()
+
+    def stick(vd, arm, faulty):
+        sample, calls = arm.sample_compliant, [0]
+
+        def hold():
+            with vd.drives[1].lock:
+                release.wait(10.0)
+
+        def stuck():
+            calls[0] += 1
+            if calls[0] == 100:
+                threading.Thread(target=hold, daemon=True).start()
+                while not release.is_set() and vd.drives[1].lock.acquire(blocking=False):
+                    vd.drives[1].lock.release()  # until the holder has it
+            sample()
+
+        arm.sample_compliant = stuck
+
+    start = time.monotonic()
+    try:
+        with pytest.raises(LockstepTimeout, match="virtual drives handled"):
+            teach(demo1, panda, task, inject=stick, lockstep_timeout=0.3)
+    finally:
+        release.set()
+    assert time.monotonic() - start < 8  # the 0.3 s timeout, not the 10 s hold
