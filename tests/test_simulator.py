@@ -266,3 +266,18 @@ def test_operator_labels_drop_brief_states():
     states = ["free"] * 40 + ["a"] * 2 + ["b"] * 58
     lab = operator_labels(t, states, SensorModel(label_shift=0.0), np.random.default_rng(0))
     assert "a" not in lab and lab[0] == "free" and lab[-1] == "b"
+
+
+def test_forces_that_cannot_balance_the_grip_are_an_error_not_a_silent_answer(task):
+    """contact_forces on a contact that does not push against the load (a base vertex on the
+    floor while the hand lifts): no non-negative force balances it, and saying so beats
+    reporting a wrong wrench."""
+    from pbd.errors import SimulationError
+
+    qs = QuasiStaticContact(task)
+    feat = task_features(task)
+    floor = qs.catalogue.index[next(c for c in qs.catalogue.contacts if c.label == f"body.v0/{task.body.seat}.e"
+                                    f"{task.support(task.body.seat).rebate_floor}")]
+    q = np.array([feat.seat.centre, feat.seat.z_floor, 0.0, 0.0])
+    with pytest.raises(SimulationError, match="cannot balance the grip"):
+        qs.contact_forces(q, q + np.array([0.0, 0.003, 0.0, 0.0]), np.array([floor]))

@@ -44,6 +44,10 @@ from pbd.task.geometry import PARTS, TaskGeometry
 from pbd.task.planar import points_in_polygon
 
 
+#: largest relative residual of the force balance (the Tikhonov term leaves about 5e-8)
+BALANCE_TOLERANCE = 1e-6
+
+
 @dataclass(frozen=True)
 class GripModel:
     """Stiffnesses of the quasi-static model.
@@ -417,4 +421,9 @@ class QuasiStaticContact:
         a = np.vstack([e.T, alpha * np.eye(len(e))])
         b = np.concatenate([self.sqrt_k * (q - q_cmd), np.zeros(len(e))])
         lam, _ = nnls(a, b, maxiter=50 * len(e))
+        load = b[:4]
+        residual = float(np.linalg.norm(e.T @ lam - load))
+        if residual > BALANCE_TOLERANCE * max(float(np.linalg.norm(load)), 1e-12):
+            raise SimulationError(f"the touching contacts cannot balance the grip (residual {residual:.2e} of "
+                                  f"{float(np.linalg.norm(load)):.2e}, in sqrt(N*m))")
         return lam[: len(idx)]
