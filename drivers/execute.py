@@ -40,8 +40,8 @@ from drivers.arm import ArmDriver
 from drivers.bus import BusConfig, InstrumentedBus, frame_time, open_bus
 from drivers.config import DrivesConfig
 from drivers.errors import PreflightError
-from drivers.preflight import (approach, check_bus_load, check_start, check_stream, check_trajectory, joint_columns,
-                               joint_units, resample)
+from drivers.preflight import (approach, check_bus_load, check_start, check_stream, check_times, check_trajectory,
+                               joint_columns, joint_units, resample)
 from drivers.lockstep import SLACK
 from drivers.streaming import Streamer, StreamResult, prepare_process
 from pbd.io.atomic import replacing, write_text
@@ -58,20 +58,25 @@ class Execution:
 
 
 def prepare(traj, config: DrivesConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The trajectory's positions in the drives' joint order at the cycle rate, checked (every
-    sample as written; at another rate, every cycle of the resampled stream too: see
-    drivers.preflight); and its contact flags (none in the file: all False)."""
+    """The trajectory's positions in the drives' joint order at the cycle rate, checked: its
+    times on its own rate (k / rate_hz, check_times), every sample as written, and the stream
+    the drives get, at the times it is sent (k / the drives' rate: the resampled stream at
+    another rate, the samples themselves at that rate; see drivers.preflight); and its contact
+    flags (none in the file: all False)."""
     P, V = joint_columns(traj.joints, traj.positions, traj.velocities, config)
     where = {"source": getattr(traj, "source", ""), "lines": getattr(traj, "lines", ()),
              "units": joint_units(traj, config.names)}
+    check_times(traj.t, traj.rate_hz, where["source"], where["lines"])
     check_trajectory(traj.t, P, config, V, **where)
     rate = config.protocol.rate_hz
-    if abs(traj.rate_hz - rate) > 1e-9:
+    resampled = abs(traj.rate_hz - rate) > 1e-9
+    if resampled:
         log.info("resampling the trajectory from %g Hz to the drives' %g Hz", traj.rate_hz, rate)
         stream, _ = resample(traj.t, P, V, rate)
-        check_stream(stream, traj.t, config, file_positions=P, **where)
-        P = stream
-    return P, np.zeros(len(P), dtype=bool)
+    else:
+        stream = P
+    check_stream(stream, traj.t, config, file_positions=P, resampled=resampled, **where)
+    return stream, np.zeros(len(stream), dtype=bool)
 
 
 class LockstepFrames(can.Listener):

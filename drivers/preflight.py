@@ -21,7 +21,10 @@ Method. Two checks, both against the drives config's limits [joint units, /s, /s
    sample. Between samples the spline can overshoot (where the velocity columns disagree with
    the positions, or a limit is reached between samples), so every cycle's setpoint is checked
    again: position limits, and velocity, acceleration, jerk by finite differences at the cycle
-   rate (what the drives follow), with twice the file's rounding bound.
+   rate (what the drives follow), with twice the file's rounding bound. At the file's own rate
+   the stream is its samples, one a cycle, checked the same way at the times they are sent
+   (k / rate); and a trajectory's times must be its rate's cycles k / rate_hz (check_times: a
+   file is read only so, one built in memory is held to it here).
 
 Every rejection is a TrajectoryCheckError (a PreflightError) naming the file's line and time
 ("trajectory.csv line 101 (t = 0.198 s): panda_joint1 position 3.0 rad above its upper limit
@@ -249,15 +252,36 @@ def check_trajectory(t: np.ndarray, positions: np.ndarray, config: DrivesConfig,
     _check_differences(t, positions, samples, config, units, rounding, "divided differences of the file")
 
 
+def check_times(t: np.ndarray, rate_hz: float, source: str = "", lines=()) -> None:
+    """The trajectory's times are its cycles k / rate_hz from 0 (as pbd.io.trajectory requires
+    of a file, to the same 1 us), else TrajectoryCheckError naming the first sample off them. At
+    the drives' rate the samples go out one a cycle, at k / rate_hz whatever their t says: a
+    trajectory in memory declaring 250 Hz with samples 8 ms apart would run at twice its speed
+    and four times its accelerations, which checks over its own t would not see."""
+    t = np.asarray(t, dtype=float)
+    k = np.arange(len(t))
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero(~(np.abs(t - k / rate_hz) <= 1e-6 + 1e-9 * k))
+    if len(bad):
+        i = int(bad[0])
+        samples = _FileSamples(t, source, lines)
+        _fail(samples.where(i), f"time {_num(t[i])} s is not sample {i} of {rate_hz:g} Hz ({_num(i / rate_hz)} s): "
+                                f"samples must be 1/rate_hz = {_num(1 / rate_hz)} s apart from 0",
+              quantity="time", value=float(t[i]), limit=float(i / rate_hz))
+
+
 def check_stream(positions: np.ndarray, file_t: np.ndarray, config: DrivesConfig, source: str = "", lines=(),
-                 units: list[str] | None = None, file_positions: np.ndarray | None = None) -> None:
-    """The resampled stream, one setpoint a cycle at the drives' rate: positions and finite
-    differences at the cycle rate within the limits; else TrajectoryCheckError naming its time,
-    cycle and the file lines around it."""
+                 units: list[str] | None = None, file_positions: np.ndarray | None = None,
+                 resampled: bool = True) -> None:
+    """The stream the drives get, one setpoint a cycle at the drives' rate (resampled: the
+    file's time law evaluated at every cycle; else the file's samples themselves): positions and
+    finite differences at the cycle rate, k / rate_hz, within the limits; else
+    TrajectoryCheckError naming its time, cycle and the file lines around it."""
     rate = config.protocol.rate_hz
     units = units or [""] * len(config.names)
-    samples = _StreamSamples(rate, _FileSamples(np.asarray(file_t, dtype=float), source, lines),
-                             f"; the file's time law resampled for the drives: retarget at --rate {rate:g} to plan for them")
+    hint = (f"; the file's time law resampled for the drives: retarget at --rate {rate:g} to plan for them" if resampled
+            else f"; the file's samples sent one a cycle at {rate:g} Hz")
+    samples = _StreamSamples(rate, _FileSamples(np.asarray(file_t, dtype=float), source, lines), hint)
     rounding = 2 * _rounding(positions if file_positions is None else file_positions)
     _check_positions(positions, samples, config, units, rounding + 1e-12)
     t = np.arange(len(positions)) / rate

@@ -149,6 +149,27 @@ def test_the_stream_resampled_for_the_drives_is_checked_and_named_by_time_cycle_
     assert (first_line - 2) / 500.0 <= t0 + 1e-9  # the file line named is at or before the cycle's time
 
 
+def test_a_trajectory_in_memory_whose_times_are_not_its_rates_cycles_is_refused_before_it_is_streamed():
+    """At the drives' rate the samples go out one a cycle, at k / rate: a JointTrajectory
+    declaring 250 Hz with samples 8 ms apart would be streamed at twice its speed. Within its
+    limits over its own t, at the times it would be sent it is beyond them: it is refused,
+    naming the first sample off its rate's cycles; the samples at the times they are sent are
+    checked too (the cycles of the stream)."""
+    slow = slow_motion(125.0, seconds=0.4)  # 4 times the accelerations once sent at 250 Hz
+    ok = replace(slow, rate_hz=125.0)
+    prepare(ok, drives(125.0))  # on its own time: within the limits
+    squeezed = replace(slow, rate_hz=250.0)  # t still 8 ms apart
+    with pytest.raises(TrajectoryCheckError) as info:
+        prepare(squeezed, drives(250.0))
+    assert str(info.value) == ("sample 1 (t = 0.008 s): time 0.008 s is not sample 1 of 250 Hz (0.004 s): "
+                               "samples must be 1/rate_hz = 0.004 s apart from 0")
+    assert info.value.quantity == "time" and info.value.t == pytest.approx(0.008)
+    # the stream as sent, at k / 250 Hz, is what the drives would follow: beyond the limits
+    from drivers.preflight import check_stream
+    with pytest.raises(TrajectoryCheckError, match=r"the 250 Hz stream at t = .*finite differences at 250 Hz"):
+        check_stream(squeezed.positions, squeezed.t, drives(250.0), resampled=False)
+
+
 # --- no numpy reprs ---------------------------------------------------------------------------------------
 
 
