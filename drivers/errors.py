@@ -54,6 +54,17 @@ class PreflightError(InputError):
         super().__init__(msg + (f"; {hint}" if hint else ""))
 
 
+class TimingModeRefused(InputError):
+    """measure_timing (the benchmark's timing mode: lost feedback and deadline misses counted,
+    the motion going on) asked for on a bus that is not a benchmark's: interface, the bus's
+    python-can interface (or its class)."""
+
+    def __init__(self, interface: str, allowed: tuple[str, ...]):
+        self.interface, self.allowed = interface, tuple(allowed)
+        super().__init__(f"measure_timing turns the feedback and deadline watchdogs into counters: it is for "
+                         f"benchmarks on {' or '.join(self.allowed)} buses only, not on {interface}")
+
+
 class DriveFault(DriverError):
     """A drive reported a fault: joint, the drive's error code and its meaning."""
 

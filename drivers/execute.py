@@ -39,7 +39,7 @@ import numpy as np
 from drivers.arm import ArmDriver
 from drivers.bus import BusConfig, InstrumentedBus, frame_time, open_bus
 from drivers.config import DrivesConfig
-from drivers.errors import PreflightError
+from drivers.errors import PreflightError, TimingModeRefused
 from drivers.preflight import (approach, check_bus_load, check_start, check_stream, check_times, check_trajectory,
                                joint_columns, joint_units, resample)
 from drivers.lockstep import SLACK
@@ -165,14 +165,37 @@ def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load:
     write_text(log_dir / "summary.json", json.dumps(summary, indent=1, default=float))
 
 
+# measure_timing is for benchmarks only: python-can's virtual bus (the virtual drives) and
+# python-can-remote's (tools/bench_streaming.py's bridge to them); interface name -> the module
+# its bus class is in
+BENCHMARK_BUSES = {"virtual": "can.interfaces.virtual", "remote": "can_remote"}
+
+
+def check_benchmark_bus(config: DrivesConfig, bus: can.BusABC | None = None) -> None:
+    """TimingModeRefused unless the bus (config.bus's interface and, given, the bus object
+    itself) is one of BENCHMARK_BUSES: on drives that move an arm the watchdogs stop."""
+    interface = config.bus.interface
+    if interface not in BENCHMARK_BUSES:
+        raise TimingModeRefused(f"the {interface} bus '{config.bus.channel}'", tuple(BENCHMARK_BUSES))
+    if bus is not None:
+        module = type(bus).__module__
+        want = BENCHMARK_BUSES[interface]
+        if not (module == want or module.startswith(want + ".")):
+            raise TimingModeRefused(f"a {type(bus).__name__} ({module}) given as the {interface} bus",
+                                    tuple(BENCHMARK_BUSES))
+
+
 def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: Path | None = None,
             allow_approach: bool = False, hook=None, signals: bool = True, contact=None,
             listeners=(), lockstep=None, measure_timing: bool = False) -> Execution:
     """Run `traj` (a JointTrajectory) on the drives of `config` over `bus` (default: open
     config.bus). Raises PreflightError / BusLoadError before any motion. listeners: extra
-    receivers of every frame (e.g. a test's capture); hook, measure_timing: see Streamer;
+    receivers of every frame (e.g. a test's capture); hook, measure_timing: see Streamer
+    (measure_timing only on a benchmark's bus, check_benchmark_bus, else TimingModeRefused);
     lockstep: the drivers.lockstep.Lockstep of the virtual drives on the bus (VirtualDrives(...,
     lockstep=True).lockstep), to step the master with them on virtual time."""
+    if measure_timing:
+        check_benchmark_bus(config, bus)
     planned_load = check_bus_load(config)
     positions, flags = prepare(traj, config)
     if contact is not None:

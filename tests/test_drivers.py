@@ -1040,6 +1040,36 @@ def test_a_benchmark_counts_lost_feedback_where_the_product_stops(family):
     assert res.summary()["counted"] == {"feedback lost": dropped - n + 1}
 
 
+def test_the_benchmarks_timing_mode_is_refused_on_a_bus_that_drives_an_arm(monkeypatch):
+    """measure_timing turns lost feedback and the protective stop into counters: only on
+    python-can's virtual bus or python-can-remote's (tools/bench_streaming.py); on SocketCAN,
+    or given a bus of another kind under the virtual name, it is a TimingModeRefused before
+    any bus is opened or any frame sent."""
+    import drivers.execute as ex_mod
+    from drivers.errors import TimingModeRefused
+
+    cfg = config("cia402")
+    traj = motion(cfg, seconds=0.2)
+    monkeypatch.setattr(ex_mod, "open_bus", lambda *a, **k: pytest.fail("a bus was opened"))
+    hw = replace(cfg, bus=replace(cfg.bus, interface="socketcan", channel="can0"))
+    with pytest.raises(TimingModeRefused, match=r"for benchmarks on virtual or remote buses only, not on the "
+                                                r"socketcan bus 'can0'"):
+        execute(traj, hw, signals=False, measure_timing=True)
+
+    class OtherBus(can.BusABC):
+        def __init__(self, channel):
+            super().__init__(channel=channel)
+
+        def send(self, msg, timeout=None):
+            pytest.fail("a frame was sent")
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    with pytest.raises(TimingModeRefused, match=r"OtherBus"):
+        execute(traj, cfg, bus=OtherBus(channel="x"), signals=False, measure_timing=True)
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_bus_errors(family):
     cfg = config(family)
