@@ -88,6 +88,18 @@ class LockstepTimeout(DriverError):
         super().__init__(f"lockstep: a cycle's frames were not all handled within {timeout:g} s ({behind})")
 
 
+class LockstepOverrun(DriverError):
+    """In lockstep (drivers.lockstep) a bus handled more frames than were sent to it by the
+    lockstep's buses: a frame came from a bus outside the lockstep, and with it every later
+    cycle would settle a frame early. buses: per bus over, (frames handled, frames expected)."""
+
+    def __init__(self, buses: dict[str, tuple[int, int]]):
+        self.buses = dict(buses)
+        over = ", ".join(f"{name} handled {done} of {want}" for name, (done, want) in buses.items())
+        super().__init__(f"lockstep: more frames handled than sent by the lockstep's buses ({over}): a frame "
+                         f"from outside the lockstep is on its channel")
+
+
 class FaultReport(NamedTuple):
     """A fault a drive reports (its error code and the code's meaning): who is the joint's name
     (ArmState.faults) or the drive's index (DriveProtocol.faults)."""

@@ -24,8 +24,9 @@ time:
 Frames are counted by LockstepBus, a wrapper around each side's bus: a frame is expected by
 every other wrapped bus when it is sent, and handled by one when its reader (the python-can
 Notifier) asks for the next frame, i.e. after every listener has run. Only wrapped buses may
-send on a lockstep channel (a frame from elsewhere is not expected and would let a cycle
-settle early).
+send on a lockstep channel: a frame from elsewhere is not expected, and the next settle() is a
+LockstepOverrun naming the bus that handled it (else every later cycle would settle early). A
+send that fails, whatever the exception, is not expected of anyone.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import threading
 
 import can
 
-from drivers.errors import LockstepTimeout
+from drivers.errors import LockstepOverrun, LockstepTimeout
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ class LockstepBus(can.BusABC):
         others = self.owner._expect(self)
         try:
             self.inner.send(msg, timeout)
-        except can.CanError:
+        except BaseException:  # not sent, whatever the error: no bus waits for it
             self.owner._unexpect(others)
             raise
 
@@ -194,14 +195,23 @@ class Lockstep:
                 self._buses.remove(bus)
             self._cond.notify_all()
 
+    def _overrun(self) -> dict[str, tuple[int, int]]:
+        return {b.name: (b.handled, b.expected) for b in self._buses if b.handled > b.expected}
+
     def _settled(self) -> bool:
-        return all(b.handled >= b.expected for b in self._buses)
+        return all(b.handled >= b.expected for b in self._buses) or bool(self._overrun())
 
     def settle(self) -> None:
         """Wait until every frame sent on the channel has been handled by every bus it went to
-        (the answers to it included); LockstepTimeout after `timeout` [s, wall]."""
+        (the answers to it included); LockstepTimeout after `timeout` [s, wall]. A bus that
+        handled more frames than the lockstep's buses sent it is a LockstepOverrun naming it
+        (a sender outside the lockstep: counting on, every later cycle would settle early)."""
         with self._cond:
-            if not self._cond.wait_for(self._settled, self.timeout):
+            settled = self._cond.wait_for(self._settled, self.timeout)
+            over = self._overrun()
+            if over:
+                raise LockstepOverrun(over)
+            if not settled:
                 raise LockstepTimeout(self.timeout, {b.name: (b.handled, b.expected) for b in self._buses})
 
     # -- virtual time ---------------------------------------------------------------------------

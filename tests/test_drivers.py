@@ -801,6 +801,9 @@ def test_a_stalled_host_trips_no_watchdog_in_lockstep(family):
     assert res.deadline_misses == 0 and res.late_replies() == 0
 
 
+STUCK_TIMEOUT = 0.3  # [s, wall] the lockstep's timeout once a drive's thread is stuck
+
+
 def test_a_stuck_lockstep_is_a_clear_error_within_its_timeout():
     """A drive whose thread is stuck (its lock held elsewhere) answers no cycle: the cycle's
     wait ends after the lockstep's timeout with a LockstepTimeout naming the bus behind."""
@@ -829,6 +832,56 @@ def test_a_stuck_lockstep_is_a_clear_error_within_its_timeout():
     assert info.value.timeout == 0.3
     done, want = info.value.buses["virtual drives"]
     assert done < want
+
+
+def _lockstep_pair(timeout: float = 2.0):
+    """A Lockstep and two of its buses ("a", "b") on a fresh virtual channel, and the channel."""
+    from drivers.lockstep import Lockstep
+
+    channel = f"test-{uuid.uuid4().hex[:8]}"
+    lock = Lockstep(0.004, 0.0015, timeout=timeout)
+    a, b = (lock.wrap(can.Bus(interface="virtual", channel=channel), name) for name in "ab")
+    return lock, a, b, channel
+
+
+def test_a_frame_from_outside_the_lockstep_is_an_error_naming_the_bus_not_an_early_settle():
+    """A frame on the channel from a bus outside the lockstep is handled by the lockstep's
+    buses without being expected: counting on, every later cycle would settle one frame early
+    with no error. The next settle is a LockstepOverrun naming the bus that handled it."""
+    from drivers.errors import LockstepOverrun
+
+    lock, a, b, channel = _lockstep_pair()
+    stranger = can.Bus(interface="virtual", channel=channel)
+    try:
+        stranger.send(can.Message(arbitration_id=0x123, data=b"x", is_extended_id=False))
+        assert b.recv(1.0) is not None and b.recv(0.01) is None  # read, then handled
+        with pytest.raises(LockstepOverrun, match=r"\(b handled 1 of 0\)") as info:
+            lock.settle()
+        assert info.value.buses == {"b": (1, 0)}
+    finally:
+        for bus in (stranger, a, a.inner, b, b.inner):
+            bus.shutdown()
+
+
+def test_a_send_that_fails_with_any_exception_is_expected_of_no_bus():
+    """A send that raises (not only a CanError) delivered no frame: no bus waits for it, and
+    the error is the sender's own, not a LockstepTimeout seconds later."""
+    lock, a, b, channel = _lockstep_pair(timeout=0.5)
+
+    def broken(msg, timeout=None):
+        raise ValueError("no such field")
+
+    a.inner.send = broken
+    try:
+        with pytest.raises(ValueError, match="no such field"):
+            a.send(can.Message(arbitration_id=0x123, data=b"x", is_extended_id=False))
+        assert (b.handled, b.expected) == (0, 0)
+        t0 = time.monotonic()
+        lock.settle()  # at once
+        assert time.monotonic() - t0 < 0.4
+    finally:
+        for bus in (a, a.inner, b, b.inner):
+            bus.shutdown()
 
 
 def test_an_emcy_is_taken_under_the_feedback_lock():
