@@ -806,30 +806,41 @@ STUCK_TIMEOUT = 0.3  # [s, wall] the lockstep's timeout once a drive's thread is
 
 def test_a_stuck_lockstep_is_a_clear_error_within_its_timeout():
     """A drive whose thread is stuck (its lock held elsewhere) answers no cycle: the cycle's
-    wait ends after the lockstep's timeout with a LockstepTimeout naming the bus behind."""
+    wait ends after the lockstep's timeout with a LockstepTimeout naming the bus behind. The
+    set-up and the cycles before run under the default timeout (TIMEOUT, 5 s: a loaded host
+    may take longer than STUCK_TIMEOUT over a set-up step); the short one is set only when the
+    drive is made stuck."""
+    from drivers.lockstep import TIMEOUT
+
     cfg = config("cia402")
     traj = motion(cfg, seconds=0.6)
     release = threading.Event()
-    with VirtualDrives(cfg, traj.positions[0], lockstep=True, lockstep_timeout=0.3) as vd:
+    stuck_at = []
+    with VirtualDrives(cfg, traj.positions[0], lockstep=True) as vd:
+        assert vd.lockstep.timeout == TIMEOUT
 
         def hold():
             with vd.drives[0].lock:
-                release.wait(10.0)
+                release.wait(10.0 + TIMEOUT)
 
         def stick(k, s):
             if k == 50:
                 threading.Thread(target=hold, daemon=True).start()
                 while not release.is_set() and vd.drives[0].lock.acquire(blocking=False):
                     vd.drives[0].lock.release()  # until the holder has it
+                vd.lockstep.timeout = STUCK_TIMEOUT
+                stuck_at.append(time.monotonic())
 
         bus = open_bus(cfg.bus)
         try:
             with pytest.raises(LockstepTimeout, match="virtual drives handled") as info:
                 execute(traj, cfg, bus=bus, hook=stick, signals=False, lockstep=vd.lockstep)
         finally:
+            ended = time.monotonic()
             release.set()
             bus.shutdown()
-    assert info.value.timeout == 0.3
+    assert info.value.timeout == STUCK_TIMEOUT
+    assert ended - stuck_at[0] < TIMEOUT  # the short timeout ended it, not the default one
     done, want = info.value.buses["virtual drives"]
     assert done < want
 
