@@ -8,8 +8,10 @@ motor radians for MIT-mode actuators).
 Loading checks types (pbd.tomlconfig.typed_table), then every value's range
 (check_drives_config): bit rates, rates, times, shares, node ids (CANopen 1..127, unique, the
 master's too), limits (finite, lower < upper, positive velocity, acceleration, jerk), direction
-+-1, scale > 0, the family against the protocol registry (drivers.protocol), and what the family
-itself needs (FAMILY_CHECKS: CiA 402 millisecond fields and 32-bit counts, MIT packing ranges).
++-1, scale > 0, upper bounds of the watchdogs (so that none is set so loose it never fires:
+command, heartbeat and feedback timeouts, deadline misses, path, start and following-error
+tolerances; see COMMAND_TIMEOUT_MAX and the comment above it), the family against the protocol
+registry (drivers.protocol), and what the family itself needs (FAMILY_CHECKS: CiA 402 millisecond fields and 32-bit counts, MIT packing ranges).
 A value outside its range is a ConfigValueError naming the file, the line and column, the key
 and why.
 """
@@ -147,6 +149,25 @@ CANOPEN_IDS = range(1, 128)
 MS16 = (0.001, 65.535)  # [s]
 INT32 = 2 ** 31
 
+# Upper bounds of the watchdogs, so that none can be set so loose it never fires (each a
+# ConfigValueError at its file:line:col). Joint units are rad, or m for the gripper finger.
+# - command_timeout <= 0.25 s: a drive left without setpoints holds or quick-stops within a
+#   quarter second (what CiA 402 drives offer as a communication timeout);
+# - heartbeat_timeout <= 1 s and <= 10 heartbeat periods: a consumer that lets ten heartbeats go
+#   missing watches nothing;
+# - feedback_timeout_cycles and deadline_miss_limit cycles, and late_factor periods, each <=
+#   command_timeout: the master notices lost feedback, late cycles and a late cycle before the
+#   drives' own timeout would have stopped them (the master stops, not the drives' fallback);
+# - path_tolerance <= 0.5 rad (29 deg) and below the smallest joint's range (upper - lower): a
+#   wider one cannot tell one end of that joint's travel from the other;
+# - start_tolerance <= path_tolerance: a start the path watchdog would stop at is no start;
+# - a joint's following_error_window <= 0.5 and <= a quarter of its own range.
+COMMAND_TIMEOUT_MAX = 0.25  # [s]
+HEARTBEAT_TIMEOUT_MAX = 1.0  # [s]
+HEARTBEAT_PERIODS_MAX = 10
+TOLERANCE_MAX = 0.5  # [rad or m] path_tolerance, following_error_window
+WINDOW_RANGE_SHARE = 0.25  # following_error_window at most this share of the joint's range
+
 
 def _check_bus(cfg: DrivesConfig) -> None:
     b, c = cfg.bus, RangeCheck(cfg.source, "bus")
@@ -179,6 +200,13 @@ def _check_protocol(cfg: DrivesConfig) -> None:
               f"must exceed heartbeat_period {p.heartbeat_period:g} s, else consumers fault between two heartbeats")
     c.require("command_timeout", p.command_timeout, p.command_timeout >= 2 * period,
               f"must be at least two cycles ({2 * period:g} s at {p.rate_hz:g} Hz), else drives stop between setpoints")
+    c.require("command_timeout", p.command_timeout, p.command_timeout <= COMMAND_TIMEOUT_MAX,
+              f"must be at most {COMMAND_TIMEOUT_MAX:g} s: drives left without setpoints longer are not watched")
+    c.require("heartbeat_timeout", p.heartbeat_timeout, p.heartbeat_timeout <= HEARTBEAT_TIMEOUT_MAX,
+              f"must be at most {HEARTBEAT_TIMEOUT_MAX:g} s, else a lost master or drive goes unnoticed that long")
+    c.require("heartbeat_timeout", p.heartbeat_timeout, p.heartbeat_timeout <= HEARTBEAT_PERIODS_MAX * p.heartbeat_period,
+              f"must be at most {HEARTBEAT_PERIODS_MAX} heartbeat periods "
+              f"({HEARTBEAT_PERIODS_MAX * p.heartbeat_period:g} s): ten missed heartbeats watch nothing")
     c.require("reply_window", p.reply_window, 0 < p.reply_window < 1, "a share of the cycle must be in (0, 1)")
     c.at_least(p, 0.0, "kp", "kd", "contact_kp", "contact_kd", "stop_kd")
     RangeCheck(cfg.source, "protocol.mit").positive(p.mit, "p_max", "v_max", "t_max", "kp_max", "kd_max")
@@ -192,6 +220,22 @@ def _check_stream(cfg: DrivesConfig) -> None:
     c.at_least(s, 0.0, "spin", "contact_distance")
     c.share(s, "approach_speed")
     period = 1.0 / cfg.protocol.rate_hz
+    timeout = cfg.protocol.command_timeout
+    for key, what in (("feedback_timeout_cycles", "cycles of lost feedback"),
+                      ("deadline_miss_limit", "late cycles in a row"), ("late_factor", "periods late")):
+        v = getattr(s, key)
+        c.require(key, v, v * period <= timeout + 1e-12,
+                  f"{v:g} {what} are {v * period:g} s at {cfg.protocol.rate_hz:g} Hz, beyond [protocol] command_timeout "
+                  f"{timeout:g} s: the drives' own timeout would act first")
+    c.require("path_tolerance", s.path_tolerance, s.path_tolerance <= TOLERANCE_MAX,
+              f"must be at most {TOLERANCE_MAX:g} rad or m, else the path watchdog never fires")
+    ranges = {jd.name: jd.upper - jd.lower for jd in cfg.joints}
+    narrow = min(ranges, key=ranges.get)
+    c.require("path_tolerance", s.path_tolerance, s.path_tolerance < ranges[narrow],
+              f"must be below the smallest joint range ({narrow}: {ranges[narrow]:g}), else it cannot tell one end "
+              f"of that joint's travel from the other")
+    c.require("start_tolerance", s.start_tolerance, s.start_tolerance <= s.path_tolerance,
+              f"must be at most path_tolerance {s.path_tolerance:g}: a start the path watchdog would stop at is no start")
     c.require("spin", s.spin, s.spin < period, f"must be shorter than the cycle ({period:g} s)")
     c.require("realtime_priority", s.realtime_priority, 0 <= s.realtime_priority <= 99,
               "SCHED_FIFO priorities are 1..99 (0: normal scheduling)")
@@ -216,6 +260,10 @@ def _check_joints(cfg: DrivesConfig) -> None:
         c.require("upper", jd.upper, np.isfinite(jd.upper), "every joint needs its position limits lower and upper")
         c.require("upper", jd.upper, jd.lower < jd.upper, f"must be above lower = {jd.lower:g}")
         c.positive(jd, "velocity", "acceleration", "jerk", "following_error_window")
+        window = min(TOLERANCE_MAX, WINDOW_RANGE_SHARE * (jd.upper - jd.lower))
+        c.require("following_error_window", jd.following_error_window, jd.following_error_window <= window,
+                  f"must be at most {window:g} (the lesser of {TOLERANCE_MAX:g} and {WINDOW_RANGE_SHARE:g} of the "
+                  f"joint's range {jd.upper - jd.lower:g}), else the drive's following-error check never fires")
 
 
 def _check_cia402(cfg: DrivesConfig) -> None:

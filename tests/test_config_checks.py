@@ -78,6 +78,22 @@ DRIVES_CASES = [
     (CIA402, "jerk =", "jerk = -1.0", 8, "jerk", "must be > 0"),
     (CIA402, 'name = "panda_joint2"', 'name = "panda_joint1"', 1, "name", "again"),
     (MIT, "kp =", "kp = 600.0", 1, "kp", "kp_max"),
+    # watchdogs too loose to fire
+    (CIA402, "path_tolerance =", "path_tolerance = 1e9", 1, "path_tolerance", "at most 0.5 rad or m"),
+    (CIA402, "path_tolerance =", "path_tolerance = 0.05", 1, "path_tolerance",
+     "below the smallest joint range (panda_finger_joint1: 0.04)"),
+    (CIA402, "start_tolerance =", "start_tolerance = 0.04", 1, "start_tolerance", "at most path_tolerance 0.03"),
+    (CIA402, "feedback_timeout_cycles =", "feedback_timeout_cycles = 1000000", 1, "feedback_timeout_cycles",
+     "beyond [protocol] command_timeout 0.05 s"),
+    (CIA402, "deadline_miss_limit =", "deadline_miss_limit = 13", 1, "deadline_miss_limit",
+     "13 late cycles in a row are 0.052 s at 250 Hz, beyond [protocol] command_timeout"),
+    (MIT, "rest_cycles =", "rest_cycles = 5\nlate_factor = 50.0", 1, "late_factor", "beyond [protocol] command_timeout"),
+    (CIA402, "heartbeat_timeout =", "heartbeat_timeout = 65.0", 1, "heartbeat_timeout", "at most 1 s"),
+    (CIA402, "heartbeat_timeout =", "heartbeat_timeout = 0.3", 1, "heartbeat_timeout", "at most 10 heartbeat periods"),
+    (CIA402, "command_timeout =", "command_timeout = 30.0", 1, "command_timeout", "at most 0.25 s"),
+    (CIA402, "following_error_window =", "following_error_window = 1.0", 1, "following_error_window", "at most 0.5"),
+    (MIT, "following_error_window =", "following_error_window = 0.02", 8, "following_error_window",
+     "at most 0.01 (the lesser of 0.5 and 0.25 of the joint's range 0.04)"),
     (MIT, "upper =", "upper = 20.0", 1, "upper", "p_max"),
 ]
 
