@@ -9,9 +9,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -71,8 +74,6 @@ def _simulate_one(args):
 def _leave_interrupts_to_the_parent() -> None:
     """A worker ignores Ctrl-C: the terminal sends it to the whole process group, and the parent
     alone reports it (one line, exit code 130) and ends the pool."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
@@ -415,7 +416,7 @@ def cmd_execute(args) -> int:
              f"in lockstep with the streamer on virtual time (feedback watched over "
              f"{cfg.stream.feedback_timeout_cycles} cycles, setpoints over {cfg.protocol.command_timeout:g} s, "
              f"heartbeats over {cfg.protocol.heartbeat_timeout:g} s; no jitter by construction)")
-    with _virtual_drives(cfg, start, lockstep=True) as drives:
+    with _virtual_drives(cfg, start, lockstep=True) as drives, _noting_signals():
         run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach,
                       lockstep=getattr(drives, "lockstep", None))
     s = run.result.summary()
@@ -432,8 +433,8 @@ def cmd_execute(args) -> int:
     _say(f"bus load: planned {100 * run.result.planned_load:.1f} % (worst case), measured {measured} over "
          f"{load['measured_over']}; at rest: {'yes' if s['at_rest'] else 'NOT CONFIRMED'}"
          + (f"; logs in {log_dir}/" if log_dir else ""))
-    if s["stop_reason"] == "interrupt":
-        raise Interrupted(f"interrupted: the arm was brought to a controlled stop after {s['cycles']} cycles")
+    if _stopped_by_request(run.result):
+        raise _interrupted(f"the arm was brought to a controlled stop after {s['cycles']} cycles")
     return 0 if s["stop_reason"] == "completed" else 1
 
 
@@ -497,7 +498,9 @@ def cmd_teach(args) -> int:
         from pbd.teach.robot import INTERRUPTED
 
         kept = f"the {len(again)} samples recorded over {again.t[-1]:.2f} s are kept in {csv_path}"
-        raise (Interrupted if ended == INTERRUPTED else DriverError)(f"{ended}: {kept}")
+        if ended == INTERRUPTED:
+            raise _interrupted(kept)
+        raise DriverError(f"{ended}: {kept}")
     return 0
 
 
@@ -681,7 +684,7 @@ def cmd_run(args) -> int:
 
     drives = _dry_run_watchdog(load_drives_config(default_drives_path("cia402")), lockstep=True)
     traj = read_trajectory(out / "trajectory.csv")
-    with _virtual_drives(drives, prepare(traj, drives)[0][0], lockstep=True) as virtual:
+    with _virtual_drives(drives, prepare(traj, drives)[0][0], lockstep=True) as virtual, _noting_signals():
         run = execute(traj, drives, log_dir=out / "execute", lockstep=getattr(virtual, "lockstep", None))
     sm = run.result.summary()
     _say(f"7. execute (virtual CiA 402 drives in lockstep, {drives.protocol.rate_hz:g} Hz, feedback watched over "
@@ -690,6 +693,9 @@ def cmd_run(args) -> int:
          + (sm["not_measured"]["reason"] if sm["not_measured"] else
             f"jitter p99 {sm['jitter_us']['p99']:.0f} us, {sm['deadline_misses']} deadline misses")
          + f" -> {out / 'execute'}/")
+    if _stopped_by_request(run.result):  # the rest of the run is not wanted: keep what is written
+        raise _interrupted(f"the arm was brought to a controlled stop after {sm['cycles']} cycles in step 7 "
+                           f"(execute); the files written so far are kept in {out}/")
     _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
     _say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
     from pbd.run_report import write_report
@@ -836,20 +842,98 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Interrupted(PbdError):
-    """The user interrupted a command (Ctrl-C, SIGTERM) after it kept what it could: exit code 130
-    (128 + SIGINT), as for an interrupt anywhere else."""
+    """The user interrupted a command (Ctrl-C) after it kept what it could: exit code 130
+    (128 + SIGINT), as for an interrupt anywhere else; Terminated for SIGTERM."""
 
     exit_code = 130
+    word = "interrupted (Ctrl-C)"
+
+
+class Terminated(Interrupted):
+    """A command ended by SIGTERM after it kept what it could: exit code 143 (128 + SIGTERM)."""
+
+    exit_code = 143
+    word = "terminated (SIGTERM)"
+
+
+class TerminateRequest(KeyboardInterrupt):
+    """What the SIGTERM handler of main() raises: a KeyboardInterrupt, so that whatever keeps
+    its work on Ctrl-C (a teaching session, the atomic writers) keeps it on SIGTERM too."""
+
+
+_signals_received: set[int] = set()  # SIGINT, SIGTERM received by this command (main())
+
+
+def _on_sigterm(signum, frame):
+    _signals_received.add(signum)
+    raise TerminateRequest
+
+
+@contextmanager
+def _noting_signals():
+    """Note which signals arrive while the streamer's own handlers turn SIGINT and SIGTERM alike
+    into a stop request (drivers.streaming.Streamer.signal_handlers): the interpreter writes the
+    number of every signal it receives to the wakeup fd."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    r, w = os.pipe()
+    os.set_blocking(r, False)
+    os.set_blocking(w, False)
+    old = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    try:
+        yield
+    finally:
+        signal.set_wakeup_fd(old)
+        try:
+            _signals_received.update(os.read(r, 4096))
+        except BlockingIOError:
+            pass
+        os.close(r)
+        os.close(w)
+
+
+def _stopped_by_request(result) -> bool:
+    """Whether a stop request (Ctrl-C, SIGTERM; a second one is a quick stop) ended the motion."""
+    from drivers.streaming import StopReason
+
+    return result.stop.reason is StopReason.INTERRUPT
+
+
+def _interrupted(what: str) -> Interrupted:
+    """The error for a command a signal ended after `what` (what it did, what it kept)."""
+    kind = Terminated if signal.SIGTERM in _signals_received else Interrupted
+    return kind(f"{kind.word}: {what}")
+
+
+@contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM raises TerminateRequest in the main thread while the command runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run a command: its exit code; a PbdError is one line on stderr and its exit_code, an
-    interrupt (Ctrl-C) anywhere one line and 130."""
+    interrupt (Ctrl-C) anywhere one line and 130, SIGTERM one line and 143."""
+    _signals_received.clear()
+    with _terminate_as_interrupt():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     try:
         args = build_parser().parse_args(argv)
-    except KeyboardInterrupt:
-        print("pbd: interrupted (Ctrl-C)", file=sys.stderr)
-        return Interrupted.exit_code
+    except KeyboardInterrupt as exc:
+        kind = Terminated if isinstance(exc, TerminateRequest) else Interrupted
+        print(f"pbd: {kind.word}", file=sys.stderr)
+        return kind.exit_code
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
@@ -858,9 +942,10 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"pbd {args.command}: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print(f"pbd {args.command}: interrupted (Ctrl-C)", file=sys.stderr)
-        return Interrupted.exit_code
+    except KeyboardInterrupt as exc:
+        kind = Terminated if isinstance(exc, TerminateRequest) or signal.SIGTERM in _signals_received else Interrupted
+        print(f"pbd {args.command}: {kind.word}", file=sys.stderr)
+        return kind.exit_code
     except Exception as exc:  # an unexpected failure: one line, not a traceback
         if args.debug:
             raise

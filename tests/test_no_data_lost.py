@@ -308,4 +308,67 @@ def test_an_interrupt_while_streaming_is_one_line_and_exit_code_130(tmp_path, ca
     monkeypatch.setattr(Streamer, "run", run_then_interrupted)
     assert main(["execute", str(default_trajectory_file), "--log", str(tmp_path / "log")]) == 130
     line = _one_line(capsys)
-    assert line.startswith("pbd execute: interrupted: the arm was brought to a controlled stop"), line
+    assert line.startswith("pbd execute: interrupted (Ctrl-C): the arm was brought to a controlled stop"), line
+
+
+def _signalled_while_streaming(monkeypatch, *signals):
+    """Streamer.run receives `signals` (real ones, to this process) as it starts."""
+    from drivers.streaming import Streamer
+
+    run = Streamer.run
+
+    def run_signalled(self, *args, **kwargs):
+        for s in signals:
+            os.kill(os.getpid(), s)
+        return run(self, *args, **kwargs)
+
+    monkeypatch.setattr(Streamer, "run", run_signalled)
+
+
+def test_a_second_ctrl_c_while_streaming_makes_a_quick_stop_and_still_exits_130(tmp_path, capsys, monkeypatch,
+                                                                               default_trajectory_file):
+    _signalled_while_streaming(monkeypatch, signal.SIGINT, signal.SIGINT)
+    assert main(["execute", str(default_trajectory_file), "--log", str(tmp_path / "log")]) == 130
+    out, err = capsys.readouterr()
+    assert "stop reason: interrupt; quick stop (second request)" in out
+    assert err.strip().splitlines() == [err.strip()]
+    assert err.startswith("pbd execute: interrupted (Ctrl-C): the arm was brought to a controlled stop")
+
+
+def test_sigterm_while_streaming_is_one_line_that_says_terminated_and_exit_code_143(tmp_path, capsys, monkeypatch,
+                                                                                  default_trajectory_file):
+    _signalled_while_streaming(monkeypatch, signal.SIGTERM)
+    assert main(["execute", str(default_trajectory_file), "--log", str(tmp_path / "log")]) == 143
+    line = _one_line(capsys)
+    assert line.startswith("pbd execute: terminated (SIGTERM): the arm was brought to a controlled stop"), line
+    assert "Ctrl-C" not in line
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # main() leaves the handlers as it found them
+
+
+def test_sigterm_before_any_work_is_one_line_that_says_terminated_and_exit_code_143(tmp_path, capsys, monkeypatch):
+    def terminated(*args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises at once
+        raise AssertionError("SIGTERM was not handled")
+
+    monkeypatch.setattr("pbd.cli.validate_paths", terminated)
+    assert main(["fit", str(default_demos_dir()), "--out", str(tmp_path / "model.json")]) == 143
+    assert _one_line(capsys) == "pbd fit: terminated (SIGTERM)"
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_the_execute_step_of_pbd_run_stops_the_run_there_in_one_line_with_exit_code_130(
+        tmp_path, capsys, monkeypatch):
+    _signalled_while_streaming(monkeypatch, signal.SIGINT)
+    out = tmp_path / "work"
+    assert main(["run", "--out", str(out)]) == 130
+    stdout, err = capsys.readouterr()
+    lines = [line for line in err.strip().splitlines() if line.startswith("pbd run")]  # not the progress
+    assert len(lines) == 1 and lines[0].startswith("pbd run: interrupted (Ctrl-C): the arm was brought to a "
+                                                    "controlled stop"), err
+    assert err.strip().splitlines()[-1] == lines[0]
+    assert f"kept in {out}/" in lines[0]
+    assert "7. execute" in stdout and "8. preview" not in stdout and "9. report" not in stdout
+    assert (out / "trajectory.csv").is_file() and (out / "plan.json").is_file()
+    assert (out / "execute" / "summary.json").is_file() and not (out / "preview.html").exists()
