@@ -210,7 +210,7 @@ def _check_protocol(cfg: DrivesConfig) -> None:
     c.require("reply_window", p.reply_window, 0 < p.reply_window < 1, "a share of the cycle must be in (0, 1)")
     c.at_least(p, 0.0, "kp", "kd", "contact_kp", "contact_kd", "stop_kd")
     RangeCheck(cfg.source, "protocol.mit").positive(p.mit, "p_max", "v_max", "t_max", "kp_max", "kd_max")
-    FAMILY_CHECKS.get(p.family, lambda _: None)(cfg)
+    family_checks(p.family)(cfg)
 
 
 def _check_stream(cfg: DrivesConfig) -> None:
@@ -296,8 +296,23 @@ def _check_mit(cfg: DrivesConfig) -> None:
                   f"is {jd.velocity * jd.scale:g} motor rad/s, beyond the packing range {r.v_max:g} ([protocol.mit] v_max)")
 
 
-# family name -> its own checks (the family itself is found in drivers.protocol's registry)
+# family name -> its own checks (the family itself is found in drivers.protocol's registry);
+# every registered family needs an entry: none is a MissingFamilyChecks, never a skipped check
 FAMILY_CHECKS = {"cia402": _check_cia402, "mit": _check_mit}
+
+
+class MissingFamilyChecks(LookupError):
+    """A drive family registered in drivers.protocol without its checks in FAMILY_CHECKS: a
+    mistake in the code, not in a config (so no ConfigError)."""
+
+
+def family_checks(family: str):
+    """The checks of a registered family; MissingFamilyChecks if FAMILY_CHECKS has none."""
+    try:
+        return FAMILY_CHECKS[family]
+    except KeyError:
+        raise MissingFamilyChecks(f"drive family {family!r} is registered (drivers.protocol.PROTOCOLS) but has no "
+                                  f"checks in drivers.config.FAMILY_CHECKS: add them (even an empty function)") from None
 
 
 def check_drives_config(cfg: DrivesConfig) -> DrivesConfig:

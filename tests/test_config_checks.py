@@ -5,6 +5,7 @@ the command line turns it into one line on stderr and exit code 2, before any bu
 from __future__ import annotations
 
 import re
+import tomllib
 import uuid
 from pathlib import Path
 
@@ -110,6 +111,20 @@ def test_an_out_of_range_drives_value_is_named_with_its_file_line_and_key(tmp_pa
     assert exc.key == key and exc.line == line_of(path.read_text(), key, n)
     assert str(exc).startswith(f"{path}:{exc.line}:") and f"{key} = " in str(exc) and reason in str(exc)
     assert "\n" not in str(exc) and "np." not in str(exc)
+
+
+def test_a_registered_drive_family_without_its_own_checks_is_an_error_not_a_silent_skip(monkeypatch):
+    """Every family in the protocol registry has its checks (FAMILY_CHECKS); one registered
+    without them is a MissingFamilyChecks when a config names it, never checks skipped."""
+    import drivers.config as config_mod
+    import drivers.protocol as protocol_mod
+
+    assert set(config_mod.FAMILY_CHECKS) == set(protocol_mod.families())
+    monkeypatch.setitem(protocol_mod.PROTOCOLS, "newbus", "drivers.cia402.master:CiA402Protocol")
+    text = MIT.read_text().replace('family = "mit"', 'family = "newbus"')
+    with pytest.raises(config_mod.MissingFamilyChecks, match=r"'newbus' is registered .* no checks in "
+                                                              r"drivers.config.FAMILY_CHECKS"):
+        config_mod.drives_config_from_dict(tomllib.loads(text))
 
 
 def test_a_drive_family_the_registry_does_not_have_is_a_config_error_not_a_key_error():
