@@ -6,6 +6,7 @@ an interrupt) with nothing written."""
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import os
 import re
@@ -57,6 +58,81 @@ def test_teaching_twice_into_one_directory_keeps_both_recordings(tmp_path, task,
     assert {k: after[k] for k in first} == first  # the first recording is untouched
     assert sorted(after) == ["demo1.csv", "demo1.json", "demo2.csv", "demo2.json"]
     assert main(["validate", str(tmp_path / "demos")]) == 0
+
+
+def test_a_dangling_symbolic_link_named_demo1_csv_makes_the_recording_demo2(tmp_path, demo1):
+    (tmp_path / "demos").mkdir()
+    (tmp_path / "demos" / "demo1.csv").symlink_to(tmp_path / "gone.csv")
+    done = []
+    writer = threading.Thread(target=lambda: done.append(write_new_demo(demo1, tmp_path / "demos")), daemon=True)
+    writer.start()
+    writer.join(timeout=20)
+    assert done, "write_new_demo did not return"
+    assert done[0][0].name == "demo2.csv" and (tmp_path / "demos" / "demo1.csv").is_symlink()
+
+
+def _no_hard_links(monkeypatch):
+    """The file system has no hard links (FAT, exFAT, some network shares): os.link is EPERM."""
+
+    def link(src, dst, *args, **kwargs):
+        raise PermissionError(errno.EPERM, "Operation not permitted", str(src))
+
+    monkeypatch.setattr(os, "link", link)
+
+
+def test_on_a_file_system_without_hard_links_a_recording_is_written_and_never_replaces_another(
+        tmp_path, monkeypatch, task, demo1):
+    _no_hard_links(monkeypatch)
+    first = write_new_demo(demo1, tmp_path / "demos")
+    before = _files(tmp_path / "demos")
+    second = write_new_demo(demo1, tmp_path / "demos")
+    assert [p.name for p in first + second] == ["demo1.csv", "demo1.json", "demo2.csv", "demo2.json"]
+    after = _files(tmp_path / "demos")
+    assert {k: after[k] for k in before} == before and sorted(after) == sorted(p.name for p in first + second)
+    assert read_demo(second[0], task).q.tolist() == demo1.q.tolist()
+
+
+def test_a_recording_that_cannot_be_put_in_place_is_kept_and_named_in_one_line(tmp_path, capsys, monkeypatch,
+                                                                              task, demo1):
+    write_export(demo1, task, tmp_path / "export.csv")
+    _no_hard_links(monkeypatch)
+    replace = os.replace
+
+    def failing(src, dst, *args, **kwargs):
+        if Path(dst).parent == tmp_path / "demos":
+            raise OSError(errno.EIO, "Input/output error", str(dst))
+        return replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", failing)
+    assert main(["teach", "--from", "tracker", str(tmp_path / "export.csv"), "--time-unit", "ms", "--length-unit",
+                 "mm", "--angle-unit", "deg", "--out", str(tmp_path / "demos"), "--name", "demo1"]) == 1
+    line = _one_line(capsys)
+    assert "internal error" not in line and "the content is kept in" in line, line
+    kept = [Path(k) for k in line.split("the content is kept in ", 1)[1].split(", ")]
+    assert [k.parent for k in kept] == [tmp_path / "demos"] * 2 and all(k.stat().st_size > 0 for k in kept)
+    assert sorted(p.name for p in (tmp_path / "demos").iterdir()) == sorted(k.name for k in kept)  # no empty pair
+    monkeypatch.setattr(os, "replace", replace)
+    os.replace(kept[0], tmp_path / "demos" / "demo1.csv")
+    os.replace(kept[1], tmp_path / "demos" / "demo1.json")
+    assert len(read_demo(tmp_path / "demos" / "demo1.csv", task)) == len(demo1)
+
+
+def test_ctrl_c_while_a_taught_session_is_written_keeps_it_and_interrupts_after(tmp_path, monkeypatch, task, demo1):
+    import pbd.io.demo
+
+    dump = json.dump
+
+    def dump_interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C between the CSV and its sidecar
+        time.sleep(0.05)
+        return dump(*args, **kwargs)
+
+    monkeypatch.setattr(pbd.io.demo.json, "dump", dump_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_new_demo(demo1, tmp_path / "demos")
+    monkeypatch.setattr(pbd.io.demo.json, "dump", dump)
+    assert sorted(_files(tmp_path / "demos")) == ["demo1.csv", "demo1.json"]
+    assert len(read_demo(tmp_path / "demos" / "demo1.csv", task)) == len(demo1)
 
 
 # --- an interrupted teaching session keeps what it recorded ---------------------------------

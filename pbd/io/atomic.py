@@ -16,18 +16,28 @@ reject the pair by its ``samples`` count.
 
 ``exclusive=True`` never replaces: each temporary is hard-linked to its target name, which fails
 with FileExistsError when the name is taken (also when another process takes it at the same
-moment); targets linked before the failure are removed again, so nothing is left half-done.
+moment, or a dangling symbolic link has it); targets linked before the failure are removed
+again, so nothing is left half-done. Where the file system has no hard links (FAT, exFAT, some
+network shares), the name is reserved by an exclusive create (O_CREAT | O_EXCL, as exclusive)
+and the temporary renamed onto the reservation once every target is reserved.
 Files get the permissions an ordinary ``open(path, "w")`` would give (0666 less the umask).
+
+Content is never lost to a failed rename: when every temporary is written but putting them in
+place fails (other than a taken name), the temporaries are kept and a WriteError names them.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
+
+from pbd.errors import PbdError
 
 # The process's umask, read once (os.umask can only be read by setting it).
 _UMASK = os.umask(0o022)
@@ -42,9 +52,38 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def _remove(path: str) -> None:
+def _remove(path: str | Path) -> None:
     with contextlib.suppress(FileNotFoundError):
         os.unlink(path)
+
+
+class WriteError(PbdError):
+    """Written content could not be put in place; kept: the temporaries that still hold it."""
+
+    def __init__(self, targets, kept: list[str], exc: OSError):
+        self.kept = kept
+        names = ", ".join(str(t) for t in targets)
+        super().__init__(f"could not write {names} ({type(exc).__name__}: {exc}); the content is kept in "
+                         + ", ".join(kept))
+
+
+@contextlib.contextmanager
+def uninterrupted() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM off for the block (main thread only): one that arrives meanwhile
+    is raised again, to the handler it would have gone to, once the block has ended -- so that a
+    Ctrl-C does not remove the only copy of content that is being written."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    old = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        for s in dict.fromkeys(held):
+            signal.raise_signal(s)
 
 
 @contextlib.contextmanager
@@ -56,7 +95,7 @@ def replacing(*paths: str | Path, binary: bool = False, exclusive: bool = False)
     targets = [Path(p) for p in paths]
     temps: list[str] = []
     files: list[IO] = []
-    done = False
+    done = kept = False
     try:
         for target in targets:
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -69,12 +108,18 @@ def replacing(*paths: str | Path, binary: bool = False, exclusive: bool = False)
             fh.flush()
             os.fsync(fh.fileno())
             fh.close()
-        _commit(targets, temps, exclusive)
+        try:
+            _commit(targets, temps, exclusive)
+        except FileExistsError:
+            raise
+        except OSError as exc:
+            kept = True
+            raise WriteError(targets, [t for t in temps if os.path.lexists(t)], exc) from exc
         done = True
     finally:
         for fh in files:
             fh.close()
-        if not done:
+        if not done and not kept:
             for tmp in temps:
                 _remove(tmp)
     for directory in {t.parent for t in targets}:
@@ -86,17 +131,40 @@ def _commit(targets: list[Path], temps: list[str], exclusive: bool) -> None:
         for target, tmp in zip(targets, temps):
             os.replace(tmp, target)
         return
-    linked: list[Path] = []
+    claimed: list[tuple[Path, bool]] = []  # (target, linked: else reserved, empty)
     try:
         for target, tmp in zip(targets, temps):
-            os.link(tmp, target)
-            linked.append(target)
-    except FileExistsError:
-        for target in linked:
-            _remove(str(target))
+            claimed.append((target, _claim(tmp, target)))
+    except OSError:
+        for target, _ in claimed:
+            _remove(target)
         raise
-    for tmp in temps:
-        _remove(tmp)
+    pending = [target for target, linked in claimed if not linked]
+    try:
+        for (target, linked), tmp in zip(claimed, temps):
+            if not linked:
+                os.replace(tmp, target)
+                pending.remove(target)
+    except OSError:
+        for target in pending:  # the empty reservations; the content stays in the temporaries
+            _remove(target)
+        raise
+    for (_, linked), tmp in zip(claimed, temps):
+        if linked:
+            _remove(tmp)
+
+
+def _claim(tmp: str, target: Path) -> bool:
+    """Take the name `target` for `tmp` unless it is taken (FileExistsError): a hard link (True),
+    or, where the file system has none, an empty file created exclusively (False)."""
+    try:
+        os.link(tmp, target)
+        return True
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links here (EPERM on FAT/exFAT, ENOTSUP, ...): reserve the name
+        os.close(os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        return False
 
 
 def write_text(path: str | Path, text: str, exclusive: bool = False) -> Path:

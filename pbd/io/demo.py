@@ -44,7 +44,9 @@ import io
 import json
 import logging
 import math
+import os
 import re
+import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from pbd.errors import DemoFormatError, LabelError
-from pbd.io.atomic import replacing
+from pbd.io.atomic import WriteError, replacing, uninterrupted
 from pbd.io.jsonio import read_json
 from pbd.task.contacts import parse_formation
 from pbd.task.geometry import TaskGeometry
@@ -296,7 +298,11 @@ def write_demo(demo: Demonstration, directory: str | Path, exclusive: bool = Fal
 
 
 def _taken(directory: Path, name: str) -> bool:
-    return (directory / f"{name}.csv").exists() or (directory / f"{name}.json").exists()
+    """Whether NAME.csv or NAME.json is in directory (a dangling symbolic link takes the name too)."""
+    return os.path.lexists(directory / f"{name}.csv") or os.path.lexists(directory / f"{name}.json")
+
+
+NEW_NAME_TRIES = 100  # write_new_demo: names taken meanwhile by other writers before it gives up
 
 
 def next_free_name(directory: str | Path, name: str) -> str:
@@ -317,15 +323,23 @@ def write_new_demo(demo: Demonstration, directory: str | Path) -> tuple[Path, Pa
     """Write demo into directory without ever replacing a recording there: under its own name
     when that is free, else under :func:`next_free_name` (also when another writer takes a name
     at the same moment: the write is exclusive). Returns (csv_path, json_path); their stem is
-    the name used."""
+    the name used. A Ctrl-C or SIGTERM while it writes takes effect once the recording is
+    written: it may be the only copy."""
     from dataclasses import replace
 
-    while True:
-        name = next_free_name(directory, demo.name)
-        try:
-            return write_demo(replace(demo, name=name), directory, exclusive=True)
-        except FileExistsError:
-            logger.debug("%s was taken meanwhile; trying the next free name", name)
+    with uninterrupted():
+        for _ in range(NEW_NAME_TRIES):
+            name = next_free_name(directory, demo.name)
+            try:
+                return write_demo(replace(demo, name=name), directory, exclusive=True)
+            except FileExistsError:
+                logger.debug("%s was taken meanwhile; trying the next free name", name)
+        # never lose the recording: it goes to a directory of its own beside, named in the error
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        aside = Path(tempfile.mkdtemp(dir=directory, prefix=".unsaved-"))
+        kept = write_demo(demo, aside)
+        exc = FileExistsError(f"the {NEW_NAME_TRIES} free names tried were taken as they were written")
+        raise WriteError([Path(directory) / f"{name}.csv"], [str(k) for k in kept], exc)
 
 
 # --- reader ---------------------------------------------------------------------------------
