@@ -360,6 +360,40 @@ def test_an_invisible_character_in_a_column_name_is_shown(tmp_path, task, demo1,
     assert not (tmp_path / "demos").exists()
 
 
+@pytest.mark.parametrize("given", ["export", "mapping"])
+def test_a_directory_given_as_the_tracker_export_or_mapping_is_one_line_and_exit_code_2(tmp_path, capsys, task,
+                                                                                       demo1, given):
+    write_export(demo1, task, tmp_path / "export.csv")
+    (tmp_path / "a_directory").mkdir()
+    export = tmp_path / ("a_directory" if given == "export" else "export.csv")
+    argv = ["teach", "--from", "tracker", str(export), "--out", str(tmp_path / "demos"), "--time-unit", "ms",
+            "--length-unit", "mm", "--angle-unit", "deg"]
+    if given == "mapping":
+        argv += ["--mapping", str(tmp_path / "a_directory")]
+    assert main(argv) == 2
+    line = _one_line(capsys)
+    assert line.startswith(f"pbd teach: {tmp_path / 'a_directory'}: cannot read the tracker {given}"), line
+    assert "IsADirectoryError" in line and "internal error" not in line
+    assert not (tmp_path / "demos").exists()
+
+
+def test_an_unreadable_sidecar_is_one_line_and_exit_code_2(tmp_path, capsys, monkeypatch, demo1):
+    from pbd.io import jsonio
+
+    write_demo(demo1, tmp_path)
+    read_bytes = Path.read_bytes
+
+    def no_permission(self):
+        if self.suffix == ".json":
+            raise PermissionError(13, "Permission denied", str(self))
+        return read_bytes(self)
+
+    monkeypatch.setattr(jsonio.Path, "read_bytes", no_permission)
+    assert main(["validate", str(tmp_path / "demo1.csv")]) == 2
+    line = _one_line(capsys)
+    assert "sidecar cannot be read (PermissionError: Permission denied)" in line and "internal error" not in line, line
+
+
 def test_an_interrupt_before_any_work_is_one_line_and_exit_code_130(tmp_path, capsys, monkeypatch):
     def interrupted(*args):
         raise KeyboardInterrupt

@@ -44,8 +44,8 @@ def _int(text: str) -> int:
 
 def read_json(path: str | Path, error: Callable[..., Exception], what: str) -> object:
     """The parsed content of the JSON file at path. error(reason, line=None) builds the
-    exception raised for a missing file, text that is not UTF-8, or anything not JSON (see the
-    module docstring); what names the file in the reason (e.g. "sidecar", "plan file")."""
+    exception raised for a missing or unreadable file, text that is not UTF-8, or anything not
+    JSON (see the module docstring); what names the file in the reason (e.g. "sidecar")."""
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8-sig")
@@ -53,6 +53,8 @@ def read_json(path: str | Path, error: Callable[..., Exception], what: str) -> o
         raise error(f"{what} not found (no such file)") from None
     except IsADirectoryError:
         raise error(f"{what} is a directory, not a file") from None
+    except OSError as exc:  # no permission, an I/O error
+        raise error(f"{what} cannot be read ({type(exc).__name__}: {exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise error(f"{what} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     try:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import csv
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +40,7 @@ import numpy as np
 from pbd.errors import ConfigError, DemoFormatError
 from pbd.io.demo import TIME_UNITS, Demonstration, rate_problem, wrench_problem
 from pbd.task.geometry import TaskGeometry, rotation
-from pbd.tomlconfig import typed_table
+from pbd.tomlconfig import load_toml, read_text, typed_table
 
 LENGTH = {"m": 1.0, "mm": 1e-3}
 ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
@@ -79,31 +78,20 @@ class TrackerMapping:
 
 def load_mapping(path: str | Path | None, **overrides) -> TrackerMapping:
     """The mapping from a TOML file's [tracker] table (defaults without a file), then overrides."""
-    data = _read_toml(Path(path)).get("tracker", {}) if path else {}
+    data = load_toml(path, "tracker mapping").get("tracker", {}) if path else {}
     data.update({k: v for k, v in overrides.items() if v is not None})
     m = typed_table(TrackerMapping, data, f"{path or 'tracker mapping'}: [tracker]")
     m.check(str(path or "tracker mapping"))
     return m
 
 
-def _text(path: Path, what: str, error):
-    """The file's text: UTF-8 with or without a byte-order mark; error(reason) if missing or not UTF-8."""
+def _export_text(path: Path) -> str:
+    """The export's text (pbd.tomlconfig.read_text: UTF-8, a byte-order mark allowed); a file
+    missing, unreadable (a directory, no permission) or not UTF-8 is a DemoFormatError."""
     try:
-        return path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise error(f"{what} not found (no such file)") from None
-    except UnicodeDecodeError as exc:
-        raise error(f"{what} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-
-
-def _read_toml(path: Path) -> dict:
-    def error(reason):
-        return ConfigError(f"{path}: {reason}")
-
-    try:
-        return tomllib.loads(_text(path, "tracker mapping", error))
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"not valid TOML ({exc})") from None
+        return read_text(path, "tracker export")
+    except ConfigError as exc:
+        raise DemoFormatError(path, str(exc).removeprefix(f"{path}: ")) from None
 
 
 def _number(path, line, col, cell) -> float:
@@ -120,7 +108,7 @@ def read_tracker_export(path: str | Path, task: TaskGeometry, mapping: TrackerMa
                         rate_hz: float | None = None) -> Demonstration:
     """A demonstration from a tracker export (see the module docstring), in SI units."""
     path = Path(path)
-    text = _text(path, "tracker export", lambda reason: DemoFormatError(path, reason))
+    text = _export_text(path)
     try:
         rows = list(csv.reader(text.splitlines(), strict=True))
     except csv.Error as exc:
