@@ -41,7 +41,7 @@ def main() -> None:
             print(f"seed 0 vs embedded: {compare_sets(plain, demo_set(load_default_task())).describe()}")
         for probe in (int(s) for s in a.probes.split(",")):
             probed = _set(seed, replace(base, round_off_probe=a.relative, probe_seed=probe))
-            print(f"seed {seed} probe {probe}: {compare_sets(probed, plain).describe("the unprobed set")}")
+            print(f"seed {seed} probe {probe}: {compare_sets(probed, plain).describe('the unprobed set')}")
 
 
 if __name__ == "__main__":
