@@ -2,15 +2,16 @@
 
 The log directory gets ``bus.log`` (every frame sent and received, candump -L format through
 python-can's CanutilsLogWriter), ``joints.csv`` (commanded vs measured per cycle; ``t`` [s] from
-the first cycle) and ``summary.json`` (StreamResult.summary: duration, following error, stop
+the first cycle on the wall clock, from the first frame in lockstep) and ``summary.json`` (StreamResult.summary: duration, following error, stop
 reason, the clock, jitter, deadline misses, latency, bus load). Which time they are on depends
 on the clock:
 
 - ``wall`` (drives on a real bus, the timing mode): bus.log has the frames' python-can
   timestamps (the system clock), the timing figures are measurements;
 - ``lockstep`` (virtual drives stepped with the master, drivers.lockstep): nothing is measured,
-  virtual time moves one period per cycle. bus.log is on joints.csv's time base: virtual time
-  [s] from the first cycle (the set-up frames before it are negative), a frame the master sent
+  virtual time moves one period per cycle. bus.log and joints.csv are on one time base: virtual
+  time [s] from the first frame on the bus (the set-up's first, sent before the first cycle: no
+  time is negative, as can-utils' canplayer needs), a frame the master sent
   at the time it was sent, a frame it received at the time its clock gives it (the answer
   delay after the cycle), written in time order; the cycles' setpoint frames are at joints.csv's
   ``t``. joints.csv's ``lateness_us`` is empty and summary.json's timing figures are null with
@@ -87,10 +88,11 @@ class LockstepFrames(can.Listener):
     clock: the master's LockstepClock; a sent frame (is_rx False) is at now(), a received one
     at monotonic() (the answer delay after the cycle). Frames are noted in the order the
     threads get to them, an answer possibly before the rest of its cycle's frames: they are
-    held until virtual time has passed them, and until the origin (start(), the first cycle's
-    time) is known, then written in time order (the order noted among equal times), each a
-    copy with its timestamp [s] from the origin. stop() writes what is held (the origin unknown,
-    no cycle ran: from the first frame's time) and closes the writer."""
+    held until virtual time has passed them, then written in time order (the order noted among
+    equal times), each a copy with its timestamp [s] from the origin: virtual time when the
+    first frame was noted (no frame noted is earlier: a sent one is at now(), an answer later,
+    and virtual time never goes back), joints.csv's origin too. stop() writes what is held and
+    closes the writer."""
 
     def __init__(self, clock, bus: BusConfig, writer: can.Listener | None = None):
         self.clock, self.bus, self.writer = clock, bus, writer
@@ -103,6 +105,8 @@ class LockstepFrames(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         t = self.clock.monotonic(msg.timestamp) if msg.is_rx else self.clock.now()
         with self._lock:
+            if self.origin is None:
+                self.origin = self.clock.now()
             if not msg.is_error_frame:
                 key = round(1e9 * t)
                 self._wire[key] = self._wire.get(key, 0.0) + frame_time(len(msg.data), self.bus, msg.is_fd,
@@ -112,9 +116,10 @@ class LockstepFrames(can.Listener):
                 self._flush(self.clock.now())
 
     def start(self, t0: float) -> None:
-        """The origin [s, virtual]: the first cycle's time (joints.csv's t = 0)."""
+        """The first cycle's time [s, virtual] (the origin if no frame came before it)."""
         with self._lock:
-            self.origin = t0
+            if self.origin is None:
+                self.origin = t0
             self._flush(self.clock.now())
 
     def _flush(self, until: float) -> None:
@@ -141,21 +146,21 @@ class LockstepFrames(can.Listener):
         if self.writer is None:
             return
         with self._lock:
-            if self.origin is None and self._held:
-                self.origin = self._held[0][0]
             self._flush(float("inf"))
         self.writer.stop()
 
 
-def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load: float) -> None:
-    """joints.csv and summary.json (bus.log is written while streaming); lateness_us is empty in
-    lockstep (not measured)."""
+def write_logs(log_dir: Path, res: StreamResult, names: list[str], planned_load: float,
+               origin: float | None = None) -> None:
+    """joints.csv and summary.json (bus.log is written while streaming); joints.csv's t [s] from
+    origin (the clock's time; default the first cycle's); lateness_us is empty in lockstep (not
+    measured)."""
     log_dir.mkdir(parents=True, exist_ok=True)
     timed = res.clock != "lockstep"
     with replacing(log_dir / "joints.csv") as (fh,):
         w = csv.writer(fh)
         w.writerow(["t", *(f"{n}.cmd" for n in names), *(f"{n}.meas" for n in names), "lateness_us"])
-        t0 = res.t[0] if len(res.t) else 0.0
+        t0 = origin if origin is not None else res.t[0] if len(res.t) else 0.0
         for t, c, m, late in zip(res.t, res.commanded, res.measured, res.lateness):
             w.writerow([f"{t - t0:.6f}", *(f"{v:.9g}" for v in c), *(f"{v:.9g}" for v in m),
                         f"{1e6 * late:.1f}" if timed else ""])
@@ -250,7 +255,7 @@ def execute(traj, config: DrivesConfig, bus: can.BusABC | None = None, log_dir: 
             # the streaming cycles (the last one's time also has the disabling frames after it)
             res.measured_load, res.load_over_cycles = frames.load(res.t[0], res.t[-1]), True
         if log_dir is not None:
-            write_logs(log_dir, res, config.names, planned_load)
+            write_logs(log_dir, res, config.names, planned_load, frames.origin if frames is not None else None)
     return Execution(res, positions, n_approach, log_dir)
 
 

@@ -672,9 +672,10 @@ def test_default_trajectory_executes_and_the_log_decodes(family, default_traject
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_bus_log_and_joints_csv_of_a_lockstep_run_are_on_one_time_base(family, tmp_path):
-    """In lockstep bus.log is on joints.csv's time, virtual time from the first cycle: decoded
-    from the log, each cycle's setpoint frames are at that cycle's t (within a microsecond)
-    and carry its commanded positions; the set-up frames come before 0, in time order."""
+    """In lockstep bus.log and joints.csv are on one time base, virtual time from the first
+    frame: no time is negative (can-utils' canplayer refuses those), the set-up frames come
+    first, in time order; decoded from the log, each cycle's setpoint frames are at that
+    cycle's t in joints.csv (within a microsecond) and carry its commanded positions."""
     cfg = config(family)
     ex, *_ = run(cfg, motion(cfg, seconds=0.8), log_dir=tmp_path)
     res = ex.result
@@ -685,11 +686,11 @@ def test_bus_log_and_joints_csv_of_a_lockstep_run_are_on_one_time_base(family, t
     for msg in can.LogReader(str(tmp_path / "bus.log")):
         stamps.append(msg.timestamp)
         log_cap(msg)  # the frames the master sent (T)
-    assert np.all(np.diff(stamps) >= 0) and min(stamps) < 0
+    assert np.all(np.diff(stamps) >= 0) and stamps[0] == 0.0 and t[0] > 0  # the set-up before the first cycle
     res_j = resolution(cfg)
     for i, frames in log_cap.timed_setpoints().items():
         times, values = np.array(frames).T
-        streamed = times >= -1e-6  # from the first cycle on: one frame a cycle, at its t
+        streamed = times >= t[0] - 1e-6  # from the first cycle on: one frame a cycle, at its t
         assert np.abs(times[streamed] - t).max() < 1e-6, (cfg.names[i], times[streamed][:3], t[:3])
         assert np.all(np.abs(values[streamed] - res.commanded[res.sent][:, i]) <= 0.5 * res_j[i] + 1e-12)
 
