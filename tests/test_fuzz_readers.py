@@ -205,3 +205,41 @@ def test_json_readers_random_bytes_and_mutations(read, base, error, raw, data):
     else:
         content = _prefix(_dump(_replace_leaf(json.loads(base()), data)), data)
     _read_json_file(read, content, error)
+
+
+# --- the trajectory sidecar: read as JSON the way the other readers read it ---------------------
+
+
+def _trajectory(directory: Path) -> Path:
+    import numpy as np
+
+    from pbd.io.trajectory import JointTrajectory, write_trajectory
+
+    t = np.arange(5) / 100.0
+    traj = JointTrajectory(["a", "b"], 100.0, t, np.zeros((5, 2)), np.zeros((5, 2)))
+    return write_trajectory(traj, directory / "trajectory.csv")[0]
+
+
+@pytest.mark.parametrize("key, value", [("rate_hz", "NaN"), ("rate_hz", "Infinity"), ("note", "-Infinity"),
+                                        ("rate_hz", "true"), ("rate_hz", '"100"')])
+def test_a_trajectory_sidecar_with_nan_infinity_or_a_rate_that_is_not_a_number_is_refused(tmp_path, key, value):
+    from pbd.errors import TrajectoryFormatError
+    from pbd.io.trajectory import read_trajectory
+
+    csv_path = _trajectory(tmp_path)
+    side = csv_path.with_suffix(".json")
+    meta = json.loads(side.read_text())
+    meta[key] = "@@"
+    side.write_text(json.dumps(meta).replace('"@@"', value))
+    with pytest.raises(TrajectoryFormatError, match=str(side).replace("\\", "\\\\")) as err:
+        read_trajectory(csv_path)
+    assert ("rate_hz" if value in ("true", '"100"') else "not a JSON number") in str(err.value)
+
+
+def test_a_trajectory_sidecar_that_is_a_json_number_per_formats_md_reads(tmp_path):
+    from pbd.io.trajectory import read_trajectory
+
+    csv_path = _trajectory(tmp_path)
+    side = csv_path.with_suffix(".json")
+    side.write_text(side.read_text().replace('"rate_hz": 100.0', '"rate_hz": 100'))
+    assert read_trajectory(csv_path).rate_hz == 100.0

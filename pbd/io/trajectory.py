@@ -23,6 +23,7 @@ import numpy as np
 
 from pbd.errors import TrajectoryFormatError
 from pbd.io.atomic import replacing
+from pbd.io.jsonio import read_json
 
 FORMAT = "pbd-trajectory/1"
 
@@ -71,12 +72,8 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
     """Read and check a trajectory; a bad file raises TrajectoryFormatError naming file, line,
     column and reason."""
     csv_path, json_path = stem_paths(path)
-    try:
-        meta = json.loads(_text(json_path, "sidecar JSON"))
-    except json.JSONDecodeError as exc:
-        raise TrajectoryFormatError(json_path, f"not valid JSON ({exc.msg})", exc.lineno) from None
-    except (ValueError, RecursionError) as exc:  # an integer of more than 4300 digits; nesting too deep
-        raise TrajectoryFormatError(json_path, f"not valid JSON ({type(exc).__name__}: {exc})") from None
+    meta = read_json(json_path, lambda reason, line=None: TrajectoryFormatError(json_path, reason, line),
+                     "sidecar JSON")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise TrajectoryFormatError(json_path, f"format is {_shown(meta.get('format') if isinstance(meta, dict) else None)}"
                                                f", expected {json.dumps(FORMAT)}")
@@ -85,10 +82,8 @@ def read_trajectory(path: str | Path) -> JointTrajectory:
         raise TrajectoryFormatError(json_path, "'joints' must be a non-empty list of joint names")
     if len(set(joints)) != len(joints):
         raise TrajectoryFormatError(json_path, "'joints' names a joint twice")
-    try:
-        rate = float(meta.get("rate_hz"))
-    except (TypeError, ValueError, OverflowError):
-        rate = math.nan
+    rate = meta.get("rate_hz")  # a JSON number: not true (1.0 to float()), not a string
+    rate = float(rate) if isinstance(rate, (int, float)) and not isinstance(rate, bool) else math.nan
     if not (math.isfinite(rate) and rate > 0):
         raise TrajectoryFormatError(json_path, f"'rate_hz' must be a positive number, got {_shown(meta.get('rate_hz'))}")
     lines = [line.removesuffix("\r") for line in _text(csv_path, "trajectory CSV").split("\n")]
