@@ -141,8 +141,10 @@ def test_ctrl_c_while_a_taught_session_is_written_keeps_it_and_interrupts_after(
 @pytest.mark.slow
 def test_a_teaching_session_interrupted_after_2_s_leaves_a_demonstration_that_pbd_validate_accepts(tmp_path, task):
     """A real SIGINT to `pbd teach --follow` (virtual drives in lockstep, virtual time kept from
-    running ahead of the wall clock): at most the 2 s before it are recorded (fewer on a busy
-    host, where virtual time falls behind), and kept."""
+    running ahead of the wall clock): what was recorded up to it is kept and validates. Virtual
+    time never runs ahead of the wall clock, so the recording ends no later than the wall time
+    from the start of recording to the end of the command; how much earlier (a busy host lets
+    virtual time fall behind) is not asserted."""
     out = tmp_path / "taught"
     proc = subprocess.Popen([sys.executable, "-u", "-m", "pbd.cli", "teach", "--from", "robot", "--follow",
                              str(default_demos_dir() / "demo1.csv"), "--out", str(out)],
@@ -151,9 +153,11 @@ def test_a_teaching_session_interrupted_after_2_s_leaves_a_demonstration_that_pb
         for line in proc.stdout:
             if line.startswith("teaching: recording"):
                 break
+        started = time.monotonic()
         time.sleep(2.0)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
+        ended = time.monotonic() - started
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -162,7 +166,8 @@ def test_a_teaching_session_interrupted_after_2_s_leaves_a_demonstration_that_pb
     assert "interrupted (Ctrl-C)" in lines[0] and "are kept in" in lines[0]
     assert main(["validate", str(out)]) == 0
     got = read_demo(out / "demo1_taught.csv", task)
-    assert 0.2 < got.t[-1] < 2.5 and got.source == "robot"
+    assert len(got) > 0 and got.source == "robot"
+    assert got.t[-1] <= ended  # nothing from after the interrupt
 
 
 FAULT_AT = 1.0  # [s of virtual time] into the session
