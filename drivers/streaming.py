@@ -40,7 +40,7 @@ import sys
 import threading
 from collections import Counter
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import can
@@ -83,12 +83,14 @@ TIMING_FIGURES = ("jitter_us", "deadline_misses", "latency_ms")
 @dataclass(frozen=True)
 class Stop:
     """Why the motion ended: reason; joint: the joint concerned (None: no one joint); detail:
-    the figures in words; quick: a second stop request made it a quick stop."""
+    the figures in words; quick: a second stop request made it a quick stop; signal: the signal
+    (signal.SIGINT, signal.SIGTERM) whose request stopped it, None for a request by call."""
 
     reason: StopReason
     detail: str = ""
     joint: str | None = None
     quick: bool = False
+    signal: int | None = None
 
     def __str__(self) -> str:
         text = f"{self.reason.value}: {self.detail}" if self.detail else self.reason.value
@@ -327,6 +329,7 @@ class Streamer:
         self.hook = hook
         self.measure_timing = measure_timing
         self._stop_requests = 0
+        self._stop_signal: int | None = None  # the signal of the first request, if a signal made it
         self._lock = threading.Lock()
         self._bus = arm.bus
         self.errors_seen = 0
@@ -336,10 +339,13 @@ class Streamer:
 
     # -- stop requests ----------------------------------------------------------------------------
 
-    def request_stop(self) -> None:
-        """First call: controlled stop; a second: quick stop. Safe from signal handlers."""
+    def request_stop(self, signum: int | None = None) -> None:
+        """First call: controlled stop; a second: quick stop. Safe from signal handlers; signum:
+        the signal that asked (kept from the first request, Stop.signal)."""
         with self._lock:
             self._stop_requests += 1
+            if self._stop_requests == 1:
+                self._stop_signal = signum
 
     def _requests(self) -> int:
         with self._lock:
@@ -353,7 +359,7 @@ class Streamer:
             return
         old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in old:
-            signal.signal(s, lambda *_: self.request_stop())
+            signal.signal(s, lambda signum, _frame: self.request_stop(signum))
         try:
             yield
         finally:
@@ -363,7 +369,10 @@ class Streamer:
     # -- the watchdogs, each one behaviour --------------------------------------------------------
 
     def _interrupt(self) -> Stop | None:
-        return Stop(StopReason.INTERRUPT) if self._requests() else None
+        if not self._requests():
+            return None
+        with self._lock:
+            return Stop(StopReason.INTERRUPT, signal=self._stop_signal)
 
     @staticmethod
     def _drive_fault(state: ArmState) -> Stop | None:
@@ -490,7 +499,7 @@ class Streamer:
                 self._begin_stop(m, k, why)
         elif not m.quick and self._requests() >= 2:
             m.quick = True
-            m.stop = Stop(m.stop.reason, m.stop.detail, m.stop.joint, quick=True)
+            m.stop = replace(m.stop, quick=True)
             try:
                 self.arm.quick_stop()
             except can.CanError as exc:

@@ -416,7 +416,7 @@ def cmd_execute(args) -> int:
              f"in lockstep with the streamer on virtual time (feedback watched over "
              f"{cfg.stream.feedback_timeout_cycles} cycles, setpoints over {cfg.protocol.command_timeout:g} s, "
              f"heartbeats over {cfg.protocol.heartbeat_timeout:g} s; no jitter by construction)")
-    with _virtual_drives(cfg, start, lockstep=True) as drives, _noting_signals():
+    with _virtual_drives(cfg, start, lockstep=True) as drives:
         run = execute(traj, cfg, log_dir=log_dir, allow_approach=args.approach,
                       lockstep=getattr(drives, "lockstep", None))
     s = run.result.summary()
@@ -434,7 +434,7 @@ def cmd_execute(args) -> int:
          f"{load['measured_over']}; at rest: {'yes' if s['at_rest'] else 'NOT CONFIRMED'}"
          + (f"; logs in {log_dir}/" if log_dir else ""))
     if _stopped_by_request(run.result):
-        raise _interrupted(f"the arm was brought to a controlled stop after {s['cycles']} cycles")
+        raise _interrupted(f"the arm was brought to a controlled stop after {s['cycles']} cycles", run.result.stop)
     return 0 if s["stop_reason"] == "completed" else 1
 
 
@@ -684,7 +684,7 @@ def cmd_run(args) -> int:
 
     drives = _dry_run_watchdog(load_drives_config(default_drives_path("cia402")), lockstep=True)
     traj = read_trajectory(out / "trajectory.csv")
-    with _virtual_drives(drives, prepare(traj, drives)[0][0], lockstep=True) as virtual, _noting_signals():
+    with _virtual_drives(drives, prepare(traj, drives)[0][0], lockstep=True) as virtual:
         run = execute(traj, drives, log_dir=out / "execute", lockstep=getattr(virtual, "lockstep", None))
     sm = run.result.summary()
     _say(f"7. execute (virtual CiA 402 drives in lockstep, {drives.protocol.rate_hz:g} Hz, feedback watched over "
@@ -695,7 +695,7 @@ def cmd_run(args) -> int:
          + f" -> {out / 'execute'}/")
     if _stopped_by_request(run.result):  # the rest of the run is not wanted: keep what is written
         raise _interrupted(f"the arm was brought to a controlled stop after {sm['cycles']} cycles in step 7 "
-                           f"(execute); the files written so far are kept in {out}/")
+                           f"(execute); the files written so far are kept in {out}/", run.result.stop)
     _, frames = preview_trajectory(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
     _say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
     from pbd.run_report import write_report
@@ -869,30 +869,6 @@ def _on_sigterm(signum, frame):
     raise TerminateRequest
 
 
-@contextmanager
-def _noting_signals():
-    """Note which signals arrive while the streamer's own handlers turn SIGINT and SIGTERM alike
-    into a stop request (drivers.streaming.Streamer.signal_handlers): the interpreter writes the
-    number of every signal it receives to the wakeup fd."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    r, w = os.pipe()
-    os.set_blocking(r, False)
-    os.set_blocking(w, False)
-    old = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
-    try:
-        yield
-    finally:
-        signal.set_wakeup_fd(old)
-        try:
-            _signals_received.update(os.read(r, 4096))
-        except BlockingIOError:
-            pass
-        os.close(r)
-        os.close(w)
-
-
 def _stopped_by_request(result) -> bool:
     """Whether a stop request (Ctrl-C, SIGTERM; a second one is a quick stop) ended the motion."""
     from drivers.streaming import StopReason
@@ -900,9 +876,11 @@ def _stopped_by_request(result) -> bool:
     return result.stop.reason is StopReason.INTERRUPT
 
 
-def _interrupted(what: str) -> Interrupted:
-    """The error for a command a signal ended after `what` (what it did, what it kept)."""
-    kind = Terminated if signal.SIGTERM in _signals_received else Interrupted
+def _interrupted(what: str, stop=None) -> Interrupted:
+    """The error for a command a signal ended after `what` (what it did, what it kept); stop: the
+    streamer's Stop when the signal ended a motion (its handlers, not main()'s, took it)."""
+    by_sigterm = signal.SIGTERM in _signals_received or (stop is not None and stop.signal == signal.SIGTERM)
+    kind = Terminated if by_sigterm else Interrupted
     return kind(f"{kind.word}: {what}")
 
 

@@ -212,7 +212,8 @@ def _huge_rate(csv: Path) -> None:
 @pytest.mark.parametrize("spoil, expect", [
     (lambda csv: written(csv.parent, lambda P, V: P.__setitem__((99, 0), 3.0)),
      "{csv} line 101 (t = 0.198 s): panda_joint1 position 3.0 rad above its upper limit 2.8973"),
-    (_huge_rate, "{json}: 'rate_hz' must be a positive number, got 1" + "0" * 39 + "..."),
+    (_huge_rate, "{json}: sidecar JSON is not valid JSON: an integer of 401 digits does not fit a double "
+                 "(at most about 1.8e308)"),
     (_garbage, "{csv}:1: not UTF-8 text (byte 0xff at offset 14)"),
     (lambda csv: written(csv.parent, lambda P, V: V.__setitem__((7, 2), 3.0)),
      "{csv} line 9 (t = 0.014 s): panda_joint3 velocity 3.0 rad/s (column panda_joint3.v) beyond its limit +-2.175"),
