@@ -499,3 +499,16 @@ def test_max_penetration_is_the_clearance_depth(task, default_planner, seed):
     depth = max_penetration(task, q)
     np.testing.assert_array_equal(depth, clearance(task, q).max_depth)
     assert (depth > 0).any() and (depth == 0).any()
+
+
+def test_path_lengths_that_agree_to_round_off_are_a_tie_and_no_edge_vanishes():
+    """The roadmap compares path lengths at LENGTH_RESOLUTION: two ways along a seated surface
+    whose lengths differ by round-off (1e-15 m) weigh the same, so another BLAS kernel cannot
+    pick another way; a length below the resolution stays an edge (a zero is none to dijkstra)."""
+    from pbd.plan.roadmap import LENGTH_RESOLUTION, _quantised
+
+    a = np.array([0.0123456789012, 1e-13, 0.004])
+    b = a + np.array([1e-15, -1e-15, 3e-16])
+    np.testing.assert_array_equal(_quantised(a), _quantised(b))
+    assert np.all(_quantised(a) >= LENGTH_RESOLUTION)
+    assert np.all(np.abs(_quantised(a) - a) <= LENGTH_RESOLUTION)

@@ -43,6 +43,15 @@ from pbd.task.geometry import TaskGeometry
 #: a chain comes back to itself where two of its points within mcd_d are more than this
 #: many mcd_d apart along it
 RETURN_FACTOR = 3.0
+#: [m, C-space metric] path lengths are compared at this resolution: ways that agree to it are a
+#: tie, broken by the graph's order rather than by round-off (a seated state's surface is a curve
+#: with many equally long ways along it, and another BLAS kernel picked another one)
+LENGTH_RESOLUTION = 1e-9
+
+
+def _quantised(lengths: np.ndarray) -> np.ndarray:
+    """Edge lengths [m] as whole multiples of LENGTH_RESOLUTION, none zero (a zero is no edge)."""
+    return np.maximum(np.round(lengths / LENGTH_RESOLUTION), 1.0) * LENGTH_RESOLUTION
 
 
 @dataclass(frozen=True)
@@ -141,7 +150,7 @@ class Roadmap:
         cols = np.r_[si, np.full(len(si), n), gi, np.full(len(gi), n + 1)]
         vals = np.r_[sc, sc, gc, gc]
         gg = self.graph
-        full = coo_matrix((np.r_[gg.data, np.maximum(vals, 1e-12)], (np.r_[gg.row, rows], np.r_[gg.col, cols])),
+        full = coo_matrix((_quantised(np.r_[gg.data, vals]), (np.r_[gg.row, rows], np.r_[gg.col, cols])),
                           shape=(n + 2, n + 2)).tocsr()
         dist, pred = dijkstra(full, directed=False, indices=n, return_predecessors=True)
         if not np.isfinite(dist[n + 1]):
