@@ -1,1 +1,1 @@
-"""drivers: CAN bus, drive protocols and arm drivers (see issue 6)."""
+"""drivers: CAN bus, drive protocols and arm drivers."""

@@ -1,1 +1,1 @@
-"""robot: manipulator kinematics, time-parameterisation and preview (see issue 5)."""
+"""robot: manipulator kinematics, time-parameterisation and preview."""

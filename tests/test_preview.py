@@ -1,4 +1,4 @@
-"""The preview (issue 7): a self-contained meshcat page, opened in a real headless Chromium
+"""The preview: a self-contained meshcat page, opened in a real headless Chromium
 (Debian's package), whose screenshot must show the robot and the holder."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Robot side (issue 5): configuration, kinematic contract, IK, collision bodies, time law,
+"""Robot side: configuration, kinematic contract, IK, collision bodies, time law,
 the trajectory format, and `pbd retarget` verified independently of the code that wrote it."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Figures of the denoising stage (issue 4) against ground truth.
+"""Figures of the denoising stage against ground truth.
 
     python tools/eval_denoise.py            # the embedded default
     python tools/eval_denoise.py --seed 1   # a set simulated with another seed

@@ -1,4 +1,4 @@
-"""Acceptance figures of the learning stage (issue 3), against ground truth.
+"""Acceptance figures of the learning stage, against ground truth.
 
     python tools/eval_learning.py            # the embedded default (seed 0)
     python tools/eval_learning.py --seed 1   # a fresh set simulated with another seed
