@@ -465,8 +465,8 @@ def test_wrong_rate(written):
 def test_theta_in_degrees(written):
     demo, csv_path, _ = written
     map_column(csv_path, "theta", np.rad2deg)
-    first = int(np.flatnonzero(np.abs(np.rad2deg(demo.q[:, 2])) > 1.5708)[0])
-    err = rejected(csv_path, [f"demo1.csv:{first + 2}:", "column 'theta'", "is outside [-1.5708, 1.5708] rad",
+    first = int(np.flatnonzero(np.abs(np.rad2deg(demo.q[:, 2])) > 3.1416)[0])
+    err = rejected(csv_path, [f"demo1.csv:{first + 2}:", "column 'theta'", "is outside [-3.1416, 3.1416] rad",
                               "is it in degrees?"])
     assert err.line == first + 2
 
