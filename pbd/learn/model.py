@@ -67,7 +67,11 @@ def write_model(res: LearnResult, path: str | Path) -> Path:
 
 @dataclass
 class ModelSurface:
-    """A surface as read back: label, type, part, params (b, c, d, e, f), identified."""
+    """A surface as read back: label, type, part, params (b, c, d, e, f), identified.
+
+    position_se [m]: largest standard error of the surface's position where it was touched;
+    cov: covariance of its parameters (c [m], d [m], normal angle alpha [rad], b [m]), (4, 4),
+    where the model gives it (None: only position_se is known)."""
 
     id: str
     contact: str
@@ -79,6 +83,27 @@ class ModelSurface:
     states: list[str] = field(default_factory=list)
     n_points: int = 0
     position_se: float | None = None
+    cov: np.ndarray | None = None
+
+    @property
+    def x(self) -> np.ndarray:
+        """The parameters as (c, d, alpha, b) [m, m, rad, m]."""
+        p = self.params
+        return np.array([p["c"], p["d"], math.atan2(p["f"], p["e"]), p["b"]])
+
+    def position_sd(self, q: np.ndarray, task: TaskGeometry) -> np.ndarray:
+        """Standard deviation [m] of the surface's position (its phi) at configurations q (N, 4):
+        how far the true surface may be from the fitted one there, one sigma. From the
+        parameter covariance where there is one (it grows away from where the surface was
+        touched), else position_se everywhere (inf where unknown)."""
+        from pbd.learn.regression import SurfaceModel
+
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        if self.cov is None:
+            se = self.position_se if self.position_se is not None else math.inf
+            return np.full(len(q), float(se))
+        jac = SurfaceModel(self.type, self.part, task).jacobian(self.x, q)
+        return np.sqrt(np.clip(np.einsum("ni,ij,nj->n", jac, self.cov, jac), 0.0, None))
 
 
 @dataclass
