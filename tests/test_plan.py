@@ -217,7 +217,7 @@ def test_denoise_default_demonstrations(tmp_path, task):
     assert len(excess) >= 8 and np.median(excess) >= 90
     assert "excess over the true shortest path removed" in report
     # every baseline is judged by the same rule, in its own cell: "length (free, removed?)"
-    assert all(c.strip().endswith(("Yes)", "No)", "No noise)")) for r in rows for c in r[9:12])
+    assert all(c.strip().endswith(("Yes)", "No)", "No noise)")) for r in rows for c in r[10:13])
 
 
 def test_denoise_config_and_determinism(tmp_path, task):

@@ -109,6 +109,8 @@ class Plan:
     command_methods: list[str]
     info: dict = field(default_factory=dict)
     refused: list[RefusedSegment] = field(default_factory=list)
+    goal: str = ""  # the formation the command ends in
+    goal_source: str = ""  # why that one (one sentence)
 
 
 def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:

@@ -2,8 +2,13 @@
 
 Definitions (written into the report too):
 
-- **obstacle-free**: the path never penetrates a support by more than 0.5 mm, judged against
-  the true geometry where the demonstrations carry it, else against the nominal one;
+- **obstacle-free**: the path never penetrates a support by more than 0.5 mm anywhere along
+  it (every edge checked at points at most 0.5 mm apart in the C-space metric,
+  :func:`pbd.plan.verify.check_path`: the robot follows the edges, not only the vertices),
+  judged against the true geometry where the demonstrations carry it, else against the
+  nominal one;
+- **on surface**: the largest distance [m] of the derived path, along its whole length, from
+  its formation's C-surface given by that same geometry (at most 1.5 mm counts as on it);
 - **demonstrated length**: of the demonstrated path with the tracker's noise taken out
   (:func:`pbd.plan.smoothing.smooth_track`; white tracker noise alone makes a slow motion
   look many times longer than the teacher moved), the raw length beside it;
@@ -31,17 +36,21 @@ from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import Plan
-from pbd.task.clearance import max_penetration
+from pbd.plan.verify import SPACING, check_path, true_surface
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
 
 PENETRATION = 5e-4  # [m]
+ON_SURFACE = 1.5e-3  # [m] farthest from its C-surface a path may be and count as on it
 SHORTER = 0.9
 EXCESS = 0.5  # share of the excess over the true shortest path that counts as removed
 MIN_EXCESS = 1e-4  # [m] less excess than this is no excess to remove (no ratio of noise)
 
 DEFINITIONS = (
-    f"*obstacle-free*: no penetration of a support beyond {PENETRATION * 1e3:.1f} mm ({{judge}} geometry). "
+    f"*obstacle-free*: no penetration of a support beyond {PENETRATION * 1e3:.1f} mm ({{judge}} geometry) anywhere "
+    f"along the path (every edge checked at most {SPACING * 1e3:.1f} mm apart, C-space metric). "
+    f"*off surface*: farthest the derived path comes, along its whole length, from its formation's C-surface in "
+    f"that geometry (on it: at most {ON_SURFACE * 1e3:.1f} mm). "
     "*demonstrated*: length of the demonstrated path with the tracker noise smoothed out (raw: as measured, "
     "noise included; both without the estimated tracker drift where the model was fitted with --drift). "
     f"*noise removed?* Yes: derived path obstacle-free and at most {SHORTER} x the demonstrated length, or "
@@ -67,6 +76,7 @@ class Row:
     raw: float
     derived: float
     free: bool
+    off: float  # [m] farthest from its C-surface along its length (judge geometry)
     removed: str
     kd: float
     kd_free: bool
@@ -82,15 +92,45 @@ class Row:
     consistent_removed: str = ""
 
 
+def judge_geometry(task: TaskGeometry, demos: list[Demonstration]) -> tuple[TaskGeometry, str]:
+    """The geometry paths are judged against: the truth where the demonstrations carry it
+    ('true'), else the task's own ('nominal')."""
+    geo = next((truth_task(task, d) for d in demos if d.truth_geometry), None)
+    return (task, "nominal") if geo is None else (geo, "true")
+
+
+@dataclass(frozen=True)
+class CommandCheck:
+    """The command judged along its whole length: deepest penetration [m] and where (edge
+    index + fraction, :func:`pbd.plan.verify.densify_at`), farthest from the C-surface of the
+    state each part of it is in [m] and that state ('' if the parts are not known)."""
+
+    depth: float
+    depth_at: float
+    off: float
+    off_state: str
+    points: int
+
+
+def command_check(task: TaskGeometry, plan: Plan, geo: TaskGeometry) -> CommandCheck:
+    """The command's deepest penetration of ``geo`` and its farthest distance from its states'
+    C-surfaces in ``geo``, each along its whole length (:func:`pbd.plan.verify.check_path`)."""
+    whole = check_path(plan.command, task, geo)
+    off, where = 0.0, ""
+    for part, state in zip(plan.info.get("parts", []), plan.sequence):
+        c = check_path(part, task, None, true_surface(geo, state))
+        if c.off > off:
+            off, where = c.off, state
+    return CommandCheck(whole.depth, whole.depth_at, off, where, whole.points)
+
+
 def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[list[Row], str]:
     """The table's rows, and which geometry judged obstacle-freeness ('true' or 'nominal')."""
-    geo = next((truth_task(task, d) for d in demos if d.truth_geometry), None)
-    judge = "true" if geo is not None else "nominal"
-    geo = geo or task
+    geo, judge = judge_geometry(task, demos)
     by_name = {d.name: d for d in demos}
 
     def free(path):
-        return bool(max_penetration(geo, path).max() <= PENETRATION)
+        return check_path(path, task, geo).free(PENETRATION)
 
     # neighbours of each segment, for the most consistent demonstration of the same state pair
     # (a refused segment is nobody's neighbour: what happened there is not known)
@@ -104,7 +144,8 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
     out = []
     for s in plan.segments:
         ld, lv = task.path_length(s.shown), task.path_length(s.derived)
-        ok = free(s.derived)
+        judged = check_path(s.derived, task, geo, true_surface(geo, s.state))
+        ok = judged.free(PENETRATION)
         d = by_name[s.demo]
         noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())
         shortest = taught_len = None
@@ -131,7 +172,7 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         lk, ll, lm = task.path_length(kd), task.path_length(line), task.path_length(mc)
         fk, fl, fm = free(kd), free(line), free(mc)
         out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok,
-                       verdict(ok, lv), lk, fk, ll, fl, lm, fm, free(s.demonstrated), shortest, excess_of(lv),
+                       judged.off, verdict(ok, lv), lk, fk, ll, fl, lm, fm, free(s.demonstrated), shortest, excess_of(lv),
                        verdict(fk, lk), verdict(fl, ll), verdict(fm, lm)))
     return out, judge
 
@@ -142,16 +183,23 @@ def _yn(b: bool) -> str:
 
 def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
     rs, judge = rows(task, plan, demos)
+    cc = command_check(task, plan, judge_geometry(task, demos)[0])
+    goal = f" Goal `{plan.goal}`: {plan.goal_source}." if plan.goal else ""
     lines = ["# Noise removal", "", DEFINITIONS.format(judge=judge), "",
              f"Sequence: {' -> '.join(f'`{s}`' for s in plan.sequence)}; command "
-             f"{task.path_length(plan.command) * 1e3:.1f} mm (C-space metric).", "",
-             "| demo | # | state | method | noise removed? | obstacle-free | demonstrated [mm] | raw [mm] | derived [mm] | "
+             f"{task.path_length(plan.command) * 1e3:.1f} mm (C-space metric), {len(plan.command)} points.{goal}", "",
+             f"Command, along its whole length ({cc.points} points checked, {judge} geometry): deepest penetration "
+             f"{cc.depth * 1e3:.2f} mm ({'within' if cc.depth <= PENETRATION else 'BEYOND'} "
+             f"{PENETRATION * 1e3:.1f} mm); farthest from the C-surface of its state {cc.off * 1e3:.2f} mm"
+             f"{f' (in `{cc.off_state}`)' if cc.off_state else ''}.", "",
+             "| demo | # | state | method | noise removed? | obstacle-free | off surface [mm] | demonstrated [mm] | "
+             "raw [mm] | derived [mm] | "
              "K&D [mm] (free, removed?) | straight [mm] (free, removed?) | most consistent [mm] (free, removed?) | "
              "raw free | true shortest [mm] | excess removed |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         lines.append(f"| {r.demo} | {r.index} | `{r.state}` | {r.method} | {r.removed} | {_yn(r.free)} | "
-                     f"{r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | "
+                     f"{r.off * 1e3:.2f} | {r.demonstrated * 1e3:.1f} | {r.raw * 1e3:.1f} | {r.derived * 1e3:.1f} | "
                      f"{r.kd * 1e3:.1f} ({_yn(r.kd_free)}, {r.kd_removed}) | "
                      f"{r.line * 1e3:.1f} ({_yn(r.line_free)}, {r.line_removed}) | "
                      f"{r.consistent * 1e3:.1f} ({_yn(r.consistent_free)}, {r.consistent_removed}) | "
@@ -164,7 +212,9 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
         lines += [f"- {r.demo} #{r.index} (samples {r.start}-{r.stop}) `{r.state}`: {r.reason}" for r in plan.refused]
     n = len(rs)
     lines += ["", "## Summary", "",
-              f"- {sum(r.free for r in rs)}/{n} derived segments obstacle-free; {sum(r.removed == 'Yes' for r in rs)} "
+              f"- {sum(r.free for r in rs)}/{n} derived segments obstacle-free along their whole length, "
+              f"{sum(r.off <= ON_SURFACE for r in rs)}/{n} on their C-surfaces ({judge} geometry); "
+              f"{sum(r.removed == 'Yes' for r in rs)} "
               f"with noise removed, {sum(r.removed == 'No noise' for r in rs)} without noise, "
               f"{sum(r.removed == 'No' for r in rs)} not removed",
               f"- straight-line baseline obstacle-free on {sum(r.line_free for r in rs)}/{n}; Kaiser & Dillmann on "
