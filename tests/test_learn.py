@@ -115,25 +115,36 @@ def test_too_few_points_is_unidentified_with_warning(task, caplog):
 # --- the default demonstrations -------------------------------------------------------------
 
 
-def test_joint_fit_beats_independent(learned):
+def test_the_holder_model_beats_the_independent_fits_and_holds_most_surfaces_within_tolerance(learned):
+    """One rigid holder with its CAD prior against the paper's per-surface regression: smaller
+    median vertex error, better on the surfaces the independent fits leave unidentified, and
+    at least 80 % of the surfaces with data within 2 mm / 1 degree / 2 mm of the truth."""
+    from pbd.learn.report import within_tolerance
+
     ev = learned.evaluation["surfaces"]
-    joint = np.array([e["vertex_error"] for e in ev.values()])
+    holder = np.array([e["vertex_error"] for e in ev.values()])
     indep = np.array([e["independent"]["vertex_error"] for e in ev.values()])
-    assert np.median(joint) <= np.median(indep)
+    assert np.median(holder) <= np.median(indep)
     poor = [k for k in ev if not learned.independent[k].identified and learned.fits[k].n_points >= 20]
     assert poor
     assert np.median([ev[k]["vertex_error"] for k in poor]) < np.median([ev[k]["independent"]["vertex_error"]
                                                                           for k in poor])
+    touched = [k for k in ev if learned.fits[k].n_points]
+    assert np.mean([within_tolerance(ev[k]) for k in touched]) >= 0.8
 
 
-def test_identified_surfaces_are_accurate(learned):
-    """The flag agrees with the errors: no identified surface beyond 2 mm / 1 deg / 2 mm."""
+def test_the_identified_flag_agrees_with_the_errors(learned):
+    """No identified surface beyond 5 mm / 2 degrees, and where a surface was touched its
+    position error stays within four of the standard deviations the fit gives it (0.05 mm
+    added for the truth's own rounding)."""
     ev = learned.evaluation["surfaces"]
     confident = [k for k, f in learned.fits.items() if f.identified]
-    assert confident
+    assert len(confident) >= 0.8 * len(ev)
     for k in confident:
-        assert ev[k]["vertex_error"] <= 2e-3 and ev[k]["offset_error"] <= 2e-3, k
-        assert np.rad2deg(ev[k]["normal_error"]) <= 1.0, k
+        assert ev[k]["vertex_error"] <= 5e-3 and np.rad2deg(ev[k]["normal_error"]) <= 2.0, k
+    for k, f in learned.fits.items():
+        if f.n_points:
+            assert ev[k]["position_error"] <= 4 * f.position_se + 5e-5, k
 
 
 def test_rmse_near_sensor_noise(learned):

@@ -15,6 +15,12 @@ def truth_task(task: TaskGeometry, demo: Demonstration) -> TaskGeometry | None:
     geo = demo.truth_geometry
     if not geo:
         return None
+    return with_polygons(task, geo)
+
+
+def with_polygons(task: TaskGeometry, geo: dict) -> TaskGeometry:
+    """The task with the polygons of a ``truth.geometry``-shaped dict (formats.md): supports by
+    name, body, head with its origin, axis and delta_max."""
     polys = {s["name"]: np.asarray(s["polygon"], dtype=float) for s in geo["supports"]}
     supports = tuple(replace(s, polygon=Polygon(polys[s.name])) if s.name in polys else s for s in task.supports)
     body = Body(Polygon(np.asarray(geo["body"]["polygon"], dtype=float)), task.body.base_edge, task.body.seat)
@@ -30,3 +36,14 @@ def parameter_errors(x: np.ndarray, truth: dict[str, float]) -> tuple[float, flo
     n = np.array([np.cos(x[2]), np.sin(x[2])])
     angle = float(np.arccos(np.clip(n @ np.array([truth["e"], truth["f"]]), -1.0, 1.0)))
     return vertex, angle, float(abs(x[3] - truth["b"]))
+
+
+def rigid_placement(cad: np.ndarray, true: np.ndarray, about: np.ndarray) -> np.ndarray:
+    """(ty [m], tz [m], a [rad]) that best carries CAD points (m, 2) onto true ones (least
+    squares, 2-D Kabsch), as the holder fit's placement: ``about + R(a) (x - about) + t``."""
+    a_c, b_c = cad - cad.mean(axis=0), true - true.mean(axis=0)
+    angle = float(np.arctan2(np.sum(a_c[:, 0] * b_c[:, 1] - a_c[:, 1] * b_c[:, 0]), np.sum(a_c * b_c)))
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    t = true.mean(axis=0) - about - (cad.mean(axis=0) - about) @ rot.T
+    return np.array([t[0], t[1], angle])

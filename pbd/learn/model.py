@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbd.errors import FileFormatError, InputError
+from pbd.errors import ConfigError, FileFormatError, InputError
 from pbd.io.atomic import write_text
 from pbd.io.jsonio import read_json
 from pbd.learn.drift import DriftSettings
@@ -43,6 +43,7 @@ def model_dict(res: LearnResult) -> dict:
             "identified": bool(f.identified), "reason": f.reason, "method": f.method,
             "se": {"c": _num(f.se[0]), "d": _num(f.se[1]), "normal_rad": _num(f.se[2]), "b": _num(f.se[3])},
             "position_se": _num(f.position_se), "condition": _num(f.condition),
+            **({"cov": np.asarray(f.extra["cov"]).tolist()} if "cov" in f.extra else {}),
             "independent": {"params": ind.params, "identified": bool(ind.identified), "rmse": _num(ind.rmse)},
         })
     states = []
@@ -52,12 +53,35 @@ def model_dict(res: LearnResult) -> dict:
                        "demos": demos, "n_points": int(len(pts))})
     out = {"format": FORMAT, "task": res.task.name, "segmentation": res.segmentation, "fit": res.method,
            "surfaces": surfaces, "states": states}
+    if res.holder is not None:
+        out["holder"] = holder_dict(res)
     if res.drift is not None:  # later stages take the same drift out of the recordings
         out["drift"] = {"settings": asdict(res.drift),
                         "largest_mm": {k: float(1e3 * np.abs(o).max(initial=0.0)) for k, o in res.offsets.items()}}
     if res.evaluation:
         out["evaluation"] = json.loads(json.dumps(res.evaluation, default=float))
     return out
+
+
+def geometry_dict(task: TaskGeometry) -> dict:
+    """Polygons of a task as the demonstrations' ``truth.geometry`` holds them (formats.md)."""
+    h = task.head
+    return {"supports": [{"name": s.name, "polygon": s.polygon.vertices.tolist()} for s in task.supports],
+            "body": {"polygon": task.body.polygon.vertices.tolist()},
+            "head": {"polygon": h.polygon.vertices.tolist(), "origin": h.origin.tolist(), "axis": h.axis.tolist(),
+                     "delta_max": float(h.delta_max)}}
+
+
+def holder_dict(res: LearnResult) -> dict:
+    """The holder fit: its placement against the CAD (about ``about``) with one-sigma
+    uncertainties, the residual scale, and the fitted polygons (``geometry``)."""
+    fit = res.holder
+    g, sd = fit.placement, fit.placement_sd
+    return {"placement": {"y": float(g[0]), "z": float(g[1]), "angle_rad": float(g[2])},
+            "placement_sd": {"y": float(sd[0]), "z": float(sd[1]), "angle_rad": float(sd[2])},
+            "about": fit.model.c0.tolist(), "sigma": float(fit.sigma),
+            "samples": int(len(fit.inliers)), "outliers": int(np.count_nonzero(~fit.inliers)),
+            "geometry": geometry_dict(fit.geometry())}
 
 
 def write_model(res: LearnResult, path: str | Path) -> Path:
@@ -113,9 +137,19 @@ class CSpaceModel:
     states: list[dict]
     segmentation: str = "refined"
     drift: DriftSettings | None = None  # the drift estimation learning used (None: none)
+    holder: dict | None = None  # the holder fit (placement, its SD, fitted polygons), as written
 
     def surface(self, contact: str) -> ModelSurface:
         return self.surfaces[contact]
+
+    def geometry(self, task: TaskGeometry) -> TaskGeometry | None:
+        """The task with the holder fit's polygons (supports, body, head) in place of the CAD's:
+        where the model says the parts are. None for a model without a holder fit."""
+        if self.holder is None:
+            return None
+        from pbd.learn.evaluation import with_polygons
+
+        return with_polygons(task, self.holder["geometry"])
 
 
 class ModelFormatError(FileFormatError):
@@ -154,7 +188,39 @@ def _surface(s, where: str, path: Path, task: TaskGeometry | None) -> ModelSurfa
         except InputError as exc:
             raise bad(str(exc)) from None
     return ModelSurface(fields["id"], fields["contact"], fields["type"], fields["part"], params,
-                        s.get("identified", True), s.get("rmse"), states, n_points, s.get("position_se"))
+                        s.get("identified", True), s.get("rmse"), states, n_points, s.get("position_se"),
+                        _cov(s.get("cov"), bad))
+
+
+def _cov(value, bad) -> np.ndarray | None:
+    """A surface's 4 x 4 parameter covariance: finite, symmetric, no negative variance."""
+    if value is None:
+        return None
+    ok = isinstance(value, list) and len(value) == 4 and all(
+        isinstance(row, list) and len(row) == 4 and all(_is_number(v) for v in row) for row in value)
+    if not ok:
+        raise bad("cov must be four rows of four numbers")
+    cov = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0) or \
+            np.max(np.abs(cov - cov.T)) > 1e-9 * max(float(np.max(np.abs(cov))), 1e-300):
+        raise bad("cov must be a finite symmetric matrix with non-negative variances")
+    return cov
+
+
+def _holder(value, path: Path, task: TaskGeometry | None) -> dict | None:
+    """The holder section: checked so that its polygons make a valid task (when the task is given)."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or not isinstance(value.get("geometry"), dict):
+        raise ModelFormatError(path, "holder must be an object with a 'geometry' object")
+    if task is not None:
+        from pbd.learn.evaluation import with_polygons
+
+        try:
+            with_polygons(task, value["geometry"])
+        except (ConfigError, KeyError, TypeError, ValueError) as exc:
+            raise ModelFormatError(path, f"holder.geometry: {exc}") from None
+    return value
 
 
 def _is_number(x) -> bool:
@@ -182,7 +248,6 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
         surfaces[ms.contact] = ms
     drift = None
     if data.get("drift") is not None:
-        from pbd.errors import ConfigError
         from pbd.tomlconfig import typed_table
 
         if not isinstance(data["drift"], dict) or not isinstance(data["drift"].get("settings"), dict):
@@ -194,4 +259,4 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
         except ValueError as exc:
             raise ModelFormatError(path, f"drift.settings: {exc}") from None
     return CSpaceModel(str(data.get("task", "")), surfaces, list(data.get("states", [])),
-                       str(data.get("segmentation", "refined")), drift)
+                       str(data.get("segmentation", "refined")), drift, _holder(data.get("holder"), path, task))

@@ -16,9 +16,10 @@ from pbd.errors import InputError
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import DataSets, build_datasets
 from pbd.learn.drift import DriftSettings, compensate, usable_surface
-from pbd.learn.evaluation import parameter_errors, truth_task
+from pbd.learn.evaluation import parameter_errors, rigid_placement, truth_task
 from pbd.learn.evidence import estimate_friction
-from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent, fit_joint
+from pbd.learn.holder import HolderFit, fit_holder, surface_fits
+from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent
 from pbd.learn.segmentation import (
     RefineSettings,
     boundary_errors,
@@ -34,8 +35,9 @@ SEGMENTATIONS = ("refined", "labels", "auto")
 
 @dataclass
 class LearnResult:
-    """labels: demo -> per-sample formation labels used; fits: the reported fits (joint by
-    default); independent: the per-surface fits, for comparison."""
+    """labels: demo -> per-sample formation labels used; fits: the reported fits (from the holder
+    model by default); independent: the per-surface fits, the paper's baseline, for comparison;
+    holder: the holder fit (placement against the CAD, posterior), None for independent fits."""
 
     task: TaskGeometry
     segmentation: str
@@ -47,6 +49,7 @@ class LearnResult:
     evaluation: dict = field(default_factory=dict)
     drift: DriftSettings | None = None  # tracker drift taken out (None: not estimated)
     offsets: dict[str, np.ndarray] = field(default_factory=dict)  # demo -> (N, 2) drift [m]
+    holder: HolderFit | None = None
 
 
 def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
@@ -90,6 +93,10 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
           drift: DriftSettings | None = None) -> LearnResult:
     """Segment, collect data sets and fit every primitive C-surface the demonstrations touch.
 
+    joint: fit one holder model (:mod:`pbd.learn.holder`: the supports as one rigid part placed
+    against the task's CAD, every feature with a small deviation, MAP with the task's ``cad``
+    prior); else each surface alone (the paper's regression). The independent fits are made
+    either way, as the baseline.
     drift: also estimate each demonstration's slow tracker drift from its contacts
     (:mod:`pbd.learn.drift`) and fit again without it, ``drift.rounds`` times (None: the
     recordings are taken as they are)."""
@@ -99,21 +106,13 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     if len(set(names)) != len(names):
         raise InputError(f"two demonstrations share a name: {sorted(n for n in names if names.count(n) > 1)[0]}")
     labels = segment(task, demos, segmentation, progress)
-    ds = build_datasets(task, demos, labels)
-    indep = fit_independent(ds.surfaces, task, settings)
-    if progress:
-        progress(f"fitted {len(indep)} surfaces independently")
-    fits = fit_joint(ds.surfaces, task, indep, settings) if joint else indep
-    if progress and joint:
-        progress("joint fit done")
+    ds, indep, holder, fits = _fit(task, demos, labels, joint, settings, progress)
     offsets: dict[str, np.ndarray] = {}
     for _ in range(drift.rounds if drift is not None else 0):
         # the drift of the original recordings against the latest fits, then fit again
         surfaces = {label: f.params for label, f in fits.items() if usable_surface(f.n_points, f.position_se)}
         fixed, offsets = compensate(task, demos, labels, surfaces, drift)
-        ds = build_datasets(task, fixed, labels)
-        indep = fit_independent(ds.surfaces, task, settings)
-        fits = fit_joint(ds.surfaces, task, indep, settings) if joint else indep
+        ds, indep, holder, fits = _fit(task, fixed, labels, joint, settings, None)
         if progress:
             largest = max((float(np.abs(o).max(initial=0.0)) for o in offsets.values()), default=0.0)
             progress(f"tracker drift taken out (largest {1e3 * largest:.2f} mm), fitted again")
@@ -121,10 +120,29 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
         if not f.identified:
             log.info("surface %s is not identified (%s): later stages use the demonstrated path there",
                      f.contact.label, f.reason)
-    res = LearnResult(task, segmentation, labels, ds, indep, fits, "joint" if joint else "independent",
-                      drift=drift, offsets=offsets)
+    res = LearnResult(task, segmentation, labels, ds, indep, fits, "holder" if joint else "independent",
+                      drift=drift, offsets=offsets, holder=holder)
     res.evaluation = evaluate(res, demos)
     return res
+
+
+def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[str]], joint: bool,
+         settings: FitSettings | None, progress: Callable[[str], None] | None
+         ) -> tuple[DataSets, dict[str, SurfaceFit], HolderFit | None, dict[str, SurfaceFit]]:
+    """Data sets, independent fits, the holder fit (None unless joint) and the reported fits."""
+    ds = build_datasets(task, demos, labels)
+    indep = fit_independent(ds.surfaces, task, settings)
+    if progress:
+        progress(f"fitted {len(indep)} surfaces independently (the paper's baseline)")
+    if not joint:
+        return ds, indep, None, indep
+    holder = fit_holder(task, demos, labels, [f.contact for f in indep.values()], settings)
+    fits = {label: f for label, f in surface_fits(holder).items() if label in indep}
+    if progress:
+        g, sd = holder.placement, holder.placement_sd
+        progress(f"holder model fitted: placed ({1e3 * g[0]:+.2f} +- {1e3 * sd[0]:.2f}, {1e3 * g[1]:+.2f} +- "
+                 f"{1e3 * sd[1]:.2f}) mm, {np.rad2deg(g[2]):+.3f} +- {np.rad2deg(sd[2]):.3f} deg against the CAD")
+    return ds, indep, holder, fits
 
 
 def evaluate(res: LearnResult, demos: list[Demonstration]) -> dict:
@@ -152,6 +170,28 @@ def evaluate(res: LearnResult, demos: list[Demonstration]) -> dict:
             v, a, b = parameter_errors(f.x, truth)
             vi, ai, bi = parameter_errors(res.independent[label].x, truth)
             surf[label] = {"truth": truth, "vertex_error": v, "normal_error": a, "offset_error": b,
+                           "position_error": position_error(res, label, geo),
                            "independent": {"vertex_error": vi, "normal_error": ai, "offset_error": bi}}
         out["surfaces"] = surf
+        if res.holder is not None:
+            cad = np.vstack([s.polygon.vertices for s in res.task.supports])
+            true = np.vstack([geo.support(s.name).polygon.vertices for s in res.task.supports])
+            g = rigid_placement(cad, true, res.holder.model.c0)
+            out["placement"] = {"true": g.tolist(), "error": (res.holder.placement - g).tolist(),
+                                "sd": res.holder.placement_sd.tolist()}
     return out
+
+
+def position_error(res: LearnResult, label: str, geo: TaskGeometry) -> float:
+    """Largest difference [m] between the fitted and the true surface's phi over the
+    configurations where the surface was touched (its data), nan where there are none."""
+    from pbd.task.contacts import surface_phi
+
+    sd = res.datasets.surfaces.get(label)
+    if sd is None or not len(sd.q):
+        return float("nan")
+    f = res.fits[label]
+    c = f.contact
+    fitted = surface_phi(c.type, c.part, f.params, sd.q, res.task)
+    true = surface_phi(c.type, c.part, c.truth_params(geo), sd.q, geo)
+    return float(np.max(np.abs(fitted - true)))

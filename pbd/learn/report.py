@@ -1,6 +1,8 @@
 """The regression report, in the spirit of the paper's Table 1: per primitive C-surface its
 contact, estimated (b, c, d, e, f), truth where known, errors, RMSE, data count, the
-formations that contributed and whether the data identify it."""
+formations that contributed and whether the data identify it; with the holder model, its
+placement against the CAD and that placement's uncertainty (one sigma), and the paper's
+independent per-surface fit beside each surface as the baseline."""
 
 from __future__ import annotations
 
@@ -27,12 +29,35 @@ def _rows(res: LearnResult) -> list[dict]:
     return rows
 
 
+def within_tolerance(e: dict, vertex: float = 2e-3, normal: float = np.deg2rad(1.0), offset: float = 2e-3) -> bool:
+    """Whether a surface's errors (vertex [m], normal [rad], offset [m]) are within the bounds."""
+    return e["vertex_error"] <= vertex and e["normal_error"] <= normal and e["offset_error"] <= offset
+
+
 def _f(x, fmt):
     return "-" if x is None or not np.isfinite(x) else format(x, fmt)
 
 
+def placement_line(res: LearnResult) -> str | None:
+    """The holder's placement against its CAD with one-sigma uncertainties (and its error,
+    where the truth is known)."""
+    if res.holder is None:
+        return None
+    g, sd = res.holder.placement, res.holder.placement_sd
+    line = (f"holder placed against its CAD by ({1e3 * g[0]:+.2f} +- {1e3 * sd[0]:.2f}, {1e3 * g[1]:+.2f} +- "
+            f"{1e3 * sd[1]:.2f}) mm and {np.rad2deg(g[2]):+.3f} +- {np.rad2deg(sd[2]):.3f} deg (1 SD, about "
+            f"({res.holder.model.c0[0]:.3f}, {res.holder.model.c0[1]:.3f}) m); residual scale "
+            f"{1e3 * res.holder.sigma:.2f} mm, {int(np.count_nonzero(~res.holder.inliers))} of "
+            f"{len(res.holder.inliers)} samples dropped as belonging to no surface")
+    pl = res.evaluation.get("placement")
+    if pl:
+        e = pl["error"]
+        line += f"; error against the truth ({1e3 * e[0]:+.2f}, {1e3 * e[1]:+.2f}) mm, {np.rad2deg(e[2]):+.3f} deg"
+    return line
+
+
 def summary_lines(res: LearnResult) -> list[str]:
-    out = []
+    out = [line] if (line := placement_line(res)) else []
     seg = res.evaluation.get("segmentation")
     if seg:
         out.append(f"segmentation ({seg['mode']}): {seg['boundaries']} boundaries, "
@@ -45,14 +70,19 @@ def summary_lines(res: LearnResult) -> list[str]:
         jv = np.array([e["vertex_error"] for e in ev.values()]) * 1e3
         iv = np.array([e["independent"]["vertex_error"] for e in ev.values()]) * 1e3
         bad = [k for k in ev if not res.independent[k].identified]
-        out.append(f"vertex error median: joint {np.median(jv):.2f} mm, independent {np.median(iv):.2f} mm "
-                   f"({len(ev)} surfaces); on the {len(bad)} the independent fits leave unidentified: joint "
+        out.append(f"vertex error median: {res.method} {np.median(jv):.2f} mm, independent {np.median(iv):.2f} mm "
+                   f"({len(ev)} surfaces); on the {len(bad)} the independent fits leave unidentified: {res.method} "
                    f"{np.median([ev[k]['vertex_error'] for k in bad]) * 1e3 if bad else float('nan'):.2f} mm, "
                    f"independent {np.median([ev[k]['independent']['vertex_error'] for k in bad]) * 1e3 if bad else float('nan'):.2f} mm")
         confident = [k for k, f in res.fits.items() if f.identified]
         worst = max((ev[k]["vertex_error"] for k in confident), default=float("nan")) * 1e3
         out.append(f"identified surfaces: {len(confident)} of {len(res.fits)}; largest vertex error among them "
                    f"{worst:.2f} mm")
+        within = [k for k, e in ev.items() if res.fits[k].n_points and within_tolerance(e)]
+        touched = [k for k in ev if res.fits[k].n_points]
+        out.append(f"surfaces within 2 mm / 1 deg / 2 mm of the truth: {len(within)} of the {len(touched)} with data "
+                   f"({res.method}); independent fits: "
+                   f"{sum(within_tolerance(ev[k]['independent']) for k in touched)}")
     return out
 
 

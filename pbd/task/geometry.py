@@ -153,6 +153,23 @@ class Body:
     seat: str
 
 
+@dataclass(frozen=True)
+class CadUncertainty:
+    """How far the holder's CAD (the supports' polygons) may be from the holder as it is: the
+    prior of the holder fit (pbd.learn.holder).
+
+    placement_sd: one sigma of how the holder is mounted: (y [m], z [m], angle [rad])
+    feature_sd [m]: one sigma of a support edge's position at its ends (manufacturing)
+    part_feature_sd [m]: the same for the edges of the spindle's body and head
+    max_edge_turn [rad]: largest one-sigma turn of a short edge
+    """
+
+    placement_sd: tuple[float, float, float] = (5e-3, 5e-3, float(np.deg2rad(2.0)))
+    feature_sd: float = 1e-3
+    part_feature_sd: float = 5e-4
+    max_edge_turn: float = float(np.deg2rad(3.0))
+
+
 @dataclass(frozen=True, eq=False)
 class TaskGeometry:
     """The whole task: supports, body, head, C-space limits and metric.
@@ -160,6 +177,7 @@ class TaskGeometry:
     limits: (4, 2) lower/upper bounds of (y, z, theta, delta) [m, m, rad, m]
     theta_scale: metric weight of theta [m/rad]; delta_scale: weight of delta [m/m]
     contact_tolerance: distance under which a vertex touches an edge [m]
+    cad: how well the supports' polygons are known (the holder fit's prior)
     """
 
     name: str
@@ -171,6 +189,7 @@ class TaskGeometry:
     delta_scale: float
     contact_tolerance: float
     source: str = "<memory>"
+    cad: CadUncertainty = CadUncertainty()
 
     def support(self, name: str) -> Support:
         for s in self.supports:
@@ -337,7 +356,36 @@ def geometry_from_dict(data: dict, source: str = "<memory>") -> TaskGeometry:
     tol = float(data.get("contact", {}).get("tolerance", 1e-4))
     if not (theta_scale > 0 and delta_scale > 0 and tol > 0):
         raise ConfigError(f"{source}: metric scales and contact.tolerance must be positive")
-    return TaskGeometry(name, tuple(supports), body, head, limits, theta_scale, delta_scale, tol, source)
+    return TaskGeometry(name, tuple(supports), body, head, limits, theta_scale, delta_scale, tol, source,
+                        _cad(data.get("cad", {}), source))
+
+
+def _positive(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+        raise ConfigError(f"{where}: expected a positive number, got {value!r}")
+    return float(value)
+
+
+def _cad(table: dict, source: str) -> CadUncertainty:
+    """The [cad] table: placement_sd = [y m, z m, angle deg], feature_sd and part_feature_sd [m],
+    max_edge_turn [deg]; every key optional, an unknown one an error."""
+    default = CadUncertainty()
+    known = {"placement_sd", "feature_sd", "part_feature_sd", "max_edge_turn"}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{source}: [cad] has unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+    sd = default.placement_sd
+    if "placement_sd" in table:
+        raw = table["placement_sd"]
+        if not isinstance(raw, list) or len(raw) != 3:
+            raise ConfigError(f"{source}: cad.placement_sd: expected [y m, z m, angle deg], got {raw!r}")
+        y, z, a = (_positive(v, f"{source}: cad.placement_sd") for v in raw)
+        sd = (y, z, float(np.deg2rad(a)))
+    return CadUncertainty(
+        sd, _positive(table.get("feature_sd", default.feature_sd), f"{source}: cad.feature_sd"),
+        _positive(table.get("part_feature_sd", default.part_feature_sd), f"{source}: cad.part_feature_sd"),
+        float(np.deg2rad(_positive(table.get("max_edge_turn", np.rad2deg(default.max_edge_turn)),
+                                   f"{source}: cad.max_edge_turn"))))
 
 
 def load_task(path: str | Path) -> TaskGeometry:
