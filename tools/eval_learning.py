@@ -2,6 +2,8 @@
 
     python tools/eval_learning.py            # the embedded default (seed 0)
     python tools/eval_learning.py --seed 1   # a fresh set simulated with another seed
+    python tools/eval_learning.py --variant outside --seed 0   # a simulator variant (pbd.sim.variants):
+                                             # learnt from its task as given, judged by its true holder
 
 Prints: boundary timing of the refined labels, per-sample accuracy of automatic labelling
 from a nominal geometry mounted wrong (up to 5 mm, 2 degrees), the regression errors of
@@ -25,10 +27,17 @@ from pbd.task.geometry import load_default_task
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--variant", help="a simulator variant of pbd.sim.variants (tools/make_variant.py --list)")
     a = p.parse_args()
     logging.disable(logging.WARNING)
-    task = load_default_task()
-    demos = demo_set(task, a.seed)
+    if a.variant:
+        from pbd.sim.variants import variant_set
+
+        vs = variant_set(a.variant, a.seed, jobs=2)
+        task, demos = vs.task, vs.demos
+    else:
+        task = load_default_task()
+        demos = demo_set(task, a.seed)
     res = learn(task, demos, "refined")
     seg = res.evaluation["segmentation"]
     raw = np.concatenate([boundary_errors(d.label, d.true_state) for d in demos])

@@ -2,8 +2,9 @@
 
 - a magnetic motion tracker: white noise (about 0.5 mm, 0.1 degree, 0.3 mm on delta), and
   optionally the imperfections of real recordings (slow drift, rare outliers);
-- force/torque sensors under each support: the reaction wrench of the contact forces, an
-  impact spike when a contact forms, and sensor noise;
+- force/torque sensors under each support: the reaction wrench of the contact forces (normal,
+  and optionally Coulomb friction: :func:`contact_loads`), an impact spike when a contact forms,
+  sensor noise, and optionally a bias per channel (a constant offset and a slow drift of it);
 - an operator annotating contact states from video: the right formations, but each change
   time off by up to ``label_shift`` seconds, and too-brief states not noticed.
 """
@@ -29,6 +30,15 @@ class SensorModel:
     spike_gain [N*s/m], spike_floor [N], spike_tau [s]: impact spike when a contact forms
     label_shift [s]: largest error of an operator's change time; label_min [s]: shortest
     state an operator notices
+
+    Off by default (the embedded default set is made without them):
+
+    drift_rms [m]: a random-walk tracker drift of y and z scaled to this rms over the samples
+    and both axes (where ``drift`` scales its peak); 0 = none
+    force_bias [N], moment_bias [N*m]: force/torque sensor bias, a constant offset per channel
+    per demonstration, of magnitude uniform in [0.5, 1.5] times the value, random sign
+    force_bias_drift [N], moment_bias_drift [N*m]: a slow random walk of each channel's bias,
+    scaled to this rms over the demonstration (starting at the constant offset)
     """
 
     position_noise: float = 0.0005
@@ -43,10 +53,29 @@ class SensorModel:
     spike_tau: float = 0.012
     label_shift: float = 0.25
     label_min: float = 0.08
+    drift_rms: float = 0.0
+    force_bias: float = 0.0
+    moment_bias: float = 0.0
+    force_bias_drift: float = 0.0
+    moment_bias_drift: float = 0.0
 
 
-def tracker_readings(q: np.ndarray, s: SensorModel, rng: np.random.Generator, rate_hz: float) -> np.ndarray:
-    """Measured (y, z, theta, delta) for true configurations q (N, 4)."""
+def random_walk(n: int, dims: int, rms: float, rng: np.random.Generator) -> np.ndarray:
+    """A random walk (n, dims) starting at 0, scaled to ``rms`` over all its values (0 if n < 2)."""
+    if n < 2 or rms <= 0:
+        return np.zeros((n, dims))
+    walk = np.cumsum(rng.normal(size=(n, dims)), axis=0)
+    walk -= walk[0]
+    size = float(np.sqrt(np.mean(walk * walk)))
+    return walk * (rms / max(size, 1e-300))
+
+
+def tracker_readings(q: np.ndarray, s: SensorModel, rng: np.random.Generator, rate_hz: float,
+                     aux: np.random.Generator | None = None) -> np.ndarray:
+    """Measured (y, z, theta, delta) for true configurations q (N, 4).
+
+    aux: the generator of the options that are off by default (``drift_rms``), so that turning
+    them on leaves every other draw as it was."""
     n = len(q)
     sigma = np.array([s.position_noise, s.position_noise, s.angle_noise, s.delta_noise])
     out = q + rng.normal(size=(n, 4)) * sigma
@@ -58,14 +87,108 @@ def tracker_readings(q: np.ndarray, s: SensorModel, rng: np.random.Generator, ra
         hit = rng.random(n) < s.outlier_rate
         out[hit, :2] += rng.normal(scale=0.01, size=(hit.sum(), 2))
         out[hit, 2] += rng.normal(scale=0.05, size=hit.sum())
+    if s.drift_rms > 0:
+        out[:, :2] += random_walk(n, 2, s.drift_rms, aux if aux is not None else np.random.default_rng(0))
+    return out
+
+
+@dataclass(frozen=True)
+class ContactLoad:
+    """What one touching contact puts on its support at one sample.
+
+    point: contact point in the task frame [m]; normal: unit direction of the normal force on
+    the support (into it); tangent: unit direction along the contact's edge; normal_force [N]
+    (>= 0, the contact multiplier); slip [m/s]: velocity of the spindle's material point at the
+    contact relative to the (fixed) support, along ``tangent``; tangential [N]: friction force on
+    the spindle along ``tangent`` (opposing ``slip``; the support gets minus it).
+    """
+
+    contact: object
+    point: np.ndarray
+    normal: np.ndarray
+    tangent: np.ndarray
+    normal_force: float
+    slip: float
+    tangential: float
+
+    @property
+    def on_support(self) -> np.ndarray:
+        """Force [N] (2,) that the spindle puts on the support here: normal plus friction."""
+        return self.normal_force * self.normal - self.tangential * self.tangent
+
+
+def coulomb(normal_force: float, slip: float, mu: float, slip_speed: float) -> float:
+    """Smoothed Coulomb friction [N] on the sliding body along the slip direction:
+    -mu f_n tanh(slip / slip_speed), inside the cone |f_t| <= mu f_n and opposing the slip."""
+    if mu <= 0 or normal_force <= 0:
+        return 0.0
+    return -mu * normal_force * float(np.tanh(slip / slip_speed))
+
+
+def contact_loads(task: TaskGeometry, q: np.ndarray, contacts: list, forces: list, rate_hz: float,
+                  mu: float = 0.0, slip_speed: float = 0.005) -> list[list[ContactLoad]]:
+    """Per sample, the load of each touching contact (:class:`ContactLoad`).
+
+    q: (N, 4) true configurations; contacts[k], forces[k]: the touching primitive contacts of
+    sample k and their normal forces [N] (the quasi-static model's multipliers). The slip is the
+    velocity of the spindle's material point at the contact point (central differences of q at
+    rate_hz [Hz]) along the contact's edge; the friction is :func:`coulomb` with ``mu`` and
+    ``slip_speed`` [m/s] (mu = 0: none).
+    """
+    n = len(q)
+    vel = np.gradient(q, axis=0) * rate_hz if n > 1 else np.zeros_like(q)
+    axis = task.head.axis
+    out: list[list[ContactLoad]] = []
+    for k in range(n):
+        c, s_ = np.cos(q[k, 2]), np.sin(q[k, 2])
+        r = np.array([[c, -s_], [s_, c]])
+        row = []
+        for contact, lam in zip(contacts[k], forces[k]):
+            sup = task.support(contact.support)
+            part = task.part_polygon(contact.part)
+            if contact.type == "VE":
+                normal = sup.polygon.normals[contact.edge]
+                x = task.to_task(q[k], contact.part, part.vertices[[contact.vertex]])[0]
+                direction = -normal
+                tangent = sup.polygon.edge_directions[contact.edge]
+            else:
+                x = sup.polygon.vertices[contact.vertex]
+                direction = r @ part.normals[contact.edge]
+                tangent = r @ part.edge_directions[contact.edge]
+            arm = x - q[k, :2]
+            v = vel[k, :2] + vel[k, 2] * np.array([-arm[1], arm[0]])
+            if contact.part == "head":
+                v = v - vel[k, 3] * (r @ axis)
+            slip = float(v @ tangent)
+            row.append(ContactLoad(contact, x, direction, tangent, float(lam), slip,
+                                   coulomb(float(lam), slip, mu, slip_speed)))
+        out.append(row)
+    return out
+
+
+def sensor_bias(n: int, rate_hz: float, names: tuple[str, ...], s: SensorModel,
+                rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Bias of each wrench channel over n samples: a constant offset (``force_bias``,
+    ``moment_bias``: magnitude uniform in [0.5, 1.5] times it, random sign) plus a slow random
+    walk (``force_bias_drift``, ``moment_bias_drift`` rms); columns named as the wrench's."""
+    out: dict[str, np.ndarray] = {}
+    for nm in names:
+        for col, size, drift in ((f"f_{nm}_y", s.force_bias, s.force_bias_drift),
+                                 (f"f_{nm}_z", s.force_bias, s.force_bias_drift),
+                                 (f"m_{nm}_x", s.moment_bias, s.moment_bias_drift)):
+            offset = size * rng.uniform(0.5, 1.5) * rng.choice([-1.0, 1.0])
+            out[col] = offset + random_walk(n, 1, drift, rng)[:, 0]
     return out
 
 
 def support_wrenches(task: TaskGeometry, q: np.ndarray, contacts: list, forces: list, rate_hz: float,
-                     s: SensorModel, rng: np.random.Generator) -> dict[str, np.ndarray]:
+                     s: SensorModel, rng: np.random.Generator, loads: list[list[ContactLoad]] | None = None,
+                     aux: np.random.Generator | None = None) -> dict[str, np.ndarray]:
     """Reaction wrench under each support: columns f_<name>_y, f_<name>_z [N], m_<name>_x [N*m].
 
     contacts[k], forces[k]: the touching primitive contacts of sample k and their forces [N].
+    loads: the same contacts' :func:`contact_loads`, whose friction is added (None: none).
+    aux: the generator of the sensor bias (drawn only when the model has one).
     The moment is about the support's sensor origin, positive about the task x axis.
     """
     n = len(q)
@@ -96,6 +219,15 @@ def support_wrenches(task: TaskGeometry, q: np.ndarray, contacts: list, forces: 
             if contact not in prev:
                 events.append((k, contact.support, x, direction))
         prev = now
+        if loads is not None:
+            for load in loads[k]:
+                if load.tangential == 0.0:
+                    continue
+                sup = task.support(load.contact.support)
+                friction = -load.tangential * load.tangent
+                f[sup.name][k] += friction
+                arm = load.point - sup.sensor_origin
+                m[sup.name][k] += arm[0] * friction[1] - arm[1] * friction[0]
     # impact spikes: proportional to how fast the contact closed, decaying quickly
     t_rel = np.arange(n) / rate_hz
     vel = np.gradient(q, axis=0) * rate_hz if n > 1 else np.zeros_like(q)
@@ -113,6 +245,10 @@ def support_wrenches(task: TaskGeometry, q: np.ndarray, contacts: list, forces: 
         out[f"f_{nm}_y"] = f[nm][:, 0] + rng.normal(scale=s.force_noise, size=n)
         out[f"f_{nm}_z"] = f[nm][:, 1] + rng.normal(scale=s.force_noise, size=n)
         out[f"m_{nm}_x"] = m[nm] + rng.normal(scale=s.moment_noise, size=n)
+    if s.force_bias > 0 or s.moment_bias > 0 or s.force_bias_drift > 0 or s.moment_bias_drift > 0:
+        bias = sensor_bias(n, rate_hz, names, s, aux if aux is not None else np.random.default_rng(0))
+        for col in out:
+            out[col] = out[col] + bias[col]
     return out
 
 

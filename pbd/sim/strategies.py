@@ -306,7 +306,19 @@ STRATEGIES: tuple[tuple[str, Callable[..., Plan], int], ...] = (
 )
 
 
-def strategy_plan(index: int, feat: Features, rng: np.random.Generator) -> Plan:
-    """The plan of demonstration number ``index`` (strategies taken in turn)."""
-    _, build, side = STRATEGIES[index % len(STRATEGIES)]
+#: every strategy by name, with the side it comes from: those of STRATEGIES (the default set)
+#: and the other teachers' (each also from the other side, "-right" or "-left" added)
+STRATEGY_BY_NAME: dict[str, tuple[Callable[..., Plan], int]] = {name: (build, side) for name, build, side in STRATEGIES}
+
+
+def strategy_plan(index: int, feat: Features, rng: np.random.Generator, names: tuple[str, ...] = ()) -> Plan:
+    """The plan of demonstration number ``index``: the strategies named (STRATEGY_BY_NAME) taken
+    in turn, or those of STRATEGIES when none is named."""
+    if not names:
+        _, build, side = STRATEGIES[index % len(STRATEGIES)]
+        return build(feat, rng, side=side)
+    name = names[index % len(names)]
+    if name not in STRATEGY_BY_NAME:
+        raise KeyError(f"no teaching strategy {name!r} (known: {', '.join(sorted(STRATEGY_BY_NAME))})")
+    build, side = STRATEGY_BY_NAME[name]
     return build(feat, rng, side=side)
