@@ -1,16 +1,24 @@
 """A C-surface of a contact formation: the intersection of its primitive C-surfaces, each
 given by fitted parameters (b, c, d, e, f), with closest-point projection in the task's
 C-space metric.
+
+The formation's contacts are evaluated together (:class:`pbd.task.surfaces.SurfaceStack`,
+stacked once per surface) and the projection is one batched Gauss-Newton over all points,
+with minimum-norm steps from the m x m normal matrix of the constraints (m <= 4 contacts):
+closed form for one contact, a batched symmetric eigen-decomposition otherwise. Lengths in
+[m], angles in [rad].
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
-from pbd.task.contacts import PrimitiveContact, surface_gradient, surface_phi
+from pbd.task.contacts import PrimitiveContact
 from pbd.task.geometry import TaskGeometry
+from pbd.task.surfaces import SurfaceStack
 
 # Constraint directions whose eigenvalue in J W^-2 J^T is below this fraction of the largest
 # are treated as redundant (gradients dependent to within about 1 %). A formation with two
@@ -23,6 +31,47 @@ from pbd.task.geometry import TaskGeometry
 REDUNDANT_RCOND = 1e-4
 
 
+def _eigen_multipliers(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Minimum-norm lam (N, m) by the eigen-decomposition of a (N, m, m): any m."""
+    w, v = np.linalg.eigh(a)
+    keep = w > REDUNDANT_RCOND * np.max(np.abs(w), axis=1, keepdims=True)
+    winv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    coef = np.einsum("nji,nj->ni", v, rhs) * winv  # rhs in the eigenbasis, scaled
+    return np.einsum("nij,nj->ni", v, coef)
+
+
+def _two_by_two_multipliers(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Minimum-norm lam (N, 2) for 2 x 2 a: where both eigenvalues are kept (the small one,
+    det / the large one, above ``REDUNDANT_RCOND`` times the large one) the inverse in closed
+    form, elsewhere the eigen-decomposition."""
+    p, r, s = a[:, 0, 0], a[:, 0, 1], a[:, 1, 1]
+    half = 0.5 * (p + s)
+    big = half + np.hypot(0.5 * (p - s), r)
+    det = p * s - r * r
+    full = (big > 0) & (det > REDUNDANT_RCOND * big * big)  # small / big > rcond, both positive
+    safe = np.where(full, det, 1.0)
+    lam = np.column_stack([s * rhs[:, 0] - r * rhs[:, 1], p * rhs[:, 1] - r * rhs[:, 0]]) / safe[:, None]
+    if not full.all():
+        rest = ~full
+        lam[rest] = _eigen_multipliers(a[rest], rhs[rest])
+    return lam
+
+
+def min_norm_multipliers(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Minimum-norm solutions lam (N, m) of a lam = rhs for symmetric positive semi-definite
+    a (N, m, m): the pseudo-inverse keeping the eigen-directions whose eigenvalue exceeds
+    ``REDUNDANT_RCOND`` times the largest (units those of rhs over a's). Closed form for
+    m = 1 and, where well conditioned, m = 2; a batched eigen-decomposition otherwise."""
+    m = a.shape[-1]
+    if m == 1:
+        w = a[:, 0, 0]
+        keep = w > REDUNDANT_RCOND * np.abs(w)
+        return np.where(keep, rhs[:, 0] / np.where(keep, w, 1.0), 0.0)[:, None]
+    if m == 2:
+        return _two_by_two_multipliers(a, rhs)
+    return _eigen_multipliers(a, rhs)
+
+
 @dataclass(frozen=True)
 class CSurface:
     """contacts and their parameters (dicts b, c, d, e, f); the empty set is free space."""
@@ -31,40 +80,33 @@ class CSurface:
     contacts: tuple[PrimitiveContact, ...]
     params: tuple[dict, ...]
 
+    @cached_property
+    def stack(self) -> SurfaceStack:
+        """The contacts' parameters stacked for evaluation together."""
+        return SurfaceStack.of([c.type for c in self.contacts], [c.part for c in self.contacts], self.params,
+                               self.task)
+
     def phi(self, q: np.ndarray) -> np.ndarray:
         """(N, m) signed distances [m] of configurations q (N, 4) from each primitive surface."""
-        q = np.atleast_2d(q)
+        q = np.atleast_2d(np.asarray(q, dtype=float))
         if not self.contacts:
             return np.zeros((len(q), 0))
-        return np.stack([surface_phi(c.type, c.part, p, q, self.task) for c, p in zip(self.contacts, self.params)],
-                        axis=1)
+        return self.stack.phi(q)
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """(N, m, 4) gradients of phi with respect to q."""
-        q = np.atleast_2d(q)
+        q = np.atleast_2d(np.asarray(q, dtype=float))
         if not self.contacts:
             return np.zeros((len(q), 0, 4))
-        return np.stack([surface_gradient(c.type, c.part, p, q, self.task)
-                         for c, p in zip(self.contacts, self.params)], axis=1)
+        return self.stack.phi_and_gradient(q)[1]
 
     def along(self, q: np.ndarray) -> np.ndarray:
         """(N, m) where along its edge line each contact touches [m]: the contact point's
         coordinate in the line's direction (task frame for VE, the part's frame for EV)."""
-        q = np.atleast_2d(q)
-        out = np.zeros((len(q), len(self.contacts)))
-        c, s = np.cos(q[:, 2]), np.sin(q[:, 2])
-        for j, (con, p) in enumerate(zip(self.contacts, self.params)):
-            tangent = np.array([-p["f"], p["e"]])
-            vert = np.array([p["c"], p["d"]])
-            p0 = self.task.head_offset(q[:, 3]) if con.part == "head" else np.zeros((len(q), 2))
-            if con.type == "VE":
-                pv = p0 + vert
-                x = q[:, :2] + np.column_stack([c * pv[:, 0] - s * pv[:, 1], s * pv[:, 0] + c * pv[:, 1]])
-            else:
-                d = vert - q[:, :2]
-                x = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]) - p0
-            out[:, j] = x @ tangent
-        return out
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        if not self.contacts:
+            return np.zeros((len(q), 0))
+        return self.stack.along(q)
 
     def project(self, q: np.ndarray, iterations: int = 60, tol: float = 1e-13,
                 feasible: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
@@ -72,34 +114,37 @@ class CSurface:
 
         Minimises |W (x - q)| subject to phi(x) = 0 by Gauss-Newton on the linearised
         constraints (minimum-norm steps, so redundant and nearly redundant contacts are fine:
-        ``REDUNDANT_RCOND``), until the points stop moving. q: (N, 4). Fitted surfaces of a
-        redundant formation (e.g. base flat on the floor and head flat on the ceiling) need
-        not meet exactly: a point counts as converged when every |phi| is within
-        ``feasible`` [m].
+        ``REDUNDANT_RCOND``), until the points stop moving (every coordinate by less than
+        ``tol`` [m, rad] in a step). q: (N, 4). Fitted surfaces of a redundant formation
+        (e.g. base flat on the floor and head flat on the ceiling) need not meet exactly: a
+        point counts as converged when every |phi| is within ``feasible`` [m].
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         x = q.copy()
-        if not self.contacts:
+        if not self.contacts or not len(q):
             return x, np.ones(len(q), dtype=bool)
+        stack = self.stack
         winv2 = 1.0 / self.task.metric_weights ** 2
-        active = np.arange(len(q))  # points still moving: converged ones are left alone
+        active = None  # indices of the points still moving (None: all); converged ones are left alone
+        xa, qa = x, q
         for _ in range(iterations):
-            xa, qa = x[active], q[active]
-            phi = self.phi(xa)
-            jac = self.jacobian(xa)
-            jw = jac * winv2[None, None, :]
-            a = np.einsum("nij,nkj->nik", jw, jac)
-            rhs = np.einsum("nij,nj->ni", jac, xa - qa) - phi
-            # minimum-norm multipliers: pseudo-inverse of the symmetric a by its eigenvalues
-            w, v = np.linalg.eigh(a)
-            keep = w > REDUNDANT_RCOND * np.max(np.abs(w), axis=1, keepdims=True)
-            winv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
-            lam = np.einsum("nij,nj,nkj,nk->ni", v, winv, v, rhs)
-            x_new = qa + np.einsum("nij,ni->nj", jw, lam)
-            step = np.max(np.abs(x_new - xa), axis=1)
-            x[active] = x_new
-            active = active[step >= tol]  # feasible and stationary: the offset is normal to the surface
+            phi, jac = stack.phi_and_gradient(xa)
+            jw = jac * winv2
+            a = np.matmul(jw, jac.transpose(0, 2, 1))
+            rhs = np.matmul(jac, (xa - qa)[:, :, None])[:, :, 0] - phi
+            x_new = qa + np.matmul(min_norm_multipliers(a, rhs)[:, None, :], jw)[:, 0]
+            moving = np.max(np.abs(x_new - xa), axis=1) >= tol  # stationary: the offset is normal to the surface
+            if active is None:
+                x = x_new
+                active = np.flatnonzero(moving)
+                if len(active) == len(q):
+                    active, xa = None, x
+                    continue
+            else:
+                x[active] = x_new
+                active = active[moving]
             if not len(active):
                 break
+            xa, qa = x[active], q[active]
         x[:, 3] = np.clip(x[:, 3], 0.0, self.task.head.delta_max)
-        return x, np.max(np.abs(self.phi(x)), axis=1, initial=0.0) < feasible
+        return x, np.max(np.abs(stack.phi(x)), axis=1) < feasible
