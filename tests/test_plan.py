@@ -512,3 +512,109 @@ def test_path_lengths_that_agree_to_round_off_are_a_tie_and_no_edge_vanishes():
     np.testing.assert_array_equal(_quantised(a), _quantised(b))
     assert np.all(_quantised(a) >= LENGTH_RESOLUTION)
     assert np.all(np.abs(_quantised(a) - a) <= LENGTH_RESOLUTION)
+
+
+# --- every edge verified, and the goal the demonstrations end in ---------------------------------
+
+
+@pytest.fixture(scope="module")
+def default_plan(task, default_planner):
+    """The embedded default denoised with the module's model (its planner's labels)."""
+    from pbd.plan.planner import denoise
+
+    demos = list(default_planner.demos.values())
+    labels = {d.name: _labels_of(default_planner, d.name) for d in demos}
+    return denoise(task, default_planner.model, demos, labels)
+
+
+def test_the_derived_path_of_demo4_segment_2_lies_on_its_surface_and_out_of_the_supports_along_every_edge(
+        task, default_planner, default_plan):
+    """demo4 #2 (body vertex 0 on the bottom face, head vertex 2 on the top face) turns the
+    spindle through 0.65 rad on a curved C-surface: its derived path keeps to the fitted surface
+    within 0.1 mm and out of the true supports within 0.5 mm at every point of every edge (a
+    straight chord there went 9.4 mm into the top support)."""
+    from pbd.learn.evaluation import truth_task
+    from pbd.plan.planner import _surface
+    from pbd.plan.verify import check_path, true_surface
+
+    (seg,) = [s for s in default_plan.segments if s.demo == "demo4" and s.index == 2]
+    assert seg.state == "body.v0/bottom.e6+head.v2/top.e0"
+    assert np.ptp(seg.derived[:, 2]) > 0.5  # it does turn
+    truth = truth_task(task, default_planner.demos["demo4"])
+    fitted = check_path(seg.derived, task, truth, _surface(task, default_planner.model, seg.state))
+    assert fitted.off < 1e-4 and fitted.depth < 5e-4
+    assert check_path(seg.derived, task, truth, true_surface(truth, seg.state)).off < 1.5e-3
+
+
+def test_every_derived_path_and_the_command_stay_out_of_the_supports_along_their_whole_length(
+        task, default_planner, default_plan):
+    from pbd.learn.evaluation import truth_task
+    from pbd.plan.verify import check_path
+
+    truth = truth_task(task, default_planner.demos["demo1"])
+    for s in default_plan.segments:
+        assert check_path(s.derived, task, truth).depth <= 5e-4, (s.demo, s.index, s.reason)
+        assert s.check is not None and s.check.spacing <= 5e-4
+    assert check_path(default_plan.command, task, truth).depth <= 5e-4
+
+
+def test_the_plan_file_holds_exactly_the_command_and_paths_that_were_verified(tmp_path, task, default_planner,
+                                                                               default_plan):
+    """Through write_plan and read_plan (what pbd retarget reads) the command is bit for bit
+    the polyline the planner verified, and checking it again gives the same depth."""
+    import json
+
+    from pbd.plan.planner import read_plan, write_plan
+    from pbd.plan.verify import check_path
+
+    path = write_plan(default_plan, tmp_path / "plan.json")
+    back = read_plan(path)
+    np.testing.assert_array_equal(back["command"], default_plan.command)
+    verified = default_plan.info["verified"]
+    again = check_path(back["command"], task, default_planner.geometry)
+    assert again.depth == verified.depth <= 5e-4
+    assert back["command_verified"]["max_penetration"] == verified.depth
+    assert back["goal"] == default_plan.sequence[-1] == formation_label(assembled_formation(task))
+    raw = json.loads(path.read_text())
+    for s, written in zip(default_plan.segments, raw["segments"]):
+        np.testing.assert_array_equal(np.array(written["derived"]), s.derived)
+        assert written["verified"]["max_penetration"] == check_path(s.derived, task, default_planner.geometry).depth
+
+
+def _truncated(d, stop: int):
+    """A demonstration cut after its first ``stop`` samples."""
+    from dataclasses import replace
+
+    def cut(x):
+        return None if x is None else x[:stop]
+
+    return replace(d, t=d.t[:stop], q=d.q[:stop], wrench={k: v[:stop] for k, v in d.wrench.items()},
+                   label=cut(d.label), true_q=cut(d.true_q), true_state=cut(d.true_state),
+                   true_noise=cut(d.true_noise), extra_columns={k: v[:stop] for k, v in d.extra_columns.items()})
+
+
+def test_demonstrations_that_all_end_before_the_assembled_formation_plan_to_where_they_end(task, default_planner):
+    """Cut each demonstration where it enters the task file's four-contact formation: the
+    goal is the formation they now end in, not the task file's, and the plan says why; with
+    demonstrations ending in different formations, the cheapest to reach of them."""
+    from pbd.plan.planner import denoise
+
+    assembled = formation_label(assembled_formation(task))
+    demos, labels = [], {}
+    for d in default_planner.demos.values():
+        lab = _labels_of(default_planner, d.name)
+        stop = lab.index(assembled)
+        demos.append(_truncated(d, stop))
+        labels[d.name] = lab[:stop]
+    finals = {d.name: labels[d.name][-1] for d in demos}
+    seated = "body.v0/bottom.e4+head.v2/top.e2"
+    four = [d for d in demos if finals[d.name] == seated]
+    assert len(four) >= 3
+    plan = denoise(task, default_planner.model, four, {d.name: labels[d.name] for d in four})
+    assert plan.sequence[0] == "free" and plan.sequence[-1] == plan.goal == seated
+    assert "task file's assembled formation is not where any demonstration ends" in plan.goal_source
+    assert plan.goal in plan.info["goal"]
+    end = np.array([d.q[-1] for d in four])
+    assert task.distance(end, plan.command[-1]).min() < 0.01  # where one of them ended, within 1 cm
+    mixed = denoise(task, default_planner.model, demos, labels)
+    assert mixed.sequence[-1] in set(finals.values()) and "cheapest" in mixed.goal_source

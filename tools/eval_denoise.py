@@ -32,9 +32,9 @@ from pbd.learn.pipeline import learn
 from pbd.plan.baselines import straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import denoise
-from pbd.plan.report import ON_SURFACE, PENETRATION, command_check, judge_geometry
+from pbd.plan.report import command_check, judge_geometry
 from pbd.plan.smoothing import smooth_track
-from pbd.plan.verify import check_path, true_surface
+from pbd.plan.verify import ON_SURFACE, PENETRATION, check_path, true_surface
 from pbd.task.contacts import FREE
 from pbd.task.geometry import load_default_task, load_task
 

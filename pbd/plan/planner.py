@@ -3,9 +3,19 @@
 Every demonstrated segment is denoised on its C-surface (:mod:`pbd.plan.roadmap`), falling
 back to the demonstrated path projected onto the surface where the surface is not usable or
 the roadmap cannot connect its ends (``method`` says which). At the task level the best
-sequence of states is chosen (:mod:`pbd.plan.taskgraph`), and the command chains one path per
-state of it, planned on each state's roadmap from the arrival point to the departure point,
-even where consecutive states were demonstrated in different demonstrations.
+sequence of states is chosen (:mod:`pbd.plan.taskgraph`) from ``free`` to the goal, the
+formation the demonstrations end in (:func:`choose_goal`; the task file's assembled formation
+is preferred where it is one of them), and the command chains one path per state of it,
+planned on each state's roadmap from the arrival point to the departure point, even where
+consecutive states were demonstrated in different demonstrations.
+
+Every path is a polyline the robot follows edge by edge, so each is made to lie on its
+C-surface along its edges, not only at its vertices: an edge that would cut a curved surface
+is subdivided there and projected (:func:`pbd.plan.verify.onto_surface`, chord sag at most
+0.05 mm), pushed out of the touched surfaces (:meth:`Planner.push_out`) and verified at points
+at most 0.5 mm apart against the model's geometry (:meth:`Planner.refine`); a roadmap path
+that still goes into a support gives way to the demonstrated one (``reason`` says so). What
+is written to the plan file is what was verified.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
+import networkx as nx
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -28,6 +39,8 @@ from pbd.plan.csurface import CSurface
 from pbd.plan.roadmap import Boundary, Roadmap, RoadmapSettings, build_roadmap
 from pbd.plan.smoothing import smooth_track
 from pbd.plan.taskgraph import best_sequence, transition_graph
+from pbd.plan.verify import PENETRATION, SPACING, PathCheck, check_path, densify_at, onto_surface
+from pbd.task.clearance import max_penetration
 from pbd.task.contacts import (
     FREE,
     assembled_formation,
@@ -81,6 +94,7 @@ class PlanSegment:
     start: int = 0  # samples [start, stop) of the demonstration
     stop: int = 0
     smoothed: np.ndarray | None = None  # the demonstrated path with the tracker noise taken out
+    check: PathCheck | None = None  # ``derived`` verified along its length (Planner.refine)
 
     @property
     def shown(self) -> np.ndarray:
@@ -111,6 +125,11 @@ class Plan:
     refused: list[RefusedSegment] = field(default_factory=list)
     goal: str = ""  # the formation the command ends in
     goal_source: str = ""  # why that one (one sentence)
+
+
+def _joined(*parts: str) -> str:
+    """Reasons joined into one sentence, the empty ones left out."""
+    return "; ".join(p for p in parts if p)
 
 
 def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:
@@ -318,6 +337,88 @@ class Planner:
                 break
         return x
 
+    @cached_property
+    def geometry(self) -> TaskGeometry:
+        """The geometry paths are verified against: the model's own where it carries one (the
+        holder fit's polygons, :meth:`CSpaceModel.geometry`), else the task's nominal one."""
+        return self.model.geometry(self.task) or self.task
+
+    def own_surface(self, state: str) -> CSurface | None:
+        """The state's fitted C-surface where it is trusted (:meth:`trusted`), else None."""
+        return _surface(self.task, self.model, state) if self.trusted(state) else None
+
+    def refine(self, state: str, path: np.ndarray) -> tuple[np.ndarray, PathCheck]:
+        """A path made to lie on its state's C-surface along every edge and kept out of the
+        supports, and its verification.
+
+        Every edge whose chord sags from the (trusted) surface is subdivided onto it
+        (:func:`pbd.plan.verify.onto_surface`), the result pushed out of the touched
+        surfaces it goes into (:meth:`push_out`; that moves vertices, so the two alternate
+        until nothing moves, at most three times); then it is checked at points at most
+        ``SPACING`` apart against :attr:`geometry`, and where an edge still goes deeper than
+        ``PENETRATION`` its checked points become vertices, projected and pushed out again
+        (twice at most). Returns the path and its :class:`PathCheck` (penetration of
+        :attr:`geometry`, distance off the fitted surface)."""
+        surf = self.own_surface(state)
+        x = np.array(path, dtype=float)
+        for _ in range(3):
+            if surf is not None:
+                x = onto_surface(x, surf, self.task)
+            y = self.push_out(state, x)
+            moved = not np.array_equal(x, y)
+            x = y
+            if not moved:
+                break
+        if surf is not None and moved:
+            x = onto_surface(x, surf, self.task)
+        check = check_path(x, self.task, self.geometry, surf, SPACING)
+        for _ in range(2):
+            if check.depth <= PENETRATION:
+                break
+            x = self._open_up(state, x, surf)
+            check = check_path(x, self.task, self.geometry, surf, SPACING)
+        return x, check
+
+    def _open_up(self, state: str, x: np.ndarray, surf: CSurface | None) -> np.ndarray:
+        """x with the edges that go deeper than ``PENETRATION`` into :attr:`geometry` replaced
+        by their checked points (``SPACING`` apart), projected onto the state's surface and
+        pushed out of the touched surfaces (:meth:`push_out`)."""
+        pts, where = densify_at(x, self.task, SPACING)
+        edge = np.minimum(np.floor(where).astype(int), len(x) - 2)
+        bad = np.unique(edge[max_penetration(self.geometry, pts) > PENETRATION])
+        vertex = where == np.round(where)
+        keep = vertex | np.isin(edge, bad)
+        y = pts[keep]
+        inner = ~vertex[keep]
+        if surf is not None and inner.any():
+            on, ok = surf.project(y[inner])
+            y[np.flatnonzero(inner)[ok]] = on[ok]
+        return self.push_out(state, y)
+
+    def finish(self, state: str, path: np.ndarray, method: str, reason: str,
+               demonstrated: np.ndarray) -> tuple[np.ndarray, str, str, PathCheck]:
+        """A planned path (from :meth:`plan_on`, its ends the via points) refined onto its
+        surface and verified (:meth:`refine`); a roadmap path that still goes deeper than
+        ``PENETRATION`` into :attr:`geometry` gives way to the demonstrated path between the
+        same ends (refined the same way) where that is shallower, and ``reason`` says so.
+        Returns (path, method, reason, check)."""
+        x, check = self.refine(state, path)
+        if check.depth <= PENETRATION or method != "roadmap":
+            if check.depth > PENETRATION:
+                reason = _joined(reason, f"goes {1e3 * check.depth:.2f} mm into the supports along its length "
+                                         f"(edge {check.depth_at:.2f}; model geometry)")
+            return x, method, reason, check
+        demo = self.fallback(state, demonstrated)
+        demo = np.vstack([path[0], demo[1:-1], path[-1]]) if len(demo) > 2 else np.vstack([path[0], path[-1]])
+        y, alt = self.refine(state, demo)
+        said = (f"the roadmap's path goes {1e3 * check.depth:.2f} mm into the supports along its length "
+                f"(edge {check.depth_at:.2f}; model geometry)")
+        if alt.depth < check.depth:
+            tail = "" if alt.depth <= PENETRATION else f" (itself {1e3 * alt.depth:.2f} mm in)"
+            return y, "demonstrated", _joined(reason, f"{said}: follows the demonstrated path{tail}"), alt
+        return x, method, _joined(reason, f"{said}; the demonstrated path goes deeper ({1e3 * alt.depth:.2f} mm)"), \
+            check
+
     def fallback(self, state: str, smooth: np.ndarray) -> np.ndarray:
         """The demonstrated path, its tracker noise smoothed out (:meth:`smoothed`: projecting
         onto the surface does not remove the noise along it, which can reach into a support
@@ -380,9 +481,9 @@ class Planner:
                 path, method, reason = self.plan_on(seg.state, start, goal, self.smoothed(seg))
                 if method != "roadmap":
                     path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
-                path = self.push_out(seg.state, path)
+                path, method, reason, check = self.finish(seg.state, path, method, reason, self.smoothed(seg))
                 out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop,
-                                       self.smoothed(seg)))
+                                       self.smoothed(seg), check))
         return out
 
 
@@ -397,8 +498,11 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     lengths: dict[str, list[float]] = {}
     for s in segs:
         lengths.setdefault(s.state, []).append(task.path_length(s.derived))
-    goal = formation_label(assembled_formation(task))
-    seq = best_sequence(pl.graph, goal, lambda st: min(lengths.get(st, [np.inf])))
+
+    def cost(st: str) -> float:
+        return min(lengths.get(st, [np.inf]))
+
+    goal, source, seq = choose_goal(pl, cost)
     # which demonstrated segment of each state the command follows: the transitions are taken
     # from one demonstration for as long as it follows the sequence (so that a state the
     # roadmap cannot cross is crossed as that demonstration did), from another where not
@@ -423,30 +527,130 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         nxt = used[k + 1]
         ends.append(pl.via_point(pl.ends(nxt)[0], seq[k + 1], seq[k]))
     ends.append(pl.via_point(pl.ends(used[-1])[1], seq[-1], None))
-    parts, methods = [], []
+    parts, methods, reasons = [], [], []
     for k, state in enumerate(seq):
         path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], pl.smoothed(used[k]))
         if method != "roadmap":
-            log.info("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
             path = np.vstack([ends[k], path[1:-1], ends[k + 1]])
-        parts.append(pl.push_out(state, path))
+        path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used[k]))
+        if method != "roadmap":
+            log.info("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
+        parts.append(path)
         methods.append(method)
+        reasons.append(reason)
     command = np.vstack(parts)
+    verified = check_path(command, task, pl.geometry, None, SPACING)
+    if verified.depth > PENETRATION:
+        log.warning("the command goes %.2f mm into the supports (model geometry) at its edge %.2f",
+                    1e3 * verified.depth, verified.depth_at)
     info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
-            "reasons": pl.reasons, "parts": parts}
+            "reasons": pl.reasons, "parts": parts, "part_reasons": reasons, "verified": verified,
+            "goal": f"goal {goal} ({source})"}
     index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
     refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
-    return Plan(seq, segs, command, methods, info, refused)
+    return Plan(seq, segs, command, methods, info, refused, goal, source)
+
+
+def final_formations(pl: Planner) -> dict[str, list[str]]:
+    """The contact state each demonstration ends in, formation -> the demonstrations: the
+    last segment of each, unless that segment is refused (what happened there is not known)
+    or free space (the demonstration let go)."""
+    out: dict[str, list[str]] = {}
+    last: dict[str, Segment] = {}
+    for seg in pl.segments:
+        if seg.demo not in last or seg.start > last[seg.demo].start:
+            last[seg.demo] = seg
+    for demo, seg in sorted(last.items()):
+        if seg in pl.refused or seg.state == FREE:
+            log.info("%s ends in %s (%s): not taken as a goal", demo, seg.state,
+                     "refused" if seg in pl.refused else "no contact")
+            continue
+        out.setdefault(seg.state, []).append(demo)
+    return out
+
+
+def _hint(task: TaskGeometry) -> str | None:
+    """The task file's assembled formation, if it names one."""
+    from pbd.errors import LabelError
+
+    try:
+        return formation_label(assembled_formation(task))
+    except LabelError:
+        return None
+
+
+def choose_goal(pl: Planner, cost) -> tuple[str, str, list[str]]:
+    """The goal, why it was chosen (one sentence), and the best sequence to it.
+
+    The assembled state is what the demonstrations end in (:func:`final_formations`). A final
+    formation from which a demonstrated sequence goes on to another final one (and not back)
+    is a stop on the way, not assembled. The task file's assembled formation is preferred if
+    it is among them and reachable; otherwise the sequence ends in whichever of them is the
+    cheapest to reach (:func:`pbd.plan.taskgraph.best_sequence`). Raises NoSequenceError when
+    none is reachable (naming the goals tried)."""
+    from pbd.plan.taskgraph import NoSequenceError
+
+    finals = final_formations(pl)
+    n_demos = len({sg.demo for sg in pl.segments})
+    ends_in = {g: f"{len(d)} of {n_demos} demonstrations end in it" for g, d in finals.items()}
+    graph = pl.graph
+
+    def goes_on(a: str, b: str) -> bool:
+        return nx.has_path(graph, a, b) and not nx.has_path(graph, b, a)
+
+    goals = [g for g in finals if g in graph and not any(goes_on(g, h) for h in finals if h != g and h in graph)]
+    passed = sorted(set(finals) - set(goals))
+    if passed:
+        log.info("final formation(s) %s: demonstrations go on from there to another final one, not a goal",
+                 ", ".join(passed))
+    hint = _hint(pl.task)
+    if hint in goals:
+        try:
+            return hint, f"the task file's assembled formation; {ends_in[hint]}", best_sequence(graph, hint, cost)
+        except NoSequenceError:
+            log.warning("the task file's assembled formation %s is not reached by any demonstrated sequence", hint)
+            goals.remove(hint)
+    if not goals:
+        raise NoSequenceError(FREE, " or ".join(sorted(finals)) if finals else (hint or "<no final formation>"))
+    seq = best_sequence(graph, goals, cost)
+    goal = seq[-1]
+    why = (f"{ends_in[goal]}" + (f"; the cheapest to reach of {len(goals)} final formations" if len(goals) > 1 else "")
+           + ("; the task file's assembled formation is not where any demonstration ends" if hint is not None
+              and hint not in finals else ""))
+    return goal, why, seq
+
+
+def goal_line(plan: Plan) -> str:
+    """One line for ``pbd denoise``'s summary: the goal and why it was chosen."""
+    return plan.info.get("goal") or f"goal {plan.sequence[-1]}"
+
+
+def _verified(check: PathCheck | None) -> dict | None:
+    """A path's verification as JSON-ready data (depths and distances in metres)."""
+    if check is None:
+        return None
+    return {"spacing": check.spacing, "points": check.points, "max_penetration": check.depth,
+            "max_penetration_at": check.depth_at, "max_off_surface": check.off, "max_off_surface_at": check.off_at}
 
 
 def plan_dict(plan: Plan) -> dict:
+    """The plan as pbd-plan/1 data. Besides the required fields: ``goal`` and ``goal_source``
+    (which formation the command ends in and why), each segment's and the command's
+    ``verified`` (the path as written, checked along its whole length against the model's
+    geometry: deepest penetration and distance off the fitted surface [m], and where, as edge
+    index + fraction)."""
     return {
         "format": FORMAT,
         "sequence": plan.sequence,
+        "goal": plan.goal or plan.sequence[-1],
+        "goal_source": plan.goal_source,
         "segments": [{"state": s.state, "demo": s.demo, "index": s.index, "demonstrated": s.demonstrated.tolist(),
-                      "derived": s.derived.tolist(), "method": s.method, "reason": s.reason} for s in plan.segments],
+                      "derived": s.derived.tolist(), "method": s.method, "reason": s.reason,
+                      "verified": _verified(s.check)} for s in plan.segments],
         "command": plan.command.tolist(),
         "command_methods": plan.command_methods,
+        "command_reasons": plan.info.get("part_reasons", []),
+        "command_verified": _verified(plan.info.get("verified")),
         "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "start": r.start, "stop": r.stop,
                      "reason": r.reason} for r in plan.refused],
     }

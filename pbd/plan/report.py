@@ -36,12 +36,10 @@ from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import Plan
-from pbd.plan.verify import SPACING, check_path, true_surface
+from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, true_surface
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
 
-PENETRATION = 5e-4  # [m]
-ON_SURFACE = 1.5e-3  # [m] farthest from its C-surface a path may be and count as on it
 SHORTER = 0.9
 EXCESS = 0.5  # share of the excess over the true shortest path that counts as removed
 MIN_EXCESS = 1e-4  # [m] less excess than this is no excess to remove (no ratio of noise)

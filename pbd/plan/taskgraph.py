@@ -63,14 +63,20 @@ def transition_graph(segments: Iterable[Segment], refused: Collection[Segment] =
     return g
 
 
-def best_sequence(graph: nx.DiGraph, goal: str, cost: Callable[[str], float], start: str = FREE) -> list[str]:
-    """The sequence of states from start to goal of least total state cost [m].
+def best_sequence(graph: nx.DiGraph, goal: str | Collection[str], cost: Callable[[str], float],
+                  start: str = FREE) -> list[str]:
+    """The sequence of states from start to a goal of least total state cost [m].
 
-    cost(state): the cost of passing through a state (its denoised path length); the start
-    state costs nothing (the robot begins there). Ties go to the more often demonstrated.
+    goal: one formation, or several (the sequence ends in the cheapest to reach; equal costs
+    go to the first in sorted order). cost(state): the cost of passing through a state (its
+    denoised path length); the start state costs nothing (the robot begins there). Ties go to
+    the more often demonstrated.
     """
-    if start not in graph or goal not in graph:
-        raise NoSequenceError(start, goal)
+    goals = sorted({goal} if isinstance(goal, str) else set(goal))
+    wanted = " or ".join(goals) if goals else "<no goal>"
+    reachable = [g for g in goals if g in graph]
+    if start not in graph or not reachable:
+        raise NoSequenceError(start, wanted)
 
     most = max(graph.nodes[n]["visits"] for n in graph)
 
@@ -78,7 +84,8 @@ def best_sequence(graph: nx.DiGraph, goal: str, cost: Callable[[str], float], st
         # non-negative (Dijkstra): the tie-break favours visits without ever going below zero
         return max(cost(v), 0.0) + TIE_BREAK * (most + 1 - graph.nodes[v]["visits"])
 
-    try:
-        return nx.shortest_path(graph, start, goal, weight=weight)
-    except nx.NetworkXNoPath:
-        raise NoSequenceError(start, goal) from None
+    dist, paths = nx.single_source_dijkstra(graph, start, weight=weight)
+    found = [g for g in reachable if g in dist]
+    if not found:
+        raise NoSequenceError(start, wanted)
+    return paths[min(found, key=lambda g: dist[g])]

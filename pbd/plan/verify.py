@@ -13,6 +13,12 @@ end points lie. So a path is checked on a densified copy of it:
   geometry, and the largest |phi| [m] off a formation's C-surface
   (:class:`pbd.plan.csurface.CSurface`), and says where along the polyline each occurs.
 
+:func:`onto_surface` makes a polyline follow its C-surface: it subdivides every edge whose
+chord sags more than ``SAG`` (0.05 mm) from the surface at its midpoint, inserting the
+midpoint projected onto the surface (:meth:`CSurface.project`), level by level (vectorised
+over the edges), so that a curved stretch gets vertices where it curves and a straight one
+none.
+
 At the default spacing of 0.5 mm, a check that a path penetrates by at most 0.5 mm misses no
 deeper excursion by more than about the spacing times the path's slope into the support.
 """
@@ -30,6 +36,13 @@ from pbd.task.geometry import TaskGeometry
 
 #: [m, C-space metric] default largest gap between checked points of a polyline
 SPACING = 5e-4
+#: [m] deepest penetration of a support a path may show and count as obstacle-free
+PENETRATION = 5e-4
+#: [m] farthest from its C-surface a path may be and count as on it
+ON_SURFACE = 1.5e-3
+#: [m, C-space metric] largest sag of a chord from its C-surface at its midpoint that
+#: :func:`onto_surface` leaves without a vertex
+SAG = 5e-5
 
 
 def densify_at(path: np.ndarray, task: TaskGeometry, spacing: float = SPACING) -> tuple[np.ndarray, np.ndarray]:
@@ -110,3 +123,23 @@ def true_surface(geometry: TaskGeometry, state: str) -> CSurface:
     evaluation, or the nominal task's); free space has no contacts."""
     contacts = () if state == FREE else tuple(sorted(parse_formation(state, geometry)))
     return CSurface(geometry, contacts, tuple(c.truth_params(geometry) for c in contacts))
+
+
+def onto_surface(path: np.ndarray, surface: CSurface, task: TaskGeometry, sag: float = SAG,
+                 max_levels: int = 16) -> np.ndarray:
+    """The polyline ``path`` (N, 4) with every edge whose midpoint lies more than ``sag`` [m,
+    C-space metric] from ``surface`` split there, the midpoint projected onto the surface,
+    until no edge sags more or ``max_levels`` halvings were made. Vertices are kept as they
+    are; a midpoint whose projection does not converge is not inserted (its edge stays a
+    chord, which a check then finds)."""
+    x = np.atleast_2d(np.asarray(path, dtype=float))
+    if not surface.contacts or len(x) < 2:
+        return x.copy()
+    for _ in range(max_levels):
+        mid = 0.5 * (x[:-1] + x[1:])
+        on, ok = surface.project(mid)
+        split = np.flatnonzero(ok & (task.distance(mid, on) > sag))
+        if not len(split):
+            break
+        x = np.insert(x, split + 1, on[split], axis=0)
+    return x
