@@ -20,14 +20,18 @@ Prior (:class:`pbd.task.geometry.CadUncertainty`, the task file's ``[cad]`` tabl
 per edge ``sk ~ N(0, feature_sd^2)`` and ``rk ~ N(0, (feature_sd / half-length)^2)`` (capped
 at ``max_edge_turn``): a feature is where its CAD puts it to within ``feature_sd`` at its ends.
 
-Likelihood: the signed distance ``phi(q_i)`` of sample i from its contact's C-surface is
-``N(0, sigma^2 tau_c)``: ``sigma`` the residuals' RMS (tracker noise, as the data show it) and
-``tau_c`` the integrated autocorrelation time of the residuals within one visit ``c`` of one
-contact (Sokal's automatic window). Slow tracker drift makes neighbouring samples' errors alike,
-so a visit of ``n`` samples carries ``n / tau_c`` samples' worth of information, not ``n``.
+Likelihood (:class:`NoiseModel`): the signed distances ``phi(q_i)`` of one series (one contact
+in one demonstration, its visits in time order) from the surface are Gaussian with covariance
+``sigma^2 tau_c I + s^2 1 1^T``: white noise ``sigma`` (the tracker's, as the residuals show
+it), its integrated autocorrelation time ``tau_c`` (Sokal's automatic window), and an offset
+common to the series with one sigma ``s`` (slow tracker drift, calibration; estimated from the
+spread of the series' means, never below ``MIN_OFFSET_SD``). Drift makes neighbouring samples'
+errors alike, so ``n`` samples are not ``n`` samples' worth of information, and a feature that
+one demonstration alone touched is known no better than that demonstration's offset.
 
-Estimation: scipy.optimize.least_squares on the whitened residuals
-``[r_i / (sigma sqrt(tau_c)); theta_j / sd_j]`` from the CAD (``theta = 0``). A first robust
+Estimation: scipy.optimize.least_squares on the residuals whitened series by series
+(Sherman-Morrison: ``(r - gamma mean(r)) / (sigma sqrt(tau_c))``) and the prior rows
+``theta_j / sd_j``, from the CAD (``theta = 0``). A first robust
 (soft-L1) pass finds samples that belong to no surface (a mislabelled stretch, a tracker
 glitch): they are dropped, counted, and the fit is repeated with ``sigma`` and ``tau_c`` from
 the inliers. Posterior covariance: the Laplace approximation, the inverse Gauss-Newton
@@ -52,6 +56,7 @@ from functools import cached_property
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
 
 from pbd.learn.datasets import segments_of
 from pbd.learn.regression import FitSettings, SurfaceFit, SurfaceModel, inlier_mask
@@ -64,8 +69,14 @@ log = logging.getLogger(__name__)
 TRIM = 2
 #: Sokal's window: the autocorrelation is summed up to the first lag M >= WINDOW * tau(M)
 WINDOW = 5.0
-#: a visit shorter than this gives no autocorrelation estimate of its own (tau = 1)
+#: a series shorter than this gives no autocorrelation estimate of its own (tau = 1)
 MIN_VISIT = 8
+#: [m] the smallest one-sigma offset assumed common to one contact's samples in one
+#: demonstration: a tracker's calibration and slow drift are never known better than this, and
+#: where only one demonstration touched a feature its samples cannot show such an offset at all
+MIN_OFFSET_SD = 2e-4
+#: the feature map's Jacobian is reused while the parameters stay within this many prior sigmas
+REUSE_MAP = 0.25
 
 
 @dataclass(frozen=True)
@@ -135,43 +146,49 @@ class HolderModel:
             out[i], out[i + 1] = min(feature / half, self.prior.max_edge_turn), feature
         return out
 
+    # Every map below takes theta as (P,) or as a batch (..., P) and keeps the leading axes.
+
     def lines(self, owner: str, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Outward unit normals (n, 2) and offsets (n,) of an owner's edge lines, deviations
-        applied, in the owner's own frame (the holder's CAD frame for a support)."""
+        """Outward unit normals (..., n, 2) and offsets (..., n) of an owner's edge lines,
+        deviations applied, in the owner's own frame (the holder's CAD frame for a support)."""
+        theta = np.asarray(theta, dtype=float)
         poly = self.polygon(owner)
-        normals, offsets = poly.normals.copy(), poly.offsets.copy()
-        mids = 0.5 * (poly.edge_starts + poly.edge_ends)
+        lead = theta.shape[:-1]
+        turn, shift = np.zeros(lead + (poly.n,)), np.zeros(lead + (poly.n,))
         for k in range(poly.n):
             i = self.slot.get((owner, k))
-            if i is None:
-                continue
-            turn, shift = theta[i], theta[i + 1]
-            n = rotation(turn) @ normals[k]
-            normals[k], offsets[k] = n, float(n @ mids[k]) + shift
-        return normals, offsets
+            if i is not None:
+                turn[..., k], shift[..., k] = theta[..., i], theta[..., i + 1]
+        normals = np.einsum("...kij,kj->...ki", rotation(turn), poly.normals)
+        mids = 0.5 * (poly.edge_starts + poly.edge_ends)
+        return normals, np.einsum("...ki,ki->...k", normals, mids) + shift
 
     def vertices(self, owner: str, theta: np.ndarray) -> np.ndarray:
-        """Vertices (n, 2) in the owner's frame: each the meet of its two edge lines (least-norm
-        correction of the CAD vertex, so parallel neighbours stay finite)."""
+        """Vertices (..., n, 2) in the owner's frame: each the meet of its two edge lines
+        (least-norm correction of the CAD vertex, so parallel neighbours stay finite)."""
         poly = self.polygon(owner)
         normals, offsets = self.lines(owner, theta)
         prev = np.roll(np.arange(poly.n), 1)
-        a = np.stack([normals[prev], normals], axis=1)  # (n, 2, 2): rows are the two normals
-        gap = np.stack([offsets[prev], offsets], axis=1) - np.einsum("nij,nj->ni", a, poly.vertices)
-        return poly.vertices + np.einsum("nij,nj->ni", np.linalg.pinv(a, rcond=1e-6), gap)
+        a = np.stack([normals[..., prev, :], normals], axis=-2)  # (..., n, 2, 2): rows are the two normals
+        gap = np.stack([offsets[..., prev], offsets], axis=-1) - np.einsum("...nij,nj->...ni", a, poly.vertices)
+        return poly.vertices + np.einsum("...nij,...nj->...ni", np.linalg.pinv(a, rcond=1e-6), gap)
 
     def place(self, theta: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """Holder-frame points (m, 2) into the task frame."""
-        return self.c0 + (np.asarray(points) - self.c0) @ rotation(theta[2]).T + theta[:2]
+        """Holder-frame points (..., m, 2) into the task frame."""
+        theta = np.asarray(theta, dtype=float)
+        rot = rotation(theta[..., 2])
+        return self.c0 + np.einsum("...ij,...mj->...mi", rot, np.asarray(points) - self.c0) + theta[..., None, :2]
 
     def placed_lines(self, owner: str, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A support's edge lines in the task frame: normals (n, 2) and offsets (n,)."""
+        """A support's edge lines in the task frame: normals (..., n, 2) and offsets (..., n)."""
+        theta = np.asarray(theta, dtype=float)
         normals, offsets = self.lines(owner, theta)
-        placed = normals @ rotation(theta[2]).T
-        return placed, offsets - normals @ self.c0 + placed @ (self.c0 + theta[:2])
+        placed = np.einsum("...ij,...nj->...ni", rotation(theta[..., 2]), normals)
+        return placed, offsets - normals @ self.c0 + np.einsum("...ni,...i->...n", placed, self.c0 + theta[..., :2])
 
     def surfaces(self, theta: np.ndarray) -> np.ndarray:
-        """(S, 4): (c, d, alpha, b) of every contact's C-surface [m, m, rad, m]."""
+        """(..., S, 4): (c, d, alpha, b) of every contact's C-surface [m, m, rad, m]."""
+        theta = np.asarray(theta, dtype=float)
         cache: dict = {}
 
         def get(kind, owner):
@@ -183,30 +200,28 @@ class HolderModel:
                     cache[kind, owner] = self.lines(owner, theta) if owner in PARTS else self.placed_lines(owner, theta)
             return cache[kind, owner]
 
-        out = np.empty((len(self.contacts), 4))
+        out = np.empty(theta.shape[:-1] + (len(self.contacts), 4))
         for j, c in enumerate(self.contacts):
             if c.type == "VE":
-                vert = get("vertex", c.part)[c.vertex]
+                vert = get("vertex", c.part)[..., c.vertex, :]
                 normals, offsets = get("line", c.support)
             else:
-                vert = get("vertex", c.support)[c.vertex]
+                vert = get("vertex", c.support)[..., c.vertex, :]
                 normals, offsets = get("line", c.part)
-            n = normals[c.edge]
-            out[j] = vert[0], vert[1], np.arctan2(n[1], n[0]), offsets[c.edge]
+            n = normals[..., c.edge, :]
+            out[..., j, 0], out[..., j, 1] = vert[..., 0], vert[..., 1]
+            out[..., j, 2], out[..., j, 3] = np.arctan2(n[..., 1], n[..., 0]), offsets[..., c.edge]
         return out
 
     def surface_jacobian(self, theta: np.ndarray, step: float = 1e-7) -> np.ndarray:
-        """(S, 4, P): d(c, d, alpha, b) / d theta by central differences (alpha unwrapped)."""
-        out = np.empty((len(self.contacts), 4, self.n_params))
-        for j in range(self.n_params):
-            h = step * max(self.sd[j] / self.sd[2], 1.0) if j >= 3 else step
-            e = np.zeros(self.n_params)
-            e[j] = h
-            plus, minus = self.surfaces(theta + e), self.surfaces(theta - e)
-            d = plus - minus
-            d[:, 2] = _wrap(d[:, 2])
-            out[:, :, j] = d / (2 * h)
-        return out
+        """(S, 4, P): d(c, d, alpha, b) / d theta by central differences (alpha unwrapped),
+        every perturbed parameter vector evaluated in one batch."""
+        h = np.where(np.arange(self.n_params) >= 3, step * np.maximum(self.sd / self.sd[2], 1.0), step)
+        e = np.diag(h)
+        both = self.surfaces(np.concatenate([theta + e, theta - e]))
+        d = both[:self.n_params] - both[self.n_params:]  # (P, S, 4)
+        d[..., 2] = _wrap(d[..., 2])
+        return np.moveaxis(d / (2 * h)[:, None, None], 0, -1)
 
     def geometry(self, theta: np.ndarray) -> TaskGeometry:
         """The task with the fitted polygons: supports placed, every edge deviated."""
@@ -222,19 +237,19 @@ class HolderModel:
 @dataclass
 class Visits:
     """The samples of every contact, stacked: configurations q (N, 4), the contact each belongs
-    to (index into ``contacts``), and the visit (one segment of one demonstration for one
-    contact) each belongs to, samples of a visit in time order."""
+    to (index into ``contacts``) and its series: one contact in one demonstration, all its
+    visits, samples in time order."""
 
     contacts: list[PrimitiveContact]
     q: np.ndarray
     contact: np.ndarray
-    visit: np.ndarray
+    series: np.ndarray
     states: dict[str, list[str]]
     demos: dict[str, list[str]]
 
     @property
-    def n_visits(self) -> int:
-        return int(self.visit.max(initial=-1)) + 1
+    def n_series(self) -> int:
+        return int(self.series.max(initial=-1)) + 1
 
 
 def collect_visits(task: TaskGeometry, demos: list, labels: dict[str, list[str]], trim: int = TRIM,
@@ -257,8 +272,11 @@ def collect_visits(task: TaskGeometry, demos: list, labels: dict[str, list[str]]
         names[c.label].add(demo)
     q = np.vstack([r[1] for r in rows]) if rows else np.zeros((0, 4))
     contact = np.concatenate([np.full(len(r[1]), index[r[0]]) for r in rows]) if rows else np.zeros(0, int)
-    visit = np.concatenate([np.full(len(r[1]), i) for i, r in enumerate(rows)]) if rows else np.zeros(0, int)
-    return Visits(contacts, q, contact, visit, {k: sorted(v) for k, v in states.items()},
+    keys: dict[tuple[str, PrimitiveContact], int] = {}
+    for c, _, _, demo in rows:
+        keys.setdefault((demo, c), len(keys))
+    series = np.concatenate([np.full(len(r[1]), keys[r[3], r[0]]) for r in rows]) if rows else np.zeros(0, int)
+    return Visits(contacts, q, contact, series, {k: sorted(v) for k, v in states.items()},
                   {k: sorted(v) for k, v in names.items()})
 
 
@@ -289,10 +307,14 @@ class HolderFit:
     model: HolderModel
     theta: np.ndarray
     cov: np.ndarray
-    sigma: float
-    tau: np.ndarray  # per visit [samples]
+    noise: "NoiseModel"
     inliers: np.ndarray
     visits: Visits
+
+    @property
+    def sigma(self) -> float:
+        """White noise of the distances [m]."""
+        return self.noise.sigma
 
     @property
     def placement(self) -> np.ndarray:
@@ -311,15 +333,47 @@ class HolderFit:
         return self.model.geometry(self.theta)
 
 
-class _Problem:
-    """The whitened least-squares problem in z = theta / sd: data rows then prior rows."""
+@dataclass(frozen=True)
+class NoiseModel:
+    """What a sample's distance from its surface is made of, besides the model's error:
 
-    def __init__(self, model: HolderModel, visits: Visits, keep: np.ndarray, weight: np.ndarray):
+    sigma [m]: white noise (the tracker's, as the residuals show it);
+    offset_sd [m]: one sigma of an offset common to one series (one contact in one
+    demonstration: slow tracker drift, a calibration between sessions), which the series'
+    own samples cannot average away;
+    tau: per series, the integrated autocorrelation time [samples] of what is left.
+    A series of n samples then has the covariance sigma^2 tau I + offset_sd^2 1 1^T.
+    """
+
+    sigma: float
+    offset_sd: float
+    tau: np.ndarray
+
+    def whitening(self, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per series, the scale w [1/m] and the shrink gamma of its mean such that
+        ``w (r - gamma mean(r))`` has unit covariance (Sherman-Morrison)."""
+        white = self.sigma ** 2 * self.tau
+        n = np.maximum(counts, 1)
+        gamma = 1.0 - np.sqrt(white / (white + n * self.offset_sd ** 2))
+        return 1.0 / np.sqrt(white), gamma
+
+
+class _Problem:
+    """The whitened least-squares problem in z = theta / sd: the kept samples' distances
+    (whitened by the noise model, series by series), then the prior rows z."""
+
+    def __init__(self, model: HolderModel, visits: Visits, keep: np.ndarray, noise: NoiseModel):
         self.model, self.v = model, visits
         self.sd = model.sd
         self.rows = [np.flatnonzero(keep & (visits.contact == j)) for j in range(len(model.contacts))]
         self.surf = [SurfaceModel(c.type, c.part, model.task) for c in model.contacts]
-        self.weight = weight
+        self.series = visits.series[np.concatenate(self.rows)] if self.rows else np.zeros(0, int)
+        counts = np.bincount(self.series, minlength=visits.n_series)
+        self.counts = np.maximum(counts, 1)
+        self.w, self.gamma = noise.whitening(counts)
+        self._jm: tuple[np.ndarray, np.ndarray] | None = None
+        self.mean = coo_matrix((1.0 / self.counts[self.series], (self.series, np.arange(len(self.series)))),
+                               shape=(visits.n_series, len(self.series))).tocsr()
 
     def data_residual(self, theta: np.ndarray) -> np.ndarray:
         """Signed distances [m] of every sample from its contact's surface (all samples)."""
@@ -330,23 +384,41 @@ class _Problem:
             out[idx] = s.residual(x[j], self.v.q[idx])
         return out
 
+    def _whiten(self, a: np.ndarray) -> np.ndarray:
+        m = self.mean @ a
+        g, w = self.gamma[self.series], self.w[self.series]
+        if a.ndim == 1:
+            return (a - g * m[self.series]) * w
+        return (a - g[:, None] * m[self.series]) * w[:, None]
+
     def residual(self, z: np.ndarray) -> np.ndarray:
         theta = z * self.sd
         x = self.model.surfaces(theta)
-        parts = [self.surf[j].residual(x[j], self.v.q[idx]) * self.weight[idx] for j, idx in enumerate(self.rows)]
-        return np.concatenate(parts + [z])
+        raw = np.concatenate([self.surf[j].residual(x[j], self.v.q[idx]) for j, idx in enumerate(self.rows)])
+        return np.concatenate([self._whiten(raw), z])
 
-    def jacobian(self, z: np.ndarray) -> np.ndarray:
+    def _map_jacobian(self, z: np.ndarray, exact: bool) -> np.ndarray:
+        """d(surface parameters)/dz, computed afresh when exact or when z has moved more than
+        REUSE_MAP (in prior sigmas) since it last was: the map is nearly linear over such a
+        move, and an approximate Jacobian only slows the convergence, never moves the minimum."""
+        if exact or self._jm is None or np.max(np.abs(z - self._jm[0])) > REUSE_MAP:
+            self._jm = (z.copy(), self.model.surface_jacobian(z * self.sd) * self.sd[None, None, :])
+        return self._jm[1]
+
+    def jacobian(self, z: np.ndarray, exact: bool = False) -> np.ndarray:
         theta = z * self.sd
         x = self.model.surfaces(theta)
-        jm = self.model.surface_jacobian(theta) * self.sd[None, None, :]
-        blocks = [(self.surf[j].jacobian(x[j], self.v.q[idx]) * self.weight[idx, None]) @ jm[j]
-                  for j, idx in enumerate(self.rows)]
-        return np.vstack(blocks + [np.eye(len(z))])
+        jm = self._map_jacobian(z, exact)
+        raw = np.vstack([self.surf[j].jacobian(x[j], self.v.q[idx]) @ jm[j] for j, idx in enumerate(self.rows)])
+        return np.vstack([self._whiten(raw), np.eye(len(z))])
 
     def solve(self, z0: np.ndarray, loss: str) -> np.ndarray:
+        """The minimiser from z0: Levenberg-Marquardt for the plain loss, a trust region with the
+        robust one (each QR or SVD of the stacked Jacobian is the cost: a few per pass)."""
+        if loss == "linear":
+            return least_squares(self.residual, z0, jac=self.jacobian, method="lm", x_scale=1.0).x
         return least_squares(self.residual, z0, jac=self.jacobian, method="trf", loss=loss, f_scale=3.0,
-                             x_scale=1.0).x
+                             x_scale=1.0, tr_solver="lsmr").x
 
 
 def _inliers(residual: np.ndarray, visits: Visits, settings: FitSettings) -> np.ndarray:
@@ -358,12 +430,23 @@ def _inliers(residual: np.ndarray, visits: Visits, settings: FitSettings) -> np.
     return keep
 
 
-def _visit_tau(residual: np.ndarray, keep: np.ndarray, visits: Visits) -> np.ndarray:
-    tau = np.ones(visits.n_visits)
-    for i in range(visits.n_visits):
-        r = residual[(visits.visit == i) & keep]
-        tau[i] = autocorrelation_time(r)
-    return tau
+def noise_model(residual: np.ndarray, keep: np.ndarray, visits: Visits, floor: float) -> NoiseModel:
+    """The noise model the residuals [m] of the kept samples show: series means, the white
+    part about them (pooled), each series' autocorrelation time, and the spread of the means
+    beyond what the white part explains (method of moments, one mean per touched contact taken
+    as absorbed by the fit), never below ``floor`` [m]."""
+    ser = visits.series[keep]
+    r = residual[keep]
+    n = np.bincount(ser, minlength=visits.n_series)
+    m = np.bincount(ser, r, minlength=visits.n_series) / np.maximum(n, 1)
+    e = r - m[ser]
+    sigma = max(float(np.sqrt(np.sum(e * e) / max(len(e) - np.count_nonzero(n), 1))), 1e-6)
+    tau = np.array([autocorrelation_time(e[ser == i]) for i in range(visits.n_series)])
+    used = n > 0
+    excess = m[used] ** 2 - sigma ** 2 * tau[used] / n[used]
+    dof = max(np.count_nonzero(used) - len(np.unique(visits.contact[keep])), 1)
+    offset = float(np.sqrt(max(np.sum(excess) / dof, 0.0)))
+    return NoiseModel(sigma, max(offset, floor), tau)
 
 
 def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
@@ -374,33 +457,29 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
 
     contacts: further contacts whose surfaces are wanted (those without samples follow from
     the features the others determine, or from the CAD). First a robust pass with the tracker
-    noise of ``settings`` (``noise`` [m]) as the scale; then ``rounds`` passes in which sigma,
-    each visit's autocorrelation time and the inliers come from the previous pass's residuals."""
+    noise of ``settings`` (``noise`` [m]) as the scale; then ``rounds`` passes in which the noise
+    model (:func:`noise_model`) and the inliers come from the previous pass's residuals."""
     cfg = settings or FitSettings()
     visits = collect_visits(task, demos, labels, extra=contacts)
     model = HolderModel(task, visits.contacts)
     keep = np.ones(len(visits.q), dtype=bool)
-    weight = np.full(len(visits.q), 1.0 / cfg.noise)
-    problem = _Problem(model, visits, keep, weight)
+    noise = NoiseModel(cfg.noise, MIN_OFFSET_SD, np.ones(visits.n_series))
+    problem = _Problem(model, visits, keep, noise)
     z = problem.solve(np.zeros(model.n_params), "soft_l1")
-    sigma, tau = cfg.noise, np.ones(visits.n_visits)
     for _ in range(rounds):
         r = problem.data_residual(z * model.sd)
         keep = _inliers(r, visits, cfg)
-        sigma = max(float(np.sqrt(np.mean(r[keep] ** 2))) if keep.any() else cfg.noise, 1e-6)
-        tau = _visit_tau(r, keep, visits)
-        weight = 1.0 / (sigma * np.sqrt(tau[visits.visit]))
-        problem = _Problem(model, visits, keep, weight)
+        noise = noise_model(r, keep, visits, MIN_OFFSET_SD)
+        problem = _Problem(model, visits, keep, noise)
         z = problem.solve(z, "linear")
-    jz = problem.jacobian(z)
-    cov_z = np.linalg.inv(jz.T @ jz)
-    cov = cov_z * np.outer(model.sd, model.sd)
+    jz = problem.jacobian(z, exact=True)
+    cov = np.linalg.inv(jz.T @ jz) * np.outer(model.sd, model.sd)
     theta = z * model.sd
     log.info("holder placement against its CAD: (%.2f, %.2f) mm, %.3f deg (1 SD %.2f, %.2f mm, %.3f deg); "
-             "sigma %.3f mm, %d of %d samples kept", *(1e3 * theta[:2]), np.rad2deg(theta[2]),
-             *(1e3 * np.sqrt(np.diag(cov)[:2])), np.rad2deg(np.sqrt(cov[2, 2])), 1e3 * sigma,
-             int(keep.sum()), len(keep))
-    return HolderFit(model, theta, cov, sigma, tau, keep, visits)
+             "white noise %.3f mm, series offsets %.3f mm, %d of %d samples kept", *(1e3 * theta[:2]),
+             np.rad2deg(theta[2]), *(1e3 * np.sqrt(np.diag(cov)[:2])), np.rad2deg(np.sqrt(cov[2, 2])),
+             1e3 * noise.sigma, 1e3 * noise.offset_sd, int(keep.sum()), len(keep))
+    return HolderFit(model, theta, cov, noise, keep, visits)
 
 
 def surface_fits(fit: HolderFit, rule: Identification | None = None) -> dict[str, SurfaceFit]:
