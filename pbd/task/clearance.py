@@ -90,19 +90,59 @@ def clearance(task: TaskGeometry, q: np.ndarray) -> Clearance:
     return Clearance(tuple(pairs), np.stack(ov, -1), np.stack(di, -1), np.stack(de, -1))
 
 
+def inside_depth(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Depth [m] of each point strictly inside a polygon: its distance to the polygon's
+    boundary, 0 for a point outside (or on it). points: (M, 2); vertices: (n, 2), one
+    polygon for every point, or (M, n, 2), a polygon per point. Points outside their
+    polygon's bounding box are rejected before any edge is looked at. Each value is
+    computed as :func:`polygon_pair` computes it (the same operations, so the same bits)."""
+    points = np.asarray(points, dtype=float)
+    vertices = np.asarray(vertices, dtype=float)
+    out = np.zeros(len(points))
+    near = np.flatnonzero(np.all((points >= vertices.min(axis=-2)) & (points <= vertices.max(axis=-2)), axis=-1))
+    if not len(near):
+        return out
+    shared = vertices.ndim == 2
+    cand, poly = points[near], (vertices if shared else vertices[near])
+    inside = points_in_polygon(cand, poly) if shared else points_in_polygon(cand[:, None], poly)[:, 0]
+    if inside.any():
+        cand = cand[inside]
+        poly = poly if shared else poly[inside]
+        ends = np.roll(poly, -1, axis=-2)
+        if shared:
+            _, dist = segment_projection(cand, poly, ends)  # (K, n)
+        else:
+            _, dist = segment_projection(cand[:, None], poly, ends)  # (K, 1, n)
+        out[near[inside]] = dist.reshape(len(cand), -1).min(axis=-1)
+    return out
+
+
 def max_penetration(task: TaskGeometry, q: np.ndarray) -> np.ndarray:
     """Deepest penetration over all (part, support) pairs, (N,) [m]: what
-    ``clearance(task, q).max_depth`` gives, for many configurations faster (pairs whose
-    bounding boxes do not meet cannot overlap and are not tested)."""
+    ``clearance(task, q).max_depth`` gives, to the bit, for many configurations faster.
+
+    The vertex depth is the largest distance from a vertex of either polygon inside the
+    other to that other's boundary (edges crossing with no vertex inside have depth 0), so
+    only vertices are tested: a pair whose bounding boxes do not meet is skipped; of the
+    others, each part vertex inside the support's bounding box and each support vertex
+    inside the part's bounding box is tested (:func:`inside_depth`).
+    """
     q = np.atleast_2d(np.asarray(q, dtype=float))
     out = np.zeros(len(q))
     for part in PARTS:
-        verts = task.part_vertices(q, part)
+        verts = task.part_vertices(q, part)  # (N, nv, 2), task frame
         lo, hi = verts.min(axis=1), verts.max(axis=1)
         for s in task.supports:
             sv = s.polygon.vertices
-            near = np.all((lo <= sv.max(axis=0)) & (hi >= sv.min(axis=0)), axis=1)
-            if near.any():
-                o, _, p = polygon_pair(verts[near], sv)
-                out[near] = np.maximum(out[near], np.where(o, p, 0.0))
+            near = np.flatnonzero(np.all((lo <= sv.max(axis=0)) & (hi >= sv.min(axis=0)), axis=1))
+            if not len(near):
+                continue
+            into_support = inside_depth(verts[near].reshape(-1, 2), sv).reshape(len(near), -1).max(axis=1)
+            # support vertices in the part's bounding box, against the part where it is
+            box = np.all((sv[None] >= lo[near, None]) & (sv[None] <= hi[near, None]), axis=-1)  # (M, ns)
+            rows, cols = np.nonzero(box)
+            depth = np.maximum(out[near], into_support)
+            if len(rows):
+                np.maximum.at(depth, rows, inside_depth(sv[cols], verts[near[rows]]))
+            out[near] = depth
     return out

@@ -16,14 +16,18 @@ def segment_projection(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> tupl
     Returns (t, dist): t (..., P, S) the unclamped parameter along a->b (0 at a, 1 at b),
     dist (..., P, S) the Euclidean distance from each point to each segment [m].
     """
-    d = b - a
-    ll = np.einsum("...i,...i->...", d, d)
-    rel = points[..., :, None, :] - a[..., None, :, :]
-    t = np.einsum("...psi,...si->...ps", rel, np.broadcast_to(d, rel.shape[:-3] + d.shape[-2:])) / ll[..., None, :]
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    # by components, not einsum: the same sums in the same order, several times faster
+    d0, d1 = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]  # (..., S)
+    ll = d0 * d0 + d1 * d1
+    p0, p1 = points[..., :, None, 0], points[..., :, None, 1]  # (..., P, 1)
+    a0, a1 = a[..., None, :, 0], a[..., None, :, 1]  # (..., 1, S)
+    d0, d1 = d0[..., None, :], d1[..., None, :]
+    t = ((p0 - a0) * d0 + (p1 - a1) * d1) / ll[..., None, :]
     tc = np.clip(t, 0.0, 1.0)
-    closest = a[..., None, :, :] + tc[..., None] * d[..., None, :, :]
-    dist = np.linalg.norm(points[..., :, None, :] - closest, axis=-1)
-    return t, dist
+    e0, e1 = p0 - (a0 + tc * d0), p1 - (a1 + tc * d1)
+    return t, np.sqrt(e0 * e0 + e1 * e1)
 
 
 def points_in_polygon(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
