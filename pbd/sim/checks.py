@@ -22,7 +22,8 @@ TRUTH_TOLERANCE = 1e-6
 
 @dataclass(frozen=True)
 class DemoTruthCheck:
-    """max_penetration [m]; agreement: fraction of samples whose truth state equals the
+    """max_penetration [m]; ends_assembled: the last true state is the seated formation
+    (:func:`seated_formation`); agreement: fraction of samples whose truth state equals the
     formation recomputed from the geometry at TRUTH_TOLERANCE, and at the task's contact
     tolerance (``agreement_task_tol``); max_phi [m]: largest |phi| of a truth-labelled contact."""
 
@@ -56,6 +57,18 @@ def _runs(states: list[str]) -> list[str]:
     return out
 
 
+def seated_formation(task: TaskGeometry) -> str:
+    """The formation a demonstration ends in when seated: the assembled formation, or where the
+    spindle cannot stand upright seated, the tilted three-contact one of
+    :func:`pbd.sim.features.tilted_seat`."""
+    from pbd.sim.features import task_features
+
+    feat = task_features(task)
+    if not feat.lean:
+        return formation_label(assembled_formation(task))
+    return ContactCatalogue(task).formation(feat.q_assembled, TRUTH_TOLERANCE)
+
+
 def check_demo(task: TaskGeometry, demo: Demonstration, catalogue: ContactCatalogue | None = None) -> DemoTruthCheck:
     """Truth checks of one simulated demonstration (needs its true_q and true_state)."""
     if demo.true_q is None or demo.true_state is None:
@@ -73,7 +86,7 @@ def check_demo(task: TaskGeometry, demo: Demonstration, catalogue: ContactCatalo
         rows = np.flatnonzero(np.array(truth, dtype=object) == state)
         for contact in parse_formation(state, task):
             max_phi = max(max_phi, float(np.max(np.abs(contact.phi(task, q[rows])))))
-    assembled = formation_label(assembled_formation(task))
+    assembled = seated_formation(task)
     noise = float(np.mean(demo.true_noise)) if demo.true_noise is not None else 0.0
     return DemoTruthCheck(demo.name, len(q), float(demo.t[-1] - demo.t[0]), pen, truth[-1] == assembled,
                           agree, agree_loose, max_phi, noise, tuple(_runs(truth)))

@@ -71,12 +71,14 @@ class SimulatorConfig:
 
 class SimTrace(NamedTuple):
     """What a simulation knows beyond the recording: per sample the commanded configuration, the
-    touching contacts, their normal forces [N] and loads (with friction, :class:`ContactLoad`)."""
+    touching contacts, their normal forces [N] and loads (with friction, :class:`ContactLoad`);
+    the strategy's phases as (name, first sample, end sample)."""
 
     command: np.ndarray
     contacts: list
     forces: list
     loads: list[list[ContactLoad]]
+    phases: list[tuple[str, int, int]]
 
 
 def _tremor(n: int, rate_hz: float, amp, rng: np.random.Generator) -> np.ndarray:
@@ -118,6 +120,8 @@ def simulate_trace(task: TaskGeometry, index: int, seed: int, config: SimulatorC
     if cfg.round_off_probe:
         probe = np.random.default_rng([cfg.probe_seed, seed, index])
         cmd = cmd * (1 + cfg.round_off_probe * probe.standard_normal(cmd.shape))
+    if any(p.pin is not None for p in plan.phases):
+        cmd = plan.hold_pins(t, cmd)  # a pivoting hand's tremor turns the spindle about the pivot
     model = QuasiStaticContact(task, cfg.grip)
     n = len(t)
     q = np.empty((n, 4))
@@ -156,4 +160,4 @@ def simulate_trace(task: TaskGeometry, index: int, seed: int, config: SimulatorC
         meta={"task": task.name, "strategy": plan.name, "demo_index": index},
     )
     log.info("simulated %s (%s): %d samples, %.1f s", demo.name, plan.name, n, t[-1])
-    return demo, SimTrace(cmd, contacts, forces, loads)
+    return demo, SimTrace(cmd, contacts, forces, loads, plan.phase_rows(t))

@@ -18,8 +18,15 @@ from typing import Callable
 import numpy as np
 
 from pbd.sim.features import Features
+from pbd.task.geometry import rotation
+from pbd.task.planar import points_in_polygon, segment_projection
 
 PathFn = Callable[[float], np.ndarray]
+
+#: how far past the seated tilt [rad] towards upright a hand pushes a spindle seated tilted
+SEATED_PUSH = 0.005
+#: how far past the seated tilt [rad] such a hand first leans it, to bring the head into the cap
+SEATED_LEAN_IN = 0.03
 
 
 def min_jerk(s: np.ndarray | float) -> np.ndarray:
@@ -30,12 +37,17 @@ def min_jerk(s: np.ndarray | float) -> np.ndarray:
 
 @dataclass
 class Phase:
-    """duration [s]; path(s) -> commanded q for s in [0, 1] (already time-scaled)."""
+    """duration [s]; path(s) -> commanded q for s in [0, 1] (already time-scaled).
+
+    pin: (body-frame point [m], its commanded task position [m]) when the hand holds a point of
+    the body where it is (a base corner pivoted on a support without sliding): the hand's
+    tremor then turns the spindle about that point instead of moving it."""
 
     name: str
     duration: float
     path: PathFn
     noise: bool = False
+    pin: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -60,9 +72,10 @@ class Plan:
         self._end = b.copy()
         return self
 
-    def path(self, fn: PathFn, duration: float, name: str = "path", noise: bool = False) -> "Plan":
+    def path(self, fn: PathFn, duration: float, name: str = "path", noise: bool = False,
+             pin: tuple[np.ndarray, np.ndarray] | None = None) -> "Plan":
         """A phase along fn(u), u in [0, 1] min-jerk timed; fn(0) should be the current end."""
-        self.phases.append(Phase(name, duration, lambda s, fn=fn: fn(float(min_jerk(s))), noise))
+        self.phases.append(Phase(name, duration, lambda s, fn=fn: fn(float(min_jerk(s))), noise, pin))
         self._end = np.asarray(fn(1.0), dtype=float).copy()
         return self
 
@@ -89,6 +102,34 @@ class Plan:
     @property
     def duration(self) -> float:
         return float(sum(p.duration for p in self.phases))
+
+    def phase_rows(self, t: np.ndarray) -> list[tuple[str, int, int]]:
+        """(name, first sample, end sample) of each phase for sample times t [s] (as sample gives)."""
+        bounds = np.cumsum([0.0] + [p.duration for p in self.phases])
+        which = np.clip(np.searchsorted(bounds, t, side="right") - 1, 0, len(self.phases) - 1)
+        out = []
+        for i, p in enumerate(self.phases):
+            rows = np.flatnonzero(which == i)
+            if rows.size:
+                out.append((p.name, int(rows[0]), int(rows[-1]) + 1))
+        return out
+
+    def hold_pins(self, t: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+        """cmd (N, 4) with the pinned point of each pinned phase back at its commanded place: the
+        body turns about it (y, z follow theta), whatever was added to the command."""
+        out = cmd.copy()
+        bounds = np.cumsum([0.0] + [p.duration for p in self.phases])
+        which = np.clip(np.searchsorted(bounds, t, side="right") - 1, 0, len(self.phases) - 1)
+        for i, p in enumerate(self.phases):
+            if p.pin is None:
+                continue
+            rows = np.flatnonzero(which == i)
+            point, where = p.pin
+            th = out[rows, 2]
+            c, s_ = np.cos(th), np.sin(th)
+            out[rows, 0] = where[0] - (c * point[0] - s_ * point[1])
+            out[rows, 1] = where[1] - (s_ * point[0] + c * point[1])
+        return out
 
     def sample(self, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Commanded configurations at rate_hz [Hz]: (t (N,), q_cmd (N, 4), noise (N,) 0/1)."""
@@ -141,6 +182,8 @@ class _Ctx:
     def assembled(self) -> np.ndarray:
         q = self.f.q_assembled.copy()
         q[1] -= self.press
+        if self.f.lean:  # seated tilted: the hand pushes it towards upright, against the cap's corner
+            q[2] -= self.f.lean * SEATED_PUSH
         return q
 
     def wiggle(self) -> np.ndarray:
@@ -180,6 +223,13 @@ def _swing_in(plan: Plan, c: _Ctx, name: str = "swing") -> None:
 
 
 def _settle(plan: Plan, c: _Ctx) -> None:
+    if c.f.lean:
+        # seated tilted: lean the head well into the cap about the base corner on the floor (a
+        # head caught under the face beside the cap slides in), then push it back towards upright
+        corner = base_corner(c.f, -int(c.f.lean))
+        goal = c.assembled()
+        where = goal[:2] + rotation(goal[2]) @ corner
+        plan.move(_at(corner, where, float(c.f.q_assembled[2]) + c.f.lean * SEATED_LEAN_IN), c.dur(0.6), "lean in")
     plan.move(c.assembled(), c.dur(0.6), "settle")
     plan.hold(c.dur(0.5), "release")
 
@@ -296,6 +346,150 @@ def corner_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Pl
     return plan
 
 
+# --- teachers unlike the default set's (pbd.sim.variants) -------------------------------------
+
+
+def _at(point: np.ndarray, where: np.ndarray, theta: float, delta: float = 0.0) -> np.ndarray:
+    """The command putting body-frame point ``point`` [m] at task point ``where`` [m], tilted theta."""
+    y, z = np.asarray(where, dtype=float) - rotation(theta) @ point
+    return np.array([y, z, theta, delta])
+
+
+def base_corner(feat: Features, side: int) -> np.ndarray:
+    """Body-frame base vertex on the side a person comes from (the lower one while the head
+    leans towards that side)."""
+    bv = feat.task.body.polygon.vertices
+    e = feat.task.body.base_edge
+    base = bv[[e, (e + 1) % len(bv)]]
+    return base[int(np.argmax(side * base[:, 0]))].copy()
+
+
+@dataclass(frozen=True)
+class PivotGeometry:
+    """Where a teacher pivots the base: ``corner`` (body frame) held at ``point`` on the seat's
+    floor (task frame) while the spindle turns from ``theta_start`` to ``goal``'s tilt; ``goal``
+    the seated configuration it ends in (the corner still at ``point``)."""
+
+    corner: np.ndarray
+    point: np.ndarray
+    theta_start: float
+    goal: np.ndarray
+
+
+def pivot_geometry(feat: Features, side: int, max_tilt: float, clearance: float = 0.001) -> PivotGeometry:
+    """The pivot of a teacher coming from ``side``: the base corner on that side put on the seat
+    floor as far from the near wall as the seated range allows (less half a millimetre), so that
+    turning about it to the seated tilt needs no slide; it starts at the largest tilt (at most
+    ``max_tilt`` [rad] from the seated one) at which the body stays ``clearance`` [m] clear of
+    the rebate's near mouth corner all the way."""
+    corner = base_corner(feat, side)
+    lo, hi = feat.y_range
+    margin = min(0.0005, 0.25 * (hi - lo))
+    goal = feat.q_assembled.copy()
+    goal[0] = (hi - margin) if side < 0 else (lo + margin)
+    point = goal[:2] + rotation(goal[2]) @ corner
+    mouth = np.array([feat.seat.y_lo if side < 0 else feat.seat.y_hi, feat.seat.z_face])
+    body = feat.task.body.polygon.vertices
+    start = float(goal[2])
+    for k in range(1, 1000):
+        th = float(goal[2]) - side * 0.005 * k
+        if abs(th - goal[2]) > max_tilt:
+            break
+        verts = feat.task.to_task(_at(corner, point, th), "body", body)
+        _, dist = segment_projection(mouth[None, :], verts, np.roll(verts, -1, axis=0))
+        if points_in_polygon(mouth[None, :], verts)[0] or dist.min() < clearance:
+            break
+        start = th
+    return PivotGeometry(corner, point, start, goal)
+
+
+def _pivot_in(plan: Plan, c: _Ctx, side: int) -> None:
+    """From over the seat: the base corner lowered onto the seat floor at the pivot's tilt, then
+    the spindle turned about it to seated, the corner held where it is (no slide)."""
+    g = pivot_geometry(c.f, side, c.tilt)
+    depth = c.f.seat.z_face - c.f.seat.z_floor
+    above = g.point + np.array([0.0, depth + 0.003])
+    down = g.point - np.array([0.0, c.press])
+    plan.move(_at(g.corner, above, g.theta_start), c.dur(1.4), "corner over the pivot")
+    plan.hold(c.dur(0.7), "hesitate", noise=True, wiggle=c.wiggle(), rng=c.rng)
+    plan.path(lambda u: _at(g.corner, above + u * (down - above), g.theta_start), c.dur(1.0), "corner onto the floor")
+    th0, th1 = g.theta_start, float(g.goal[2])
+    plan.path(lambda u: _at(g.corner, down, th0 + u * (th1 - th0)), c.dur(3.2), "pivot on the corner",
+              pin=(g.corner, down))
+    plan.path(lambda u: _at(g.corner, down, th1), c.dur(0.5), "settle", pin=(g.corner, down))
+    plan.hold(c.dur(0.5), "release")
+
+
+def _pivot_approach_y(c: _Ctx, side: int) -> float:
+    """Body-origin y over the pivot at the entry tilt (the base corner above its place)."""
+    g = pivot_geometry(c.f, side, c.tilt)
+    return float(g.point[0] - (rotation(-side * c.tilt) @ g.corner)[0])
+
+
+def pivot_on_corner(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Enter tilted from one side; put the base corner on that side on the seat floor and turn
+    the spindle up about it without sliding (the head meets the cap's face, compresses, springs
+    in). Injected: a hesitation with micro-motions over the seat."""
+    c, theta, plan = _begin("pivot", feat, rng, side)
+    _approach(plan, c, theta, _pivot_approach_y(c, side))
+    _pivot_in(plan, c, side)
+    return plan
+
+
+#: the tilt [rad] a tipping teacher starts at (past horizontal), towards the side they come from
+TIPPED_START = (1.74, 1.77)
+
+
+def _tipped_begin(name: str, feat: Features, rng: np.random.Generator, side: int) -> tuple[_Ctx, float, Plan]:
+    """A person holding the spindle past horizontal (the head towards them, a little low), the
+    base just outside the holder on their side."""
+    c = _Ctx(feat, rng)
+    theta0 = -side * float(rng.uniform(*TIPPED_START))
+    y0 = feat.holder_y[0] - 0.02 if side < 0 else feat.holder_y[1] + 0.02
+    plan = Plan(f"{name}-{'left' if side < 0 else 'right'}", [y0, c.entry_z(theta0), theta0, 0.0])
+    return c, -side * c.tilt, plan
+
+
+def _tip_in(plan: Plan, c: _Ctx, theta: float, y_target: float) -> None:
+    """Carry the spindle into the gap base first, still past horizontal, until the body origin is
+    at y_target; then tip it up to the entry tilt, kept centred between the faces."""
+    theta0 = float(plan.end[2])
+    plan.move([y_target, c.entry_z(theta0), theta0, 0.0], c.dur(1.8), "carry in (tipped)")
+
+    def tip(u, a=theta0, b=theta):
+        th = a + u * (b - a)
+        return np.array([y_target, c.entry_z(th), th, 0.0])
+
+    plan.path(tip, c.dur(1.6), "tip in")
+
+
+def tipped_in(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Tip the spindle in from past horizontal (theta about 1.75 rad), then as base-first: the base
+    into the seat, a hesitation, the swing upright. Injected: the hesitation; a loop (the base
+    lifted off the floor and put back)."""
+    c, theta, plan = _tipped_begin("tipped", feat, rng, side)
+    y_in = c.f.q_assembled[0] - side * 0.004
+    _tip_in(plan, c, theta, y_in)
+    plan.move(c.base_on(c.f.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
+    lifted = plan.end + np.array([0.0, 0.006 + c.press, 0.0, 0.0])
+    down = plan.end
+    plan.move(lifted, c.dur(0.6), "lift off (loop)", noise=True)
+    plan.move(down, c.dur(0.6), "put back (loop)", noise=True)
+    plan.hold(c.dur(0.8), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
+    _swing_in(plan, c)
+    _settle(plan, c)
+    return plan
+
+
+def tipped_pivot(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
+    """Tip the spindle in from past horizontal (theta about 1.75 rad), then pivot the base on its
+    corner on the seat floor without sliding (:func:`pivot_on_corner`)."""
+    c, theta, plan = _tipped_begin("tipped-pivot", feat, rng, side)
+    _tip_in(plan, c, theta, _pivot_approach_y(c, side))
+    _pivot_in(plan, c, side)
+    return plan
+
+
 STRATEGIES: tuple[tuple[str, Callable[..., Plan], int], ...] = (
     ("base-first", base_first, -1),
     ("base-first-detour", base_first_floor_detour, +1),
@@ -309,6 +503,11 @@ STRATEGIES: tuple[tuple[str, Callable[..., Plan], int], ...] = (
 #: every strategy by name, with the side it comes from: those of STRATEGIES (the default set)
 #: and the other teachers' (each also from the other side, "-right" or "-left" added)
 STRATEGY_BY_NAME: dict[str, tuple[Callable[..., Plan], int]] = {name: (build, side) for name, build, side in STRATEGIES}
+for _name, _build in (("pivot", pivot_on_corner), ("tipped", tipped_in), ("tipped-pivot", tipped_pivot)):
+    STRATEGY_BY_NAME[_name] = (_build, -1)
+    STRATEGY_BY_NAME[f"{_name}-right"] = (_build, +1)
+for _name, _build, _side in STRATEGIES:
+    STRATEGY_BY_NAME[f"{_name}-{'right' if _side < 0 else 'left'}"] = (_build, -_side)
 
 
 def strategy_plan(index: int, feat: Features, rng: np.random.Generator, names: tuple[str, ...] = ()) -> Plan:

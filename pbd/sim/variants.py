@@ -91,6 +91,7 @@ class VariantSet:
     task_toml: str
     seed: int
     variant: Variant
+    traces: list = field(default_factory=list)  # pbd.sim.simulator.SimTrace of each demonstration
 
 
 # --- the sensor models and teachers the variants use ---------------------------------------
@@ -127,9 +128,33 @@ _VARIANTS = (
     Variant("rate100_drift", "reference holder recorded at 100 Hz: tracker noise 0.4 mm, slow drift 0.75 mm rms, "
                              "0.2 % gross outliers",
             _config(rate_hz=OUTSIDE_RATE_HZ, sensors=_sensors(**OUTSIDE_TRACKER))),
+    Variant("pivot", "reference holder; a teacher who puts the base corner on the seat floor and pivots the "
+                     "spindle up about it without sliding (from the left and from the right)",
+            _config(strategies=("pivot", "pivot-right")), n_demos=4),
+    Variant("tipped", "reference holder; a teacher who carries the spindle in past horizontal (theta starting at "
+                      "1.74-1.77 rad, towards the side they come from), tips it up, then base first",
+            _config(strategies=("tipped", "tipped-right")), n_demos=4),
+    Variant("offset_narrow", "holder with the top rebate 10 mm left of the bottom one and a spindle narrower than its "
+                             "rebates (config/tasks/spindle_offset_narrow.toml): every demonstration ends seated "
+                             "tilted on three contacts, body.v0/bottom.e4+head.v2/top.e2+top.v4/head.e1; the default "
+                             "six teachers", _config(), task_file="spindle_offset_narrow.toml"),
     Variant("cad_misplaced", "reference holder; the CAD as given is the real holder moved 2 mm right (+y), 1.5 mm "
                              "down and turned 0.8 degrees counter-clockwise about the centre of the seat rebate floor",
             _config(), cad=MISPLACED),
+)
+
+_OUTSIDE = _config(rate_hz=OUTSIDE_RATE_HZ, sensors=_sensors(**OUTSIDE_TRACKER, **BIAS), friction=MU,
+                   slip_speed=SLIP_SPEED, strategies=("tipped-pivot", "base-first", "tipped-pivot", "base-first-detour"))
+_OUTSIDE_TEXT = ("100 Hz, tracker noise 0.4 mm, drift 0.75 mm rms, 0.2 % outliers; friction (mu 0.3), impact spikes "
+                 "and sensor bias in the wrenches; four demonstrations by two teachers, one tipping the spindle in "
+                 "from past horizontal (1.74-1.77 rad) and pivoting the base on its corner without sliding, one "
+                 "base first (from the left, then from the right with a detour); the CAD misplaced as in "
+                 "cad_misplaced")
+_VARIANTS += (
+    Variant("outside", "reference holder, as close to the outside simulator as we can: " + _OUTSIDE_TEXT,
+            _OUTSIDE, n_demos=4, cad=MISPLACED),
+    Variant("outside_offset", "offset-narrow holder (as offset_narrow), as close to the outside simulator as we can: "
+            + _OUTSIDE_TEXT, _OUTSIDE, task_file="spindle_offset_narrow.toml", n_demos=4, cad=MISPLACED),
 )
 
 #: every variant by name
@@ -226,11 +251,23 @@ def cad_as_given(variant: Variant) -> tuple[TaskGeometry, TaskGeometry, str]:
 # --- sets ----------------------------------------------------------------------------------
 
 
+def _simulate_one(args):
+    path, index, seed, config = args
+    from pbd.sim.simulator import simulate_trace
+    from pbd.task.geometry import load_task
+
+    return simulate_trace(load_task(path), index, seed, config)
+
+
+def _ignore_interrupts() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent reports Ctrl-C and ends the pool
+
+
 def variant_set(name: str, seed: int, n_demos: int | None = None, jobs: int = 1) -> VariantSet:
     """The demonstrations of variant ``name`` for ``seed`` (``n_demos`` of them, the variant's
     own number by default), simulated on the real holder, in ``jobs`` processes."""
-    from pbd.cli import simulate_set
-
     if name not in VARIANTS:
         raise KeyError(f"no simulator variant {name!r} (known: {', '.join(VARIANTS)})")
     v = VARIANTS[name]
@@ -238,8 +275,15 @@ def variant_set(name: str, seed: int, n_demos: int | None = None, jobs: int = 1)
     if n < 1:
         raise ValueError(f"n_demos must be at least 1, got {n}")
     task, truth, text = cad_as_given(v)
-    path = None if v.task_file is None else str(task_path(v))
-    demos = simulate_set(path, n, seed, v.config, jobs, progress=lambda *a: None)
+    work = [(str(task_path(v)), i, seed, v.config) for i in range(n)]
+    if jobs <= 1 or n == 1:
+        done = [_simulate_one(w) for w in work]
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(jobs, n), initializer=_ignore_interrupts) as pool:
+            done = list(pool.map(_simulate_one, work))
+    demos = [d for d, _ in done]
     for d in demos:
         d.meta["variant"] = v.name
-    return VariantSet(v.name, v.description, demos, task, truth, text, seed, v)
+    return VariantSet(v.name, v.description, demos, task, truth, text, seed, v, [tr for _, tr in done])
