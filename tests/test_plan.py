@@ -245,8 +245,9 @@ def test_denoise_config_and_determinism(tmp_path, task):
     from dataclasses import replace
 
     c = denoise(task, model, demos, res.labels, replace(other, seed=5))
-    assert any(not np.array_equal(x.derived, y.derived) for x, y in zip(a.segments, c.segments)
-               if x.method == "roadmap")
+    # another seed draws other likely-free points (the shortest way through them may still agree)
+    drawn = [st for st, info in a.info["roadmaps"].items() if info is not None and info["n_free"] > 0]
+    assert drawn and any(a.info["roadmaps"][st] != c.info["roadmaps"][st] for st in drawn)
 
 
 # --- taking the tracker noise out, and keeping out of the supports --------------------------------
@@ -314,7 +315,8 @@ def default_planner(task):
 def test_push_out_of_a_touched_surface(task, default_planner):
     """Points pushed 1 mm into the rebate floor where the demonstrations touched it come back
     onto it; the same offset beyond the touched stretch of the floor, or at another
-    orientation (where the fit is not known), is left alone."""
+    orientation where the fit does not place the floor within 1 mm (three sigma, from the
+    model's covariance; without one, a radian from where it was touched), is left alone."""
     from pbd.learn.evaluation import truth_task
 
     pl = default_planner
@@ -335,8 +337,24 @@ def test_push_out_of_a_touched_surface(task, default_planner):
 
     assert clearance(truth, out[within]).max_depth.max() < 2e-4 < clearance(truth, inside[within]).max_depth.min()
     far = inside.copy()
-    far[:, 2] += 1.0  # the same gap at a turn of a radian: the fit is not known there
-    np.testing.assert_array_equal(pl.push_out("free", far), far)
+    far[:, 2] += 1.0  # the same gap at a turn of a radian
+    # the model's covariance says where the floor is known: a point moves only where three
+    # sigma of its position are within 1 mm, and then onto it
+    sd = pl.model.surfaces[floor.contacts[0].label].position_sd(far, task)
+    moved = np.any(pl.push_out("free", far) != far, axis=1)
+    assert not moved[3 * sd > 1e-3].any()
+    assert (floor.phi(pl.push_out("free", far)[moved])[:, 0] > -2e-4).all()
+    # without one (an old model file): only near where it was touched, not a radian away
+    import copy
+
+    from pbd.plan.planner import Planner
+
+    old = copy.deepcopy(pl.model)
+    for s in old.surfaces.values():
+        s.cov = None
+    demos = list(pl.demos.values())
+    old_pl = Planner(task, old, demos, {d.name: _labels_of(pl, d.name) for d in demos})
+    np.testing.assert_array_equal(old_pl.push_out("free", far), far)
 
 
 def test_inconsistent_state_is_not_planned_on_its_surfaces(task, default_planner):
@@ -618,3 +636,54 @@ def test_demonstrations_that_all_end_before_the_assembled_formation_plan_to_wher
     assert task.distance(end, plan.command[-1]).min() < 0.01  # where one of them ended, within 1 cm
     mixed = denoise(task, default_planner.model, demos, labels)
     assert mixed.sequence[-1] in set(finals.values()) and "cheapest" in mixed.goal_source
+
+
+def _neighbour_contacts(segments, task) -> dict:
+    """Each segment's neighbouring states' contacts, by (demo, index)."""
+    out, by_demo = {}, {}
+    for s in segments:
+        by_demo.setdefault(s.demo, {})[s.index] = s.state
+    for s in segments:
+        around = [by_demo[s.demo].get(s.index + k) for k in (-1, 1)]
+        out[(s.demo, s.index)] = frozenset().union(*(parse_formation(a, task) for a in around if a and a != "free"))
+    return out
+
+
+def test_a_boundary_surface_known_only_to_millimetres_is_kept_clear_of_or_the_demonstration_followed(
+        task, default_planner):
+    """The floor under body vertex 1 known only to 2 mm (one sigma of its offset): no roadmap
+    path comes within three sigma (6 mm, less 0.1 mm) of it where it was touched, unless a
+    neighbouring state makes that contact; a segment that cannot keep clear follows its
+    demonstration and says so. With the fitted covariance alone some roadmap path does come
+    that close (the rule is what keeps them clear)."""
+    import copy
+
+    from pbd.plan.planner import Planner
+    from pbd.plan.verify import densify
+
+    label = "body.v1/bottom.e4"
+    vague = copy.deepcopy(default_planner.model)
+    vague.surfaces[label].cov = np.diag([0.0, 0.0, 0.0, 2e-3 ** 2])
+    demos = list(default_planner.demos.values())
+    labels = {d.name: _labels_of(default_planner, d.name) for d in demos}
+    floor = next(t for t in default_planner.touched_surfaces if t[0].contacts[0].label == label)
+    one, (lo, hi) = floor[0], floor[1]
+
+    def too_close(segments) -> list:
+        exempt = _neighbour_contacts(segments, task)
+        out = []
+        for s in segments:
+            own = parse_formation(s.state, task) if s.state != "free" else frozenset()
+            if s.method != "roadmap" or one.contacts[0] in exempt[(s.demo, s.index)] | own:
+                continue
+            x = densify(s.derived, task)
+            phi, u = one.phi(x)[:, 0], one.along(x)[:, 0]
+            near = (u >= lo) & (u <= hi) & (phi > -3e-3)
+            if near.any() and phi[near].min() < 6e-3 - 1e-4:
+                out.append((s.demo, s.index, s.state, float(phi[near].min()), s.reason))
+        return out
+
+    planned = Planner(task, vague, demos, labels).denoise_all()
+    assert too_close(planned) == []
+    assert too_close(default_planner.denoise_all()) != []
+    assert any(s.method == "demonstrated" and label in s.reason and "3 sigma" in s.reason for s in planned)

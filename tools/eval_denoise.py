@@ -3,6 +3,8 @@
     python tools/eval_denoise.py                            # the embedded default
     python tools/eval_denoise.py --seed 1                   # a set simulated with another seed
     python tools/eval_denoise.py --task FILE --demos DIR    # any task and demonstration set
+    python tools/eval_denoise.py --variant NAME --seed 1    # a simulator variant (pbd.sim.variants),
+                                                            # judged against its real holder
 
 Every path is judged along its whole length, at points at most 0.5 mm apart in the C-space
 metric (pbd.plan.verify.check_path; the robot follows the edges, not only the vertices).
@@ -40,16 +42,21 @@ from pbd.task.geometry import load_default_task, load_task
 
 
 def demonstrations(a: argparse.Namespace):
-    """(task, demonstrations, what they are) from the command line."""
+    """(task, demonstrations, what they are, the true geometry or None) from the command line."""
+    if a.variant is not None:
+        from pbd.sim.variants import variant_set
+
+        vs = variant_set(a.variant, a.seed, jobs=2)
+        return vs.task, vs.demos, f"{a.variant} seed {a.seed}", vs.truth
     if a.demos is not None:
         from pbd.io.demo import find_demos, read_demo
 
         task = load_task(a.task) if a.task else load_default_task()
-        return task, [read_demo(f, task) for f in find_demos([a.demos])], f"{a.demos}"
+        return task, [read_demo(f, task) for f in find_demos([a.demos])], f"{a.demos}", None
     if a.task is not None:
         raise SystemExit("--task needs --demos (the demonstrations recorded for that task)")
     task = load_default_task()
-    return task, demo_set(task, a.seed), f"seed {a.seed}"
+    return task, demo_set(task, a.seed), f"seed {a.seed}", None
 
 
 def span_lengths(task, demos, labels, goal: str) -> tuple[list[float], list[float], list[float]]:
@@ -75,16 +82,17 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="simulate the reference set with this seed (0: embedded)")
     p.add_argument("--task", help="task TOML the demonstrations were recorded for (with --demos)")
     p.add_argument("--demos", help="directory of demonstrations (pbd-demo/1) to evaluate on")
+    p.add_argument("--variant", help="a simulator variant of pbd.sim.variants (tools/make_variant.py --list)")
     a = p.parse_args()
     logging.disable(logging.WARNING)
-    task, demos, name = demonstrations(a)
+    task, demos, name, truth = demonstrations(a)
     res = learn(task, demos, "refined")
     with tempfile.TemporaryDirectory() as tmp:  # through the file, as pbd denoise reads it
         model = read_model(write_model(res, Path(tmp) / "model.json"), task)
     t0 = time.perf_counter()
     plan = denoise(task, model, demos, res.labels)
     elapsed = time.perf_counter() - t0
-    geo, judge = judge_geometry(task, demos)
+    geo, judge = (truth, "true") if truth is not None else judge_geometry(task, demos)
     by_name = {d.name: d for d in demos}
     visits: dict[str, set] = {}
     for s in plan.segments:

@@ -24,7 +24,7 @@ import json
 import logging
 import zlib
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
 
 import networkx as nx
@@ -70,7 +70,12 @@ class PlannerSettings:
     label_contradiction [m]: a segment whose points (smoothed) lie further than this, median,
     from the usable fitted surface of one of its labelled contacts contradicts its label (the
     contact was not there: a missed state, a wrong edge): it is refused, neither planned nor
-    passed through at the task level."""
+    passed through at the task level; clearance_sigmas: where the model gives a surface's
+    parameter covariance, how many standard deviations of its position (ModelSurface.position_sd)
+    count as where it may be: a path keeps that far from a boundary surface wherever it exceeds
+    ``usable_position`` (or follows the demonstration there), and a touched surface pushes a
+    path out only where it is within ``usable_position`` (in place of ``known_reach``, which
+    serves models without a covariance)."""
 
     usable_position: float = 1e-3
     min_points: int = 20
@@ -78,6 +83,7 @@ class PlannerSettings:
     known_reach: float = 1e-2
     push_out_depth: float = 3e-3
     label_contradiction: float = 3e-3
+    clearance_sigmas: float = 3.0
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -125,6 +131,13 @@ class Plan:
     refused: list[RefusedSegment] = field(default_factory=list)
     goal: str = ""  # the formation the command ends in
     goal_source: str = ""  # why that one (one sentence)
+
+
+def _clearance(ms, task: TaskGeometry, sigmas: float, tolerance: float, q: np.ndarray) -> np.ndarray:
+    """Distance [m] to keep from a model surface at q (N, 4): ``sigmas`` standard deviations
+    of its position there where that exceeds ``tolerance`` [m], else 0."""
+    need = sigmas * ms.position_sd(q, task)
+    return np.where(need > tolerance, need, 0.0)
 
 
 def _joined(*parts: str) -> str:
@@ -270,7 +283,7 @@ class Planner:
                 # one random stream per state: the same plan whatever order states are visited in
                 rng = np.random.default_rng([self.cfg.seed, zlib.crc32(state.encode())])
                 rm = build_roadmap(self.task, _surface(self.task, self.model, state), interior, boundaries,
-                                   self.rmse, self.cfg.roadmap, rng, smoothed=True)
+                                   self.rmse, self.cfg.roadmap, rng, smoothed=True, clearance=self.clearances)
                 if not boundaries:
                     why = "no boundary C-surface demonstrated: no likely-free region"
                 elif rm.info["n_free"] == 0:
@@ -304,10 +317,72 @@ class Planner:
                         cKDTree(pts * self.task.metric_weights)))
         return out
 
+    @cached_property
+    def clearances(self) -> dict[str, object]:
+        """For every surface whose parameter covariance the model gives, the distance [m] a
+        path is to keep from it at configurations q (N, 4): ``clearance_sigmas`` standard
+        deviations of its position there where that exceeds ``usable_position``, else 0."""
+        out = {}
+        for label, ms in self.model.surfaces.items():
+            if ms.cov is not None:
+                out[label] = partial(_clearance, ms, self.task, self.cfg.clearance_sigmas, self.cfg.usable_position)
+        return out
+
+    def known_at(self, label: str, q: np.ndarray, tree: cKDTree) -> np.ndarray:
+        """Whether a touched surface's equation is known well enough at q (N, 4) to say a path
+        is inside it: its position within ``usable_position`` (``clearance_sigmas`` standard
+        deviations) where the model gives its covariance, else within ``known_reach`` (C-space
+        metric) of where it was touched."""
+        ms = self.model.surfaces[label]
+        if ms.cov is not None:
+            return self.cfg.clearance_sigmas * ms.position_sd(q, self.task) <= self.cfg.usable_position
+        near = tree.query(q * self.task.metric_weights, distance_upper_bound=self.cfg.known_reach)[0]
+        return np.isfinite(near)
+
+    @cached_property
+    def uncertain_surfaces(self) -> list[tuple[CSurface, tuple[float, float]]]:
+        """Every surface with a covariance that the planned segments touched, alone, with the
+        touched stretch of its edge (as :attr:`touched_surfaces`), usable or not: the ones a
+        path must keep its distance from where their position is not known."""
+        out = []
+        for label in self.clearances:
+            c = parse_contact(label, self.task)
+            pts = [self.points(sg) for sg in self.planned
+                   if sg.state != FREE and c in parse_formation(sg.state, self.task)]
+            if not pts:
+                continue
+            one = CSurface(self.task, (c,), (self.model.surfaces[label].params,))
+            lo, hi = np.percentile(one.along(np.vstack(pts))[:, 0], [1.0, 99.0])
+            out.append((one, (float(lo), float(hi))))
+        return out
+
+    def approach(self, state: str, x: np.ndarray, exempt: frozenset = frozenset()) -> tuple[float, str, float]:
+        """How much closer [m] the path x (N, 4), checked every ``SPACING``, comes to an
+        uncertain surface than the clearance it needs there (:attr:`clearances`; within the
+        touched stretch of its edge, on its free side or less than ``push_out_depth`` inside),
+        which surface and the clearance [m] needed: (0, '', 0) if none. The state's own
+        contacts and ``exempt`` ones (those the neighbouring states make: the path is meant
+        to reach them) are not counted."""
+        own = set(parse_formation(state, self.task)) if state != FREE else set()
+        pts = densify_at(x, self.task, SPACING)[0]
+        worst = (0.0, "", 0.0)
+        for one, (lo, hi) in self.uncertain_surfaces:
+            c = one.contacts[0]
+            if c in own or c in exempt:
+                continue
+            phi = one.phi(pts)[:, 0]
+            u = one.along(pts)[:, 0]
+            need = self.clearances[c.label](pts)
+            short = np.where((need > 0) & (phi > -self.cfg.push_out_depth) & (u >= lo) & (u <= hi), need - phi, 0.0)
+            k = int(np.argmax(short))
+            if short[k] > worst[0]:
+                worst = (float(short[k]), c.label, float(need[k]))
+        return worst
+
     def push_out(self, state: str, x: np.ndarray) -> np.ndarray:
         """x (N, 4) with every point that is shallowly inside a touched surface (by more than
         a tenth of a millimetre, less than ``push_out_depth``, within the touched stretch
-        of its edge and within ``known_reach`` of where it was touched, since a fitted
+        of its edge and where its equation is known there, :meth:`known_at`, since a fitted
         equation is only known near its data) projected back onto it, and onto the state's
         own surfaces if they are trusted: the teacher's noise or a path's shortcut must not
         take the robot through a support the demonstrations showed."""
@@ -323,9 +398,7 @@ class Planner:
                 u = one.along(x)[:, 0]
                 inside = (phi < -1e-4) & (phi > -self.cfg.push_out_depth) & (u >= lo) & (u <= hi)
                 if inside.any():
-                    near = tree.query(x[inside] * self.task.metric_weights,
-                                      distance_upper_bound=self.cfg.known_reach)[0]
-                    inside[np.flatnonzero(inside)[~np.isfinite(near)]] = False
+                    inside[np.flatnonzero(inside)[~self.known_at(one.contacts[0].label, x[inside], tree)]] = False
                 if not inside.any():
                     continue
                 target = one if surf is None else CSurface(self.task, surf.contacts + one.contacts,
@@ -395,29 +468,49 @@ class Planner:
             y[np.flatnonzero(inner)[ok]] = on[ok]
         return self.push_out(state, y)
 
-    def finish(self, state: str, path: np.ndarray, method: str, reason: str,
-               demonstrated: np.ndarray) -> tuple[np.ndarray, str, str, PathCheck]:
+    def judge(self, state: str, x: np.ndarray, check: PathCheck, exempt: frozenset) -> tuple[float, float, str]:
+        """What is wrong with a refined path: its penetration of :attr:`geometry` beyond
+        ``PENETRATION`` [m], how much closer [m] than the clearance it needs it comes to an
+        uncertain surface (:meth:`approach`; below a tenth of a millimetre counts as none),
+        and both in words ('' if nothing)."""
+        said = []
+        deep = max(check.depth - PENETRATION, 0.0)
+        if deep > 0:
+            said.append(f"goes {1e3 * check.depth:.2f} mm into the supports along its length "
+                        f"(edge {check.depth_at:.2f}; model geometry)")
+        short, label, need = self.approach(state, x, exempt)
+        short = short if short > 1e-4 else 0.0
+        if short > 0:
+            said.append(f"comes within {1e3 * (need - short):.2f} mm of {label}, whose position is known only to "
+                        f"{1e3 * need:.1f} mm ({self.cfg.clearance_sigmas:g} sigma) there")
+        return deep, short, " and ".join(said)
+
+    def finish(self, state: str, path: np.ndarray, method: str, reason: str, demonstrated: np.ndarray,
+               neighbours: tuple[str | None, ...] = ()) -> tuple[np.ndarray, str, str, PathCheck]:
         """A planned path (from :meth:`plan_on`, its ends the via points) refined onto its
-        surface and verified (:meth:`refine`); a roadmap path that still goes deeper than
+        surface and verified (:meth:`refine`). A roadmap path that still goes deeper than
         ``PENETRATION`` into :attr:`geometry` gives way to the demonstrated path between the
-        same ends (refined the same way) where that is shallower, and ``reason`` says so.
-        Returns (path, method, reason, check)."""
+        same ends (refined the same way) where that goes less deep; one that comes nearer an
+        uncertain surface than it may (:meth:`judge`; the contacts of the ``neighbours``
+        states, which the path is to make at its ends, excepted) gives way to it unless that
+        goes deeper: what the teacher showed there is evidence, a roadmap's shortcut near a
+        surface the data do not place is not. ``reason`` says which and why. Returns (path,
+        method, reason, check)."""
+        exempt = frozenset().union(*(parse_formation(n, self.task) for n in neighbours if n and n != FREE))
         x, check = self.refine(state, path)
-        if check.depth <= PENETRATION or method != "roadmap":
-            if check.depth > PENETRATION:
-                reason = _joined(reason, f"goes {1e3 * check.depth:.2f} mm into the supports along its length "
-                                         f"(edge {check.depth_at:.2f}; model geometry)")
-            return x, method, reason, check
+        deep, short, said = self.judge(state, x, check, exempt)
+        if not said or method != "roadmap":
+            return x, method, _joined(reason, said), check
         demo = self.fallback(state, demonstrated)
         demo = np.vstack([path[0], demo[1:-1], path[-1]]) if len(demo) > 2 else np.vstack([path[0], path[-1]])
         y, alt = self.refine(state, demo)
-        said = (f"the roadmap's path goes {1e3 * check.depth:.2f} mm into the supports along its length "
-                f"(edge {check.depth_at:.2f}; model geometry)")
-        if alt.depth < check.depth:
-            tail = "" if alt.depth <= PENETRATION else f" (itself {1e3 * alt.depth:.2f} mm in)"
-            return y, "demonstrated", _joined(reason, f"{said}: follows the demonstrated path{tail}"), alt
-        return x, method, _joined(reason, f"{said}; the demonstrated path goes deeper ({1e3 * alt.depth:.2f} mm)"), \
-            check
+        alt_deep, _, alt_said = self.judge(state, y, alt, exempt)
+        if alt_deep < deep or (short > 0 and alt_deep <= deep):
+            tail = f" (which itself {alt_said}, as demonstrated)" if alt_said else ""
+            return y, "demonstrated", _joined(reason, f"the roadmap's path {said}: follows the demonstrated "
+                                                      f"path{tail}"), alt
+        return x, method, _joined(reason, f"the roadmap's path {said}; the demonstrated path goes deeper "
+                                          f"({alt_said})"), check
 
     def fallback(self, state: str, smooth: np.ndarray) -> np.ndarray:
         """The demonstrated path, its tracker noise smoothed out (:meth:`smoothed`: projecting
@@ -481,7 +574,8 @@ class Planner:
                 path, method, reason = self.plan_on(seg.state, start, goal, self.smoothed(seg))
                 if method != "roadmap":
                     path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
-                path, method, reason, check = self.finish(seg.state, path, method, reason, self.smoothed(seg))
+                path, method, reason, check = self.finish(seg.state, path, method, reason, self.smoothed(seg),
+                                                          (prev, nxt))
                 out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop,
                                        self.smoothed(seg), check))
         return out
@@ -532,7 +626,8 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], pl.smoothed(used[k]))
         if method != "roadmap":
             path = np.vstack([ends[k], path[1:-1], ends[k + 1]])
-        path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used[k]))
+        around = (seq[k - 1] if k > 0 else None, seq[k + 1] if k + 1 < len(seq) else None)
+        path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used[k]), around)
         if method != "roadmap":
             log.info("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
         parts.append(path)

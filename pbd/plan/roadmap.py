@@ -21,12 +21,20 @@ C-space for ``free``):
    region (L), the interior chains (D), and interior-to-likely-free links within mcd_l;
    the derived path is the least-cost path in K (C-space metric).
 
+Where the model knows a boundary surface's position only to a few millimetres (its parameter
+covariance, :meth:`pbd.learn.model.ModelSurface.position_sd`), ``clearance`` gives the
+distance [m] to keep from it at each configuration (the planner's: three sigma where that
+exceeds its tolerance, else none): likely-free points and straight links must clear it by
+that much on whichever side they are, so the shortest path does not hug a surface the data
+do not place.
+
 Neighbour searches use k-d trees and the line checks are vectorised; the shortest path is
 scipy's Dijkstra on a sparse graph.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -104,11 +112,14 @@ class Roadmap:
     info: dict = field(default_factory=dict)
     extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
     bands: dict = field(default_factory=dict)  # uninformative boundary inequality -> (lo, hi) of phi [m]
+    clearance: dict = field(default_factory=dict)  # boundary inequality index -> q (N, 4) -> distance to keep [m]
 
     def valid(self, q: np.ndarray) -> np.ndarray:
-        """Inside a valid bounded subregion by at least eps, and each contact within the
-        stretch of its edge that was touched (vectorised over q (N, 4))."""
-        return _valid(self.task, self.extra, self.patterns, q, self.bands) & self.within_extent(q)
+        """Inside a valid bounded subregion by at least eps, clear of every uncertain boundary
+        by the distance asked (``clearance``), and each contact within the stretch of its edge
+        that was touched (vectorised over q (N, 4))."""
+        return _valid(self.task, self.extra, self.patterns, q, self.bands) & self.within_extent(q) \
+            & _clear(self.task, self.extra, self.clearance, q)
 
     def within_extent(self, q: np.ndarray) -> np.ndarray:
         if self.extent is None or not len(self.surface.contacts):
@@ -199,6 +210,19 @@ def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
     return ok & strict & member
 
 
+def _clear(task: TaskGeometry, extra: list, clearance: dict[int, Callable[[np.ndarray], np.ndarray]],
+           q: np.ndarray) -> np.ndarray:
+    """Whether each q (N, 4) is at least the asked distance [m] from every boundary inequality
+    that has one (``clearance``: index into ``extra`` -> q -> (N,) distance), on either side."""
+    q = np.atleast_2d(q)
+    ok = np.ones(len(q), dtype=bool)
+    if clearance:
+        phi = _phis(task, extra, q)
+        for j, need in clearance.items():
+            ok &= np.abs(phi[:, j]) >= need(q)
+    return ok
+
+
 def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Whether the straight lines a -> b (each (M, 4)) stay in the bounded region (checked
     at a few points along each, projected onto S)."""
@@ -236,12 +260,15 @@ def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator
 
 def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarray], boundaries: list[Boundary],
                   rmse: dict[str, float], settings: RoadmapSettings | None = None,
-                  rng: np.random.Generator | None = None, smoothed: bool = False) -> Roadmap:
+                  rng: np.random.Generator | None = None, smoothed: bool = False,
+                  clearance: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> Roadmap:
     """Build the roadmap of one C-surface from its interior chains and boundary segments.
 
     interior: the demonstrated points of each visit of the formation (measured, or with the
     tracker noise already taken out if ``smoothed``); rmse: the RMSE [m] of each primitive
-    surface (label -> m), for eps.
+    surface (label -> m), for eps; clearance: per boundary primitive (label), the distance [m]
+    likely-free points and links must keep from it at configurations q (N, 4) (where its
+    position is not known well enough; none given: eps alone).
     """
     cfg = settings or RoadmapSettings()
     rng = rng or np.random.default_rng(0)
@@ -254,6 +281,7 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             if c.label not in own and c.label not in seen:
                 seen.add(c.label)
                 extra.append((c, p, cfg.eps_factor * rmse.get(c.label, 5e-4)))
+    keep_off = {j: (clearance or {})[c.label] for j, (c, _, _) in enumerate(extra) if c.label in (clearance or {})}
     head_contact = any(c.part == "head" for c in surface.contacts)
     # interior chains on S, the tracker's noise smoothed out first
     chains = []
@@ -296,7 +324,8 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=not head_contact)
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
-            keep = ok & _valid(task, extra, patterns, q, bands) & task.within_limits(q)
+            keep = ok & _valid(task, extra, patterns, q, bands) & task.within_limits(q) \
+                & _clear(task, extra, keep_off, q)
             if extent is not None:
                 ue = surface.along(q)
                 keep &= np.all((ue >= extent[:, 0]) & (ue <= extent[:, 1]), axis=1)
@@ -315,7 +344,8 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
                  {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
                   "n_chains": len(chains),
                   "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0,
-                  "banded": [extra[j][0].label for j in bands]}, extent, bands)
+                  "banded": [extra[j][0].label for j in bands],
+                  "kept_clear": [extra[j][0].label for j in keep_off]}, extent, bands, keep_off)
     # edges: D (chains and joins), L (free-free), K links (interior-free)
     rows, cols = [], []
     off = 0
