@@ -32,41 +32,41 @@ REDUNDANT_RCOND = 1e-4
 
 
 def _eigen_multipliers(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Minimum-norm lam (N, m) by the eigen-decomposition of a (N, m, m): any m."""
-    w, v = np.linalg.eigh(a)
+    """Minimum-norm lam (m, N) by the eigen-decomposition of a (m, m, N): any m."""
+    w, v = np.linalg.eigh(a.transpose(2, 0, 1))
     keep = w > REDUNDANT_RCOND * np.max(np.abs(w), axis=1, keepdims=True)
     winv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
-    coef = np.einsum("nji,nj->ni", v, rhs) * winv  # rhs in the eigenbasis, scaled
-    return np.einsum("nij,nj->ni", v, coef)
+    coef = np.einsum("nji,jn->ni", v, rhs) * winv  # rhs in the eigenbasis, scaled
+    return np.einsum("nij,nj->in", v, coef)
 
 
 def _two_by_two_multipliers(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Minimum-norm lam (N, 2) for 2 x 2 a: where both eigenvalues are kept (the small one,
-    det / the large one, above ``REDUNDANT_RCOND`` times the large one) the inverse in closed
-    form, elsewhere the eigen-decomposition."""
-    p, r, s = a[:, 0, 0], a[:, 0, 1], a[:, 1, 1]
-    half = 0.5 * (p + s)
-    big = half + np.hypot(0.5 * (p - s), r)
+    """Minimum-norm lam (2, N) for 2 x 2 a (2, 2, N): where both eigenvalues are kept (the
+    small one, det / the large one, above ``REDUNDANT_RCOND`` times the large one) the
+    inverse in closed form, elsewhere the eigen-decomposition."""
+    p, r, s = a[0, 0], a[0, 1], a[1, 1]
+    big = 0.5 * (p + s) + np.hypot(0.5 * (p - s), r)
     det = p * s - r * r
     full = (big > 0) & (det > REDUNDANT_RCOND * big * big)  # small / big > rcond, both positive
     safe = np.where(full, det, 1.0)
-    lam = np.column_stack([s * rhs[:, 0] - r * rhs[:, 1], p * rhs[:, 1] - r * rhs[:, 0]]) / safe[:, None]
+    lam = np.stack([s * rhs[0] - r * rhs[1], p * rhs[1] - r * rhs[0]]) / safe
     if not full.all():
         rest = ~full
-        lam[rest] = _eigen_multipliers(a[rest], rhs[rest])
+        lam[:, rest] = _eigen_multipliers(a[:, :, rest], rhs[:, rest])
     return lam
 
 
 def min_norm_multipliers(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Minimum-norm solutions lam (N, m) of a lam = rhs for symmetric positive semi-definite
-    a (N, m, m): the pseudo-inverse keeping the eigen-directions whose eigenvalue exceeds
-    ``REDUNDANT_RCOND`` times the largest (units those of rhs over a's). Closed form for
-    m = 1 and, where well conditioned, m = 2; a batched eigen-decomposition otherwise."""
-    m = a.shape[-1]
+    """Minimum-norm solutions lam (m, N) of a lam = rhs for symmetric positive semi-definite
+    a (m, m, N), component-major: the pseudo-inverse keeping the eigen-directions whose
+    eigenvalue exceeds ``REDUNDANT_RCOND`` times the largest (units those of rhs over a's).
+    Closed form for m = 1 and, where well conditioned, m = 2; a batched eigen-decomposition
+    otherwise."""
+    m = a.shape[0]
     if m == 1:
-        w = a[:, 0, 0]
+        w = a[0, 0]
         keep = w > REDUNDANT_RCOND * np.abs(w)
-        return np.where(keep, rhs[:, 0] / np.where(keep, w, 1.0), 0.0)[:, None]
+        return np.where(keep, rhs[0] / np.where(keep, w, 1.0), 0.0)[None]
     if m == 2:
         return _two_by_two_multipliers(a, rhs)
     return _eigen_multipliers(a, rhs)
@@ -120,20 +120,21 @@ class CSurface:
         point counts as converged when every |phi| is within ``feasible`` [m].
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
-        x = q.copy()
         if not self.contacts or not len(q):
-            return x, np.ones(len(q), dtype=bool)
+            return q.copy(), np.ones(len(q), dtype=bool)
         stack = self.stack
-        winv2 = 1.0 / self.task.metric_weights ** 2
+        winv2 = (1.0 / self.task.metric_weights ** 2)[:, None, None]
+        qt = np.ascontiguousarray(q.T)  # (4, N): every operation below over contiguous rows
+        x = qt
         active = None  # indices of the points still moving (None: all); converged ones are left alone
-        xa, qa = x, q
+        xa, qa = qt, qt
         for _ in range(iterations):
-            phi, jac = stack.phi_and_gradient(xa)
+            phi, jac = stack.components(xa)  # (m, N), (4, m, N)
             jw = jac * winv2
-            a = np.matmul(jw, jac.transpose(0, 2, 1))
-            rhs = np.matmul(jac, (xa - qa)[:, :, None])[:, :, 0] - phi
-            x_new = qa + np.matmul(min_norm_multipliers(a, rhs)[:, None, :], jw)[:, 0]
-            moving = np.max(np.abs(x_new - xa), axis=1) >= tol  # stationary: the offset is normal to the surface
+            a = (jw[:, :, None] * jac[:, None]).sum(axis=0)  # J W^-2 J^T, (m, m, N)
+            rhs = (jac * (xa - qa)[:, None]).sum(axis=0) - phi
+            x_new = qa + (jw * min_norm_multipliers(a, rhs)[None]).sum(axis=1)
+            moving = np.abs(x_new - xa).max(axis=0) >= tol  # stationary: the offset is normal to the surface
             if active is None:
                 x = x_new
                 active = np.flatnonzero(moving)
@@ -141,10 +142,11 @@ class CSurface:
                     active, xa = None, x
                     continue
             else:
-                x[active] = x_new
+                x[:, active] = x_new
                 active = active[moving]
             if not len(active):
                 break
-            xa, qa = x[active], q[active]
+            xa, qa = x[:, active], qt[:, active]
+        x = x.T.copy()
         x[:, 3] = np.clip(x[:, 3], 0.0, self.task.head.delta_max)
         return x, np.max(np.abs(stack.phi(x)), axis=1) < feasible

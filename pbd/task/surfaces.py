@@ -114,6 +114,27 @@ class SurfaceStack:
         grad[..., 3] = d_u[:, U_DELTA - 1]
         return t[0] + cs * t[1] + sn * t[2], grad
 
+    def components(self, qt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """phi and its gradient component-major, for configurations given as rows qt (4, N)
+        = (y, z, theta, delta): phi (m, N) [m] and the gradient (4, m, N), its first axis
+        d/d(y, z, theta, delta). Every operation then runs over N contiguous numbers (the
+        projection's inner loop)."""
+        n = qt.shape[1]
+        ut = np.empty((4, n))
+        ut[0] = 1.0
+        ut[U_DELTA] = qt[3]
+        ut[U_Y:] = qt[:2]
+        cs, sn = np.cos(qt[2]), np.sin(qt[2])
+        b = self.phi_blocks
+        t = np.matmul(b.transpose(0, 2, 1), ut)  # (3, m, N)
+        grad = np.empty((4,) + t.shape[1:])
+        d_u = b[0, 1:, :, None] + cs * b[1, 1:, :, None] + sn * b[2, 1:, :, None]  # (3, m, N): d/d(delta, y, z)
+        grad[0] = d_u[U_Y - 1]
+        grad[1] = d_u[U_Z - 1]
+        grad[2] = cs * t[2] - sn * t[1]
+        grad[3] = d_u[U_DELTA - 1]
+        return t[0] + cs * t[1] + sn * t[2], grad
+
     def along(self, q: np.ndarray) -> np.ndarray:
         """(N, m) where along its edge line each contact touches [m]: the contact point's
         coordinate in the line's direction (-f, e), in the task frame for VE and in the
