@@ -143,7 +143,7 @@ def test_the_identified_flag_agrees_with_the_errors(learned):
     for k in confident:
         assert ev[k]["vertex_error"] <= 5e-3 and np.rad2deg(ev[k]["normal_error"]) <= 2.0, k
     for k, f in learned.fits.items():
-        if f.n_points:
+        if ev[k]["position_error"] is not None:
             assert ev[k]["position_error"] <= 4 * f.position_se + 5e-5, k
 
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from pbd.errors import InputError
 from pbd.io.demo import Demonstration
+from pbd.learn.bias import without_sensor_bias
 from pbd.learn.datasets import DataSets, build_datasets
 from pbd.learn.drift import DriftSettings, compensate, usable_surface
 from pbd.learn.evaluation import parameter_errors, rigid_placement, truth_task
@@ -56,8 +57,9 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
             progress: Callable[[str], None] | None = None) -> dict[str, list[str]]:
     """Per-sample formation labels of each demonstration.
 
-    mode: "refined" (operator labels, changes moved to the force signal), "labels" (operator
-    labels as they are) or "auto" (no labels: nominal geometry and force).
+    mode: "refined" (operator labels, changes moved to the force signal, the force sensors'
+    bias taken out first: :mod:`pbd.learn.bias`), "labels" (operator labels as they are) or
+    "auto" (no labels: nominal geometry and force).
     """
     if mode not in SEGMENTATIONS:
         raise InputError(f"segmentation must be one of {', '.join(SEGMENTATIONS)}, got {mode!r}")
@@ -75,9 +77,12 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
                 progress(f"segmented {d.name} (operator labels as given)")
         return {d.name: list(d.label) for d in demos}
     refine = RefineSettings()
+    operator = {d.name: list(d.label) for d in demos}
+    # the force sensors' bias, from where the labels say a support carries nothing
+    demos = without_sensor_bias(task, demos, operator)
     # how much tangential force the contacts carry, from the operator's labels away from
     # their (coarse) change times; where they cannot tell, the default friction guess stands
-    mu = estimate_friction(task, demos, {d.name: list(d.label) for d in demos}, guard=refine.window)
+    mu = estimate_friction(task, demos, operator, guard=refine.window)
     if mu is not None:
         refine = replace(refine, evidence=replace(refine.evidence, friction=mu))
     out = {}
@@ -182,14 +187,14 @@ def evaluate(res: LearnResult, demos: list[Demonstration]) -> dict:
     return out
 
 
-def position_error(res: LearnResult, label: str, geo: TaskGeometry) -> float:
+def position_error(res: LearnResult, label: str, geo: TaskGeometry) -> float | None:
     """Largest difference [m] between the fitted and the true surface's phi over the
-    configurations where the surface was touched (its data), nan where there are none."""
+    configurations where the surface was touched (its data), None where there are none."""
     from pbd.task.contacts import surface_phi
 
     sd = res.datasets.surfaces.get(label)
     if sd is None or not len(sd.q):
-        return float("nan")
+        return None
     f = res.fits[label]
     c = f.contact
     fitted = surface_phi(c.type, c.part, f.params, sd.q, res.task)
