@@ -33,12 +33,14 @@ class SensorModel:
 
     Off by default (the embedded default set is made without them):
 
-    drift_rms [m]: a random-walk tracker drift of y and z scaled to this rms over the samples
-    and both axes (where ``drift`` scales its peak); 0 = none
+    drift_rms [m]: a slow tracker drift of y and z (a random walk smoothed over SLOW seconds)
+    scaled to this rms over the samples and both axes (where ``drift`` scales a raw walk's
+    peak); 0 = none
     force_bias [N], moment_bias [N*m]: force/torque sensor bias, a constant offset per channel
     per demonstration, of magnitude uniform in [0.5, 1.5] times the value, random sign
-    force_bias_drift [N], moment_bias_drift [N*m]: a slow random walk of each channel's bias,
-    scaled to this rms over the demonstration (starting at the constant offset)
+    force_bias_drift [N], moment_bias_drift [N*m]: a slow random walk of each channel's bias
+    (smoothed over SLOW seconds), scaled to this rms over the demonstration, starting at the
+    constant offset
     """
 
     position_noise: float = 0.0005
@@ -60,14 +62,27 @@ class SensorModel:
     moment_bias_drift: float = 0.0
 
 
-def random_walk(n: int, dims: int, rms: float, rng: np.random.Generator) -> np.ndarray:
-    """A random walk (n, dims) starting at 0, scaled to ``rms`` over all its values (0 if n < 2)."""
+def random_walk(n: int, dims: int, rms: float, rng: np.random.Generator, smooth: float = 0.0) -> np.ndarray:
+    """A random walk (n, dims) starting at 0, scaled to ``rms`` over all its values (0 if n < 2).
+
+    smooth: with a Gaussian of this many samples (1 sigma) taken over it, a slow walk: nothing
+    left of the sample-to-sample steps, only what builds up over seconds (0 = the raw walk)."""
     if n < 2 or rms <= 0:
         return np.zeros((n, dims))
     walk = np.cumsum(rng.normal(size=(n, dims)), axis=0)
+    if smooth > 0:
+        half = int(np.ceil(3 * smooth))
+        kernel = np.exp(-0.5 * (np.arange(-half, half + 1) / smooth) ** 2)
+        kernel /= kernel.sum()
+        padded = np.concatenate([np.repeat(walk[:1], half, 0), walk, np.repeat(walk[-1:], half, 0)])
+        walk = np.column_stack([np.convolve(padded[:, j], kernel, mode="valid") for j in range(dims)])
     walk -= walk[0]
     size = float(np.sqrt(np.mean(walk * walk)))
     return walk * (rms / max(size, 1e-300))
+
+
+#: time scale [s] (1 sigma of the Gaussian smoothing) of the slow drifts (drift_rms, bias drift)
+SLOW = 0.5
 
 
 def tracker_readings(q: np.ndarray, s: SensorModel, rng: np.random.Generator, rate_hz: float,
@@ -88,7 +103,8 @@ def tracker_readings(q: np.ndarray, s: SensorModel, rng: np.random.Generator, ra
         out[hit, :2] += rng.normal(scale=0.01, size=(hit.sum(), 2))
         out[hit, 2] += rng.normal(scale=0.05, size=hit.sum())
     if s.drift_rms > 0:
-        out[:, :2] += random_walk(n, 2, s.drift_rms, aux if aux is not None else np.random.default_rng(0))
+        out[:, :2] += random_walk(n, 2, s.drift_rms, aux if aux is not None else np.random.default_rng(0),
+                                  smooth=SLOW * rate_hz)
     return out
 
 
@@ -177,7 +193,7 @@ def sensor_bias(n: int, rate_hz: float, names: tuple[str, ...], s: SensorModel,
                                  (f"f_{nm}_z", s.force_bias, s.force_bias_drift),
                                  (f"m_{nm}_x", s.moment_bias, s.moment_bias_drift)):
             offset = size * rng.uniform(0.5, 1.5) * rng.choice([-1.0, 1.0])
-            out[col] = offset + random_walk(n, 1, drift, rng)[:, 0]
+            out[col] = offset + random_walk(n, 1, drift, rng, smooth=SLOW * rate_hz)[:, 0]
     return out
 
 

@@ -251,18 +251,33 @@ def cad_as_given(variant: Variant) -> tuple[TaskGeometry, TaskGeometry, str]:
 # --- sets ----------------------------------------------------------------------------------
 
 
-def _simulate_one(args):
-    path, index, seed, config = args
+def variant_demo(name: str, seed: int, index: int):
+    """Demonstration number ``index`` of variant ``name``'s set for ``seed``, and its
+    :class:`pbd.sim.simulator.SimTrace`: what variant_set gives, one at a time."""
     from pbd.sim.simulator import simulate_trace
     from pbd.task.geometry import load_task
 
-    return simulate_trace(load_task(path), index, seed, config)
+    v = VARIANTS[name]
+    demo, trace = simulate_trace(load_task(task_path(v)), index, seed, v.config)
+    demo.meta["variant"] = v.name
+    return demo, trace
+
+
+def _simulate_one(args):
+    return variant_demo(*args)
 
 
 def _ignore_interrupts() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent reports Ctrl-C and ends the pool
+
+
+def assemble(name: str, seed: int, made: list) -> VariantSet:
+    """The VariantSet of variant ``name`` from its demonstrations 0, 1, ... (variant_demo's)."""
+    v = VARIANTS[name]
+    task, truth, text = cad_as_given(v)
+    return VariantSet(v.name, v.description, [d for d, _ in made], task, truth, text, seed, v, [t for _, t in made])
 
 
 def variant_set(name: str, seed: int, n_demos: int | None = None, jobs: int = 1) -> VariantSet:
@@ -274,8 +289,7 @@ def variant_set(name: str, seed: int, n_demos: int | None = None, jobs: int = 1)
     n = v.n_demos if n_demos is None else int(n_demos)
     if n < 1:
         raise ValueError(f"n_demos must be at least 1, got {n}")
-    task, truth, text = cad_as_given(v)
-    work = [(str(task_path(v)), i, seed, v.config) for i in range(n)]
+    work = [(name, seed, i) for i in range(n)]
     if jobs <= 1 or n == 1:
         done = [_simulate_one(w) for w in work]
     else:
@@ -283,7 +297,4 @@ def variant_set(name: str, seed: int, n_demos: int | None = None, jobs: int = 1)
 
         with ProcessPoolExecutor(max_workers=min(jobs, n), initializer=_ignore_interrupts) as pool:
             done = list(pool.map(_simulate_one, work))
-    demos = [d for d, _ in done]
-    for d in demos:
-        d.meta["variant"] = v.name
-    return VariantSet(v.name, v.description, demos, task, truth, text, seed, v, [tr for _, tr in done])
+    return assemble(name, seed, done)
