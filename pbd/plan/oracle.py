@@ -22,8 +22,14 @@ from pbd.task.geometry import TaskGeometry
 FREE_DEPTH = 1e-6  # [m] penetration still counted as touching
 
 
-def _free(truth: TaskGeometry, q: np.ndarray) -> np.ndarray:
-    return max_penetration(truth, q) <= FREE_DEPTH
+def _free(truth: TaskGeometry, q: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
+    """Whether configurations q (N, 4) are truly free (penetration at most FREE_DEPTH [m]);
+    where: (N,) booleans, only those are tested (the others are False)."""
+    if where is None:
+        return max_penetration(truth, q) <= FREE_DEPTH
+    out = np.zeros(len(q), dtype=bool)
+    out[where] = max_penetration(truth, q[where]) <= FREE_DEPTH
+    return out
 
 
 def _edges_free(truth: TaskGeometry, surf: CSurface, a: np.ndarray, b: np.ndarray, checks: int) -> np.ndarray:
@@ -31,7 +37,7 @@ def _edges_free(truth: TaskGeometry, surf: CSurface, a: np.ndarray, b: np.ndarra
     points) stay truly free, (M,) booleans."""
     t = np.linspace(0, 1, checks + 2)[1:-1, None, None]
     mid, conv = surf.project((a + t * (b - a)).reshape(-1, 4))
-    return (conv & _free(truth, mid)).reshape(checks, -1).all(axis=0)
+    return _free(truth, mid, conv).reshape(checks, -1).all(axis=0)
 
 
 def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.ndarray, around: np.ndarray,
@@ -56,7 +62,7 @@ def true_shortest(truth: TaskGeometry, state: str, start: np.ndarray, goal: np.n
     cand = seeds + rng.normal(size=seeds.shape) * spread / w
     cand[:, 3] = np.clip(cand[:, 3], 0, truth.head.delta_max)
     pts, ok = surf.project(np.vstack([base, cand]))
-    keep = ok & _free(truth, pts)
+    keep = _free(truth, pts, ok)
     keep[:2] = True  # start and goal are the endpoints whatever their clearance
     nodes = pts[keep]
     nodes[0], nodes[1] = surf.project(start)[0][0], surf.project(goal)[0][0]
