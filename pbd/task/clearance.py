@@ -90,6 +90,18 @@ def clearance(task: TaskGeometry, q: np.ndarray) -> Clearance:
     return Clearance(tuple(pairs), np.stack(ov, -1), np.stack(di, -1), np.stack(de, -1))
 
 
+def _in_box(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Whether points (..., 2) lie in the axis-aligned boxes [lo, hi] (..., 2) (broadcast)."""
+    y, z = points[..., 0], points[..., 1]
+    return (y >= lo[..., 0]) & (y <= hi[..., 0]) & (z >= lo[..., 1]) & (z <= hi[..., 1])
+
+
+def _boxes_meet(lo: np.ndarray, hi: np.ndarray, lo2: np.ndarray, hi2: np.ndarray) -> np.ndarray:
+    """Whether the boxes [lo, hi] (..., 2) and [lo2, hi2] (broadcast) share a point."""
+    return ((lo[..., 0] <= hi2[..., 0]) & (hi[..., 0] >= lo2[..., 0])
+            & (lo[..., 1] <= hi2[..., 1]) & (hi[..., 1] >= lo2[..., 1]))
+
+
 def inside_depth(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     """Depth [m] of each point strictly inside a polygon: its distance to the polygon's
     boundary, 0 for a point outside (or on it). points: (M, 2); vertices: (n, 2), one
@@ -99,7 +111,7 @@ def inside_depth(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=float)
     vertices = np.asarray(vertices, dtype=float)
     out = np.zeros(len(points))
-    near = np.flatnonzero(np.all((points >= vertices.min(axis=-2)) & (points <= vertices.max(axis=-2)), axis=-1))
+    near = np.flatnonzero(_in_box(points, vertices.min(axis=-2), vertices.max(axis=-2)))
     if not len(near):
         return out
     shared = vertices.ndim == 2
@@ -134,12 +146,12 @@ def max_penetration(task: TaskGeometry, q: np.ndarray) -> np.ndarray:
         lo, hi = verts.min(axis=1), verts.max(axis=1)
         for s in task.supports:
             sv = s.polygon.vertices
-            near = np.flatnonzero(np.all((lo <= sv.max(axis=0)) & (hi >= sv.min(axis=0)), axis=1))
+            near = np.flatnonzero(_boxes_meet(lo, hi, sv.min(axis=0), sv.max(axis=0)))
             if not len(near):
                 continue
             into_support = inside_depth(verts[near].reshape(-1, 2), sv).reshape(len(near), -1).max(axis=1)
             # support vertices in the part's bounding box, against the part where it is
-            box = np.all((sv[None] >= lo[near, None]) & (sv[None] <= hi[near, None]), axis=-1)  # (M, ns)
+            box = _in_box(sv[None], lo[near, None], hi[near, None])  # (M, ns)
             rows, cols = np.nonzero(box)
             depth = np.maximum(out[near], into_support)
             if len(rows):
