@@ -13,7 +13,6 @@ import signal
 import sys
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -87,6 +86,8 @@ def simulate_set(task_path: str | None, demos: int, seed: int, config, jobs: int
             progress(i, demos, f"{d.name} ({d.meta['strategy']}): {len(d.t)} samples")
             out.append(d)
         return out
+    from concurrent.futures import ProcessPoolExecutor  # only for parallel simulation: not on every command's start
+
     with ProcessPoolExecutor(max_workers=jobs, initializer=_leave_interrupts_to_the_parent) as pool:
         for i, d in enumerate(pool.map(_simulate_one, work), 1):
             progress(i, demos, f"{d.name} ({d.meta['strategy']}): {len(d.t)} samples")
@@ -275,7 +276,8 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
 
 
 def cmd_denoise(args) -> int:
-    from pbd.task.clearance import clearance
+    from pbd.plan.planner import goal_line
+    from pbd.task.clearance import max_penetration
 
     task, demos, report = _demos_and_report(args)
     if demos is None:
@@ -290,8 +292,9 @@ def cmd_denoise(args) -> int:
              f"{lv / ld if ld > 0 else float('nan'):5.2f}")
     for r in plan.refused:
         _say(f"{r.demo:6s} {r.index:2d} {r.state[:60]:60s} REFUSED: {r.reason}")
-    pen = float(clearance(task, plan.command).max_depth.max())
+    pen = float(max_penetration(task, plan.command).max())  # clearance().max_depth, to the bit
     _say(f"sequence: {' -> '.join(plan.sequence)}")
+    _say(goal_line(plan))
     _say(f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space metric), "
          f"methods {', '.join(plan.command_methods)}; deepest penetration of the nominal geometry "
          f"{1e3 * pen:.2f} mm")
