@@ -1,13 +1,15 @@
 """Acceptance figures of the learning stage, against ground truth.
 
-    python tools/eval_learning.py            # the embedded default (seed 0)
-    python tools/eval_learning.py --seed 1   # a fresh set simulated with another seed
-    python tools/eval_learning.py --variant outside --seed 0   # a simulator variant (pbd.sim.variants):
-                                             # learnt from its task as given, judged by its true holder
+    python tools/eval_learning.py                          # the embedded default (seed 0)
+    python tools/eval_learning.py --seed 1                 # a fresh set simulated with another seed
+    python tools/eval_learning.py --variant outside --seed 2   # a variant of pbd.sim.variants
+    python tools/eval_learning.py --auto                   # also automatic labelling (slow)
 
-Prints: boundary timing of the refined labels, per-sample accuracy of automatic labelling
-from a nominal geometry mounted wrong (up to 5 mm, 2 degrees), the regression errors of
-identified surfaces, joint vs independent vertex errors, and RMSE against the noise level.
+Prints: boundary timing and per-sample accuracy of the refined labels against the operator's;
+the holder's placement against its CAD, its error and SD; how many surfaces with data are
+within 2 mm / 1 degree / 2 mm of the truth (holder model and the paper's independent fits);
+identified surfaces and the largest errors among them (which must stay within 5 mm / 2
+degrees); the position error where touched against the SD the fit gives; RMSE.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from pbd.cli import demo_set
 from pbd.learn.autolabel import auto_label_set, mounted_wrong
 from pbd.learn.pipeline import learn
+from pbd.learn.report import placement_line, within_tolerance
 from pbd.learn.segmentation import boundary_errors
 from pbd.task.geometry import load_default_task
 
@@ -28,6 +31,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", help="a simulator variant of pbd.sim.variants (tools/make_variant.py --list)")
+    p.add_argument("--auto", action="store_true", help="also evaluate automatic labelling (slow)")
     a = p.parse_args()
     logging.disable(logging.WARNING)
     if a.variant:
@@ -39,35 +43,49 @@ def main() -> None:
         task = load_default_task()
         demos = demo_set(task, a.seed)
     res = learn(task, demos, "refined")
+    name = f"{a.variant or 'default'} seed {a.seed}"
     seg = res.evaluation["segmentation"]
     raw = np.concatenate([boundary_errors(d.label, d.true_state) for d in demos])
-    print(f"seed {a.seed}: label refinement: {100 * seg['within_2_samples']:.1f} % of {seg['boundaries']} "
+    print(f"{name}: label refinement: {100 * seg['within_2_samples']:.1f} % of {seg['boundaries']} "
           f"boundaries within 2 samples (operator labels: {100 * np.mean(raw <= 2):.1f} %); per-sample "
           f"accuracy {100 * seg['sample_accuracy']:.1f} % (operator {100 * seg['operator_sample_accuracy']:.1f} %)")
-    nominal = mounted_wrong(task, np.random.default_rng(1000 + a.seed))
-    labels, _ = auto_label_set(demos, nominal)
-    acc = np.mean(np.concatenate([np.array(labels[d.name]) == np.array(d.true_state) for d in demos]))
-    print(f"seed {a.seed}: automatic labelling from a holder mounted wrong: {100 * acc:.1f} % of samples right")
+    if a.auto:
+        nominal = mounted_wrong(task, np.random.default_rng(1000 + a.seed))
+        labels, _ = auto_label_set(demos, nominal)
+        acc = np.mean(np.concatenate([np.array(labels[d.name]) == np.array(d.true_state) for d in demos]))
+        print(f"{name}: automatic labelling from a holder mounted wrong: {100 * acc:.1f} % of samples right")
+    if (line := placement_line(res)) is not None:
+        print(f"{name}: {line}")
     ev = res.evaluation["surfaces"]
-    ident = [k for k, f in res.fits.items() if f.identified]
-    multi = [k for k in ident if len(res.fits[k].demos) >= 2]
-    for k in ident:
-        e = ev[k]
-        print(f"  identified {k:22s} demos {len(res.fits[k].demos)}: vertex {1e3 * e['vertex_error']:.2f} mm, "
-              f"normal {np.rad2deg(e['normal_error']):.2f} deg, offset {1e3 * e['offset_error']:.2f} mm")
-    worst = max((ev[k]["vertex_error"] for k in ident), default=float("nan"))
-    print(f"seed {a.seed}: {len(ident)} of {len(res.fits)} surfaces identified ({len(multi)} visited by >= 2 "
-          f"demonstrations); largest vertex error among identified {1e3 * worst:.2f} mm")
-    jv = np.array([e["vertex_error"] for e in ev.values()])
-    iv = np.array([e["independent"]["vertex_error"] for e in ev.values()])
-    poor = [k for k in ev if not res.independent[k].identified and res.fits[k].n_points >= 20]
-    print(f"seed {a.seed}: median vertex error joint {1e3 * np.median(jv):.2f} mm vs independent "
-          f"{1e3 * np.median(iv):.2f} mm; on {len(poor)} poorly identified (independently): joint "
-          f"{1e3 * np.median([ev[k]['vertex_error'] for k in poor]):.2f} mm vs independent "
-          f"{1e3 * np.median([ev[k]['independent']['vertex_error'] for k in poor]):.2f} mm")
+    touched = [k for k in ev if res.fits[k].n_points]
+    within = [k for k in touched if within_tolerance(ev[k])]
+    print(f"{name}: {len(within)} of {len(touched)} surfaces with data within 2 mm / 1 deg / 2 mm of the truth "
+          f"({100 * len(within) / max(len(touched), 1):.0f} %); independent fits: "
+          f"{sum(within_tolerance(ev[k]['independent']) for k in touched)}")
+    for k in touched:
+        e, f = ev[k], res.fits[k]
+        pos = "-" if e["position_error"] is None else f"{1e3 * e['position_error']:.2f}"
+        print(f"  {k:24s} n {f.n_points:5d} demos {len(f.demos)}: vertex {1e3 * e['vertex_error']:5.2f} mm, normal "
+              f"{np.rad2deg(e['normal_error']):5.2f} deg, offset {1e3 * e['offset_error']:5.2f} mm; position where "
+              f"touched {pos} mm (1 SD {1e3 * f.position_se:.2f}); {'identified' if f.identified else f.reason}"
+              f"{'' if within_tolerance(e) else '  [beyond 2 mm / 1 deg / 2 mm]'}")
+    ident = [k for k in touched if res.fits[k].identified]
+    worst_v = max((ev[k]["vertex_error"] for k in ident), default=float("nan"))
+    worst_n = max((ev[k]["normal_error"] for k in ident), default=float("nan"))
+    beyond = [k for k in ident if ev[k]["vertex_error"] > 5e-3 or ev[k]["normal_error"] > np.deg2rad(2.0)]
+    print(f"{name}: {len(ident)} of {len(touched)} identified; largest errors among them {1e3 * worst_v:.2f} mm, "
+          f"{np.rad2deg(worst_n):.2f} deg; {len(beyond)} beyond 5 mm / 2 deg")
+    ratio = [ev[k]["position_error"] / res.fits[k].position_se for k in touched
+             if ev[k]["position_error"] is not None and res.fits[k].position_se > 0]
+    if ratio:
+        print(f"{name}: position error where touched / its SD: median {np.median(ratio):.1f}, largest "
+              f"{max(ratio):.1f}, {sum(r > 3 for r in ratio)} of {len(ratio)} beyond 3")
+    jv = np.array([ev[k]["vertex_error"] for k in touched])
+    iv = np.array([ev[k]["independent"]["vertex_error"] for k in touched])
+    print(f"{name}: median vertex error {res.method} {1e3 * np.median(jv):.2f} mm vs independent "
+          f"{1e3 * np.median(iv):.2f} mm")
     rmse = [f.rmse for f in res.fits.values() if f.n_points >= 20]
-    print(f"seed {a.seed}: RMSE of fitted surfaces {1e3 * min(rmse):.3f} .. {1e3 * max(rmse):.3f} mm "
-          f"(1.5 x 0.5 mm tracker noise = 0.75 mm)")
+    print(f"{name}: RMSE of fitted surfaces {1e3 * min(rmse):.3f} .. {1e3 * max(rmse):.3f} mm")
 
 
 if __name__ == "__main__":

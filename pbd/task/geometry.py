@@ -167,7 +167,7 @@ class CadUncertainty:
     placement_sd: tuple[float, float, float] = (5e-3, 5e-3, float(np.deg2rad(2.0)))
     feature_sd: float = 1e-3
     part_feature_sd: float = 5e-4
-    max_edge_turn: float = float(np.deg2rad(0.5))
+    max_edge_turn: float = float(np.deg2rad(0.2))
 
 
 @dataclass(frozen=True, eq=False)
