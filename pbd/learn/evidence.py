@@ -10,6 +10,13 @@ Two kinds of evidence, both from what was recorded (never ``true_*``):
   ``phi ~ 0`` (tolerant: the nominal model may be off by millimetres).
 
 The cost is a sum of squared residuals in noise units; lower is better.
+
+The non-negative least squares of every sample of a block are solved together
+(:func:`nnls_residual2`): with three wrench channels the optimum is the least-squares fit on
+some at most three linearly independent cone edges with non-negative weights
+(Caratheodory), and no feasible such fit does better, so the least squared residual over
+the feasible fits of every subset of at most three edges is the NNLS residual (the result
+of scipy.optimize.nnls per sample, to round-off).
 """
 
 from __future__ import annotations
@@ -17,9 +24,9 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import combinations
 
 import numpy as np
-from scipy.optimize import nnls
 
 from pbd.io.demo import Demonstration
 from pbd.task.contacts import parse_formation
@@ -43,6 +50,54 @@ class EvidenceSettings:
     geometry_sigma: float = 1e-3
     moment_arm: float = 0.05
     geometry_cap: float = 25.0
+
+
+#: a subset of cone edges whose Gram determinant is below this fraction of the product of its
+#: diagonal is taken as dependent (a zero friction coefficient makes a contact's two edges one)
+DEPENDENT = 1e-12
+
+
+def _solve_small(g: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Solutions x (K, s) of g x = b for symmetric g (K, s, s), s <= 3, by cofactors, and
+    whether each g is independent enough to solve (``DEPENDENT``)."""
+    s = g.shape[-1]
+    if s == 1:
+        det = g[:, 0, 0]
+        ok = det > DEPENDENT * det
+        return b / np.where(ok, det, 1.0)[:, None], ok
+    if s == 2:
+        p, r, q = g[:, 0, 0], g[:, 0, 1], g[:, 1, 1]
+        det = p * q - r * r
+        ok = det > DEPENDENT * p * q
+        x = np.stack([q * b[:, 0] - r * b[:, 1], p * b[:, 1] - r * b[:, 0]], axis=1)
+        return x / np.where(ok, det, 1.0)[:, None], ok
+    a, bb, c, e, f, i = g[:, 0, 0], g[:, 0, 1], g[:, 0, 2], g[:, 1, 1], g[:, 1, 2], g[:, 2, 2]
+    ca, cb, cc = e * i - f * f, c * f - bb * i, bb * f - c * e  # cofactors of the symmetric 3 x 3
+    cd, ce, cf = a * i - c * c, bb * c - a * f, a * e - bb * bb
+    det = a * ca + bb * cb + c * cc
+    ok = det > DEPENDENT * a * e * i
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    x = np.stack([ca * b0 + cb * b1 + cc * b2, cb * b0 + cd * b1 + ce * b2, cc * b0 + ce * b1 + cf * b2], axis=1)
+    return x / np.where(ok, det, 1.0)[:, None], ok
+
+
+def nnls_residual2(cols: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Squared residual of min |cols^T x - y| over x >= 0, for every sample at once.
+
+    cols: (K, k, 3) the k cone-edge wrenches of each sample (rows); y: (K, 3) the wrenches to
+    explain (noise units). Returns (K,) squared residuals (noise units squared): the least
+    over the empty fit and the least-squares fits on every subset of at most three edges
+    whose weights are all non-negative (the module's header says why that is the NNLS
+    optimum)."""
+    best = np.einsum("ki,ki->k", y, y)
+    for size in range(1, min(3, cols.shape[1]) + 1):
+        for sub in combinations(range(cols.shape[1]), size):
+            a = cols[:, list(sub), :]  # (K, s, 3)
+            x, ok = _solve_small(np.einsum("ksi,kti->kst", a, a), np.einsum("ksi,ki->ks", a, y))
+            r = y - np.einsum("ks,ksi->ki", x, a)
+            fit = ok & np.all(x >= 0.0, axis=1)
+            best = np.where(fit, np.minimum(best, np.einsum("ki,ki->k", r, r)), best)
+    return best
 
 
 def _noise_scale(w: np.ndarray) -> np.ndarray:
@@ -124,10 +179,7 @@ class Evidence:
             # mean of its two cone edges): a contact carrying nothing is no contact, and
             # without this a formation with more contacts would fit noise better
             base = self.cfg.min_force * 0.5 * (cols[:, 0::2] + cols[:, 1::2]).sum(axis=1)
-            rest = meas - base
-            for i in range(len(k)):
-                _, res = nnls(cols[i].T, rest[i])
-                cost[i] += res * res
+            cost += nnls_residual2(cols, meas - base)
         return cost
 
     def scaled_wrench(self, support: str) -> np.ndarray:
