@@ -46,11 +46,13 @@ def align_states(cost: np.ndarray, enter: np.ndarray | None = None) -> np.ndarra
     acc = np.full(m, np.inf)
     acc[0] = cost[0, 0]
     back = np.zeros((n, m), dtype=bool)  # True: came from the previous state
+    move = np.empty(m)
     for k in range(1, n):
-        stay = acc
-        move = np.r_[np.inf, acc[:-1]] + enter[k]
-        back[k] = move < stay
-        acc = np.minimum(stay, move) + cost[k]
+        move[0] = np.inf  # state 0 has no previous state
+        move[1:] = acc[:-1]
+        move += enter[k]
+        back[k] = move < acc
+        acc = np.minimum(acc, move) + cost[k]
     path = np.empty(n, dtype=int)
     i = m - 1
     for k in range(n - 1, -1, -1):
