@@ -1,58 +1,65 @@
-"""Benchmark: wall time of `pbd denoise` on the six embedded demonstrations (acceptance:
-<= 5 s), the model fitted once beforehand; and of the denoising itself without reading,
-writing and the report.
+"""Benchmark: `pbd denoise` on the six embedded demonstrations and on one simulator variant,
+each with its model fitted once beforehand: warm (pbd.cli.main in this process, imports paid;
+report included) and the denoising alone (roadmaps, paths, command: no reading, writing or
+report), and cold (a fresh `pbd denoise` process per run, wall time with interpreter start-up
+and imports: what a user waits for), with the time per 1000 samples and per segment of each
+set, so that a set that costs more than its size explains shows. For the default set also
+the cold `pbd fit` + `pbd denoise` total a user waits for.
 
-    python tools/bench_denoise.py [--repeat 3]
+    python tools/bench_denoise.py [--repeat 3] [--variant outside] [--seed 0] [--no-variant]
+
+Requirement: cold `pbd fit` + cold `pbd denoise` on the default set at most 3 s in total on
+the project's 2-core machine. Other work on the machine skews wall times: repeat and take
+medians.
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import io
-import logging
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
-from pbd.cli import default_demos_dir, main
+from bench_common import arguments, cold, header, line, run_sets, warm
 
 
-def run(repeat: int) -> None:
-    logging.disable(logging.WARNING)
-    from pbd.io.demo import read_demo
+def denoising_alone(demo_set, model: Path, repeat: int) -> list[float]:
+    """Wall times [s] of pbd.plan.planner.denoise alone on a set (demonstrations read and
+    segmented once, outside the timing)."""
+    from pbd.io.demo import find_demos, read_demo
     from pbd.learn.model import read_model
     from pbd.learn.pipeline import segment
     from pbd.plan.planner import denoise
-    from pbd.task.geometry import load_default_task
+    from pbd.task.geometry import load_default_task, load_task
 
-    with tempfile.TemporaryDirectory() as out:
-        model = Path(out) / "m.json"
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            assert main(["fit", str(default_demos_dir()), "--out", str(model)]) == 0
-        whole, core = [], []
-        task = load_default_task()
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            with contextlib.redirect_stdout(io.StringIO()):
-                rc = main(["denoise", str(default_demos_dir()), "--model", str(model), "--out",
-                           str(Path(out) / "plan.json")])
-            whole.append(time.perf_counter() - t0)
-            assert rc == 0
-        demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
-        labels = segment(task, demos, "refined")
-        m = read_model(model, task)
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            denoise(task, m, demos, labels)
-            core.append(time.perf_counter() - t0)
-    print(f"pbd denoise (6 default demonstrations, report included): median {statistics.median(whole):.2f} s, "
-          f"max {max(whole):.2f} s over {repeat} runs")
-    print(f"denoising alone (roadmaps, paths, command): median {statistics.median(core):.2f} s")
+    task = load_task(demo_set.task) if demo_set.task else load_default_task()
+    demos = [read_demo(f, task) for f in find_demos([str(demo_set.path)])]
+    m = read_model(model, task)
+    labels = segment(task, demos, m.segmentation)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        denoise(task, m, demos, labels)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def bench_set(demo_set, repeat: int, out: Path, total: bool = False) -> None:
+    print(header(demo_set), flush=True)
+    model = out / "m.json"
+    fit_argv = ["fit", str(demo_set.path), "--out", str(model), *demo_set.task_args()]
+    warm(fit_argv, 0)  # the model, once
+    argv = ["denoise", str(demo_set.path), "--model", str(model), "--out", str(out / "p.json"),
+            *demo_set.task_args()]
+    print("  " + line("warm pbd denoise (report included)", warm(argv, repeat), demo_set), flush=True)
+    print("  " + line("warm denoising alone", denoising_alone(demo_set, model, repeat), demo_set), flush=True)
+    den = cold(argv, repeat)
+    print("  " + line("cold pbd denoise", den, demo_set), flush=True)
+    if total:
+        fit = cold(fit_argv, repeat)
+        print("  " + line("cold pbd fit", fit, demo_set), flush=True)
+        print(f"  cold pbd fit + pbd denoise: {statistics.median(fit) + statistics.median(den):.2f} s "
+              f"(sum of medians; requirement at most 3 s)", flush=True)
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser()
-    p.add_argument("--repeat", type=int, default=3)
-    run(p.parse_args().repeat)
+    run_sets(bench_set, arguments(), total=True)

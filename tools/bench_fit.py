@@ -1,37 +1,32 @@
-"""Benchmark: wall time of `pbd fit` on the six embedded demonstrations (acceptance: <= 5 s),
-and of the automatic segmentation.
+"""Benchmark: `pbd fit` on the six embedded demonstrations and on one simulator variant, warm
+(pbd.cli.main in this process, imports paid) and cold (a fresh `pbd fit` process per run,
+wall time with interpreter start-up and imports: what a user waits for), with the time per
+1000 samples and per segment of each set, so that a set that costs more than its size
+explains shows. Also the automatic segmentation (--segmentation auto) warm on the default.
 
-    python tools/bench_fit.py [--repeat 3]
+    python tools/bench_fit.py [--repeat 3] [--variant outside] [--seed 0] [--no-variant]
+
+Requirement: cold `pbd fit` + cold `pbd denoise` (tools/bench_denoise.py) on the default set
+at most 3 s in total on the project's 2-core machine. Other work on the machine skews wall
+times: repeat and take medians.
 """
 
 from __future__ import annotations
 
-import argparse
-import logging
-import statistics
-import tempfile
-import time
 from pathlib import Path
 
-from pbd.cli import default_demos_dir, main
+from bench_common import arguments, cold, header, line, run_sets, warm
 
 
-def run(repeat: int) -> None:
-    logging.disable(logging.WARNING)
-    for seg in ("refined", "auto"):
-        times = []
-        for _ in range(repeat):
-            with tempfile.TemporaryDirectory() as out:
-                t0 = time.perf_counter()
-                rc = main(["fit", str(default_demos_dir()), "--out", str(Path(out) / "m.json"),
-                           "--segmentation", seg])
-                times.append(time.perf_counter() - t0)
-                assert rc == 0
-        print(f"pbd fit (6 default demonstrations, --segmentation {seg}): median {statistics.median(times):.2f} s, "
-              f"min {min(times):.2f} s over {repeat} runs")
+def bench_set(demo_set, repeat: int, out: Path, auto: bool = False) -> None:
+    print(header(demo_set), flush=True)
+    argv = ["fit", str(demo_set.path), "--out", str(out / "m.json"), *demo_set.task_args()]
+    print("  " + line("warm pbd fit", warm(argv, repeat), demo_set), flush=True)
+    if auto:
+        print("  " + line("warm pbd fit --segmentation auto", warm(argv + ["--segmentation", "auto"], repeat),
+                          demo_set), flush=True)
+    print("  " + line("cold pbd fit", cold(argv, repeat), demo_set), flush=True)
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser()
-    p.add_argument("--repeat", type=int, default=3)
-    run(p.parse_args().repeat)
+    run_sets(bench_set, arguments(), auto=True)
