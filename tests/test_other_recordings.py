@@ -59,11 +59,14 @@ def test_denoising_at_another_rate_with_outliers(task, recordings, learned):
 
 @pytest.mark.slow
 def test_drifting_tracker_with_and_without_the_drift_estimation(task):
-    """A 2 mm random-walk drift: planned as recorded, half the segments end up inside the
-    true supports; with the drift estimated and taken out, most are free again and the
-    command is not deeper than the 0.5 mm of the free criterion by more than tracker noise."""
+    """A 2 mm random-walk drift, judged along every path at 0.5 mm spacing against the truth.
+    The holder fit's noise model (an offset per contact and demonstration) already keeps most
+    segments out of the true supports as recorded (the vertex-by-vertex planner of
+    independent fits had half of them inside); with the drift estimated and taken out, more
+    still are, and the command is within the 0.5 mm of the free criterion either way."""
     from pbd.learn.drift import DriftSettings
     from pbd.learn.pipeline import learn
+    from pbd.plan.verify import check_path
 
     cfg = SimulatorConfig()
     cfg = replace(cfg, sensors=replace(cfg.sensors, drift=0.002))
@@ -75,7 +78,7 @@ def test_drifting_tracker_with_and_without_the_drift_estimation(task):
         with tempfile.TemporaryDirectory() as tmp:
             model = read_model(write_model(res, Path(tmp) / "m.json"), task)
         plan = denoise(task, model, demos, res.labels)
-        free.append(np.mean([clearance(truth, s.derived).max_depth.max() <= 5e-4 for s in plan.segments]))
-        deep.append(float(clearance(truth, plan.command).max_depth.max()))
-    assert free[0] < 0.7 and free[1] >= 0.85 and free[1] >= free[0] + 0.2
-    assert deep[1] < 0.6e-3 < deep[0]
+        free.append(np.mean([check_path(s.derived, task, truth).depth <= 5e-4 for s in plan.segments]))
+        deep.append(check_path(plan.command, task, truth).depth)
+    assert free[0] >= 0.8 and free[1] >= 0.9 and free[1] >= free[0]
+    assert max(deep) <= 5e-4

@@ -58,7 +58,9 @@ FORMAT = "pbd-plan/1"
 @dataclass(frozen=True)
 class PlannerSettings:
     """usable_position [m]: a surface serves planning when three standard errors of its
-    position where it was touched stay within this; min_points: and it has this many points;
+    position where it was touched stay within this (2 mm: the bound the holder fit calls a
+    surface's position identified by; a surface known to that is nearer the truth than a
+    drifting tracker's recording of the same contact); min_points: and it has this many points;
     projection_reach [m]: how far (median over
     a segment, in the C-space metric) projecting demonstrated points onto a state's fitted
     surfaces may move them: further, and the fitted surfaces disagree with what was shown
@@ -77,7 +79,7 @@ class PlannerSettings:
     path out only where it is within ``usable_position`` (in place of ``known_reach``, which
     serves models without a covariance)."""
 
-    usable_position: float = 1e-3
+    usable_position: float = 2e-3
     min_points: int = 20
     projection_reach: float = 3e-3
     known_reach: float = 1e-2
