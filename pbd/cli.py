@@ -16,7 +16,14 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
+# One BLAS thread unless the user says otherwise (set before numpy loads OpenBLAS): the
+# commands' matrices are small (at most about 10^4 x 60), and OpenBLAS's worker threads spin
+# while they wait, which on a 2-core host shared with other work doubled pbd fit's wall time
+# (2.7-4.0 s with one thread, 6.9-7.3 s with the default, the same model to 5e-11 in every
+# parameter).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402  (after the thread setting)
 
 from pbd.errors import InputError, PbdError
 
