@@ -42,6 +42,7 @@ from pbd.plan.taskgraph import best_sequence, transition_graph
 from pbd.plan.verify import PENETRATION, SPACING, PathCheck, check_path, densify_at, onto_surface
 from pbd.task.clearance import max_penetration
 from pbd.task.contacts import (
+    ContactCatalogue,
     FREE,
     assembled_formation,
     formation_label,
@@ -49,6 +50,7 @@ from pbd.task.contacts import (
     parse_formation,
 )
 from pbd.task.geometry import TaskGeometry
+from pbd.task.planar import points_in_polygon
 
 log = logging.getLogger(__name__)
 
@@ -413,6 +415,70 @@ class Planner:
         return x
 
     @cached_property
+    def _model_catalogue(self) -> ContactCatalogue | None:
+        """Every primitive contact of the model's fitted geometry (None without a holder fit)."""
+        geo = self.model.geometry(self.task)
+        return None if geo is None else ContactCatalogue(geo)
+
+    def deepest_contact(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per point of x (N, 4), the primitive contact of the model's fitted geometry that goes
+        deepest into a solid (a vertex inside the other polygon, on the edge nearest it:
+        catalogue index, -1 where nothing penetrates) and its depth [m]."""
+        cat = self._model_catalogue
+        geo = cat.task
+        dist = cat.segment_distances(x)  # (N, C)
+        groups: dict[tuple[str, str, str, int], list[int]] = {}
+        for j, c in enumerate(cat.contacts):
+            key = (c.part, c.support, c.vertex) if c.type == "VE" else (c.support, c.part, c.vertex)
+            groups.setdefault((c.type,) + key, []).append(j)
+        best = np.full(len(x), -1)
+        deep = np.zeros(len(x))
+        for (ctype, owner, other, vertex), cols in groups.items():
+            if ctype == "VE":
+                pts = geo.part_vertices(x, owner)[:, vertex][:, None, :]
+                inside = points_in_polygon(pts, geo.support(other).polygon.vertices)[:, 0]
+            else:
+                local = geo.to_part(x, other, geo.support(owner).polygon.vertices[vertex:vertex + 1])
+                inside = points_in_polygon(local, geo.part_polygon(other).vertices)[:, 0]
+            # a vertex inside a polygon is as deep as its distance to the polygon's nearest edge
+            near = np.argmin(dist[:, cols], axis=1)
+            d = np.where(inside, dist[np.arange(len(x)), np.asarray(cols)[near]], 0.0)
+            deeper = d > deep
+            best[deeper], deep[deeper] = np.asarray(cols)[near][deeper], d[deeper]
+        return best, deep
+
+    def push_out_of_model(self, state: str, x: np.ndarray, depth: float = 1e-4) -> np.ndarray:
+        """x (N, 4) with every point that goes more than ``depth`` [m] but less than
+        ``push_out_depth`` into the model's fitted geometry (the holder fit knows every edge,
+        touched or not) projected onto the surface of the contact that goes deepest, with the
+        state's own surfaces if they are trusted (a projection that moves a point further
+        than twice ``push_out_depth`` is not taken);
+        twice, since a push out of one solid can go into another. A model without a holder fit
+        leaves x as it is (its nominal geometry is not known to be where the supports are)."""
+        x = np.array(x, dtype=float)
+        if self._model_catalogue is None:
+            return x
+        cat = self._model_catalogue
+        own = self.own_surface(state)
+        for _ in range(2):
+            which, deep = self.deepest_contact(x)
+            todo = np.flatnonzero((deep > depth) & (deep < self.cfg.push_out_depth))
+            if not len(todo):
+                break
+            for j in np.unique(which[todo]):
+                c = cat.contacts[j]
+                if own is not None and c in own.contacts:
+                    continue
+                one = CSurface(self.task, (c,), (c.truth_params(cat.task),))
+                target = one if own is None else CSurface(self.task, own.contacts + one.contacts,
+                                                          own.params + one.params)
+                idx = todo[which[todo] == j]
+                y, ok = target.project(x[idx])
+                ok &= self.task.distance(y, x[idx]) <= 2 * self.cfg.push_out_depth  # a push, not a jump
+                x[idx[ok]] = y[ok]
+        return x
+
+    @cached_property
     def geometry(self) -> TaskGeometry:
         """The geometry paths are verified against: the model's own where it carries one (the
         holder fit's polygons, :meth:`CSpaceModel.geometry`), else the task's nominal one."""
@@ -446,6 +512,7 @@ class Planner:
                 break
         if surf is not None and moved:
             x = onto_surface(x, surf, self.task)
+        x = self.push_out_of_model(state, x)
         check = check_path(x, self.task, self.geometry, surf, SPACING)
         for _ in range(2):
             if check.depth <= PENETRATION:
@@ -468,7 +535,7 @@ class Planner:
         if surf is not None and inner.any():
             on, ok = surf.project(y[inner])
             y[np.flatnonzero(inner)[ok]] = on[ok]
-        return self.push_out(state, y)
+        return self.push_out_of_model(state, self.push_out(state, y))
 
     def judge(self, state: str, x: np.ndarray, check: PathCheck, exempt: frozenset) -> tuple[float, float, str]:
         """What is wrong with a refined path: its penetration of :attr:`geometry` beyond
