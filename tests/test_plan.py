@@ -687,3 +687,17 @@ def test_a_boundary_surface_known_only_to_millimetres_is_kept_clear_of_or_the_de
     assert too_close(planned) == []
     assert too_close(default_planner.denoise_all()) != []
     assert any(s.method == "demonstrated" and label in s.reason and "3 sigma" in s.reason for s in planned)
+
+
+def test_the_plan_says_how_well_each_surface_it_moves_on_is_known_where_it_uses_it(task, default_plan):
+    """Every contact of every state of the sequence has its 3-sigma position uncertainty over the
+    command's stretch in it, from the model's covariance: positive, finite, and within the 2 mm
+    that makes a surface usable, since the command planned on it; the plan file carries it."""
+    from pbd.plan.planner import plan_dict
+    from pbd.task.contacts import FREE, parse_formation
+
+    unc = default_plan.info["uncertainty"]
+    wanted = {c.label for st in default_plan.sequence if st != FREE for c in parse_formation(st, task)}
+    assert set(unc) == wanted
+    assert all(0 < v <= 2e-3 for v in unc.values())
+    assert plan_dict(default_plan)["command_uncertainty"] == pytest.approx(unc, rel=0, abs=0)

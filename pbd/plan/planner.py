@@ -709,10 +709,27 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
                     1e3 * verified.depth, verified.depth_at)
     info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
             "reasons": pl.reasons, "parts": parts, "part_reasons": reasons, "verified": verified,
-            "goal": f"goal {goal} ({source})"}
+            "goal": f"goal {goal} ({source})", "uncertainty": used_uncertainty(task, model, seq, parts)}
     index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
     refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
     return Plan(seq, segs, command, methods, info, refused, goal, source)
+
+
+def used_uncertainty(task: TaskGeometry, model: CSpaceModel, sequence: list[str], parts: list[np.ndarray]
+                     ) -> dict[str, float]:
+    """How well each surface the command moves on is known over the stretch it uses it: per
+    primitive contact, three standard deviations [m] of its position (ModelSurface.position_sd),
+    the largest over the command's points in the states that contain it (inf where the model
+    gives no uncertainty)."""
+    out: dict[str, float] = {}
+    for state, part in zip(sequence, parts):
+        if state == FREE:
+            continue
+        for c in sorted(parse_formation(state, task)):
+            ms = model.surfaces.get(c.label)
+            sd = float(np.max(ms.position_sd(part, task))) if ms is not None else float("inf")
+            out[c.label] = max(out.get(c.label, 0.0), 3 * sd)
+    return out
 
 
 def final_formations(pl: Planner) -> dict[str, list[str]]:
@@ -802,7 +819,9 @@ def plan_dict(plan: Plan) -> dict:
     (which formation the command ends in and why), each segment's and the command's
     ``verified`` (the path as written, checked along its whole length against the model's
     geometry: deepest penetration and distance off the fitted surface [m], and where, as edge
-    index + fraction)."""
+    index + fraction), and ``command_uncertainty``: per surface the command moves on, three
+    standard deviations [m] of its position over the stretch the command uses it (null where
+    the model gives none)."""
     return {
         "format": FORMAT,
         "sequence": plan.sequence,
@@ -815,6 +834,7 @@ def plan_dict(plan: Plan) -> dict:
         "command_methods": plan.command_methods,
         "command_reasons": plan.info.get("part_reasons", []),
         "command_verified": _verified(plan.info.get("verified")),
+        "command_uncertainty": {k: (v if np.isfinite(v) else None) for k, v in plan.info.get("uncertainty", {}).items()},
         "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "start": r.start, "stop": r.stop,
                      "reason": r.reason} for r in plan.refused],
     }

@@ -175,6 +175,16 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
     return out, judge
 
 
+def uncertainty_lines(plan: Plan) -> list[str]:
+    """How well the surfaces the command moves on are known where it uses them (3 SD [mm])."""
+    unc = plan.info.get("uncertainty") or {}
+    if not unc:
+        return []
+    text = ", ".join(f"`{k}` {'-' if not np.isfinite(v) else f'{1e3 * v:.2f}'}" for k, v in sorted(unc.items()))
+    return [f"Surfaces the command moves on, their position uncertainty over the stretch it uses them "
+            f"(3 SD, mm): {text}.", ""]
+
+
 def _yn(b: bool) -> str:
     return "yes" if b else "NO"
 
@@ -190,6 +200,7 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
              f"{cc.depth * 1e3:.2f} mm ({'within' if cc.depth <= PENETRATION else 'BEYOND'} "
              f"{PENETRATION * 1e3:.1f} mm); farthest from the C-surface of its state {cc.off * 1e3:.2f} mm"
              f"{f' (in `{cc.off_state}`)' if cc.off_state else ''}.", "",
+             *uncertainty_lines(plan),
              "| demo | # | state | method | noise removed? | obstacle-free | off surface [mm] | demonstrated [mm] | "
              "raw [mm] | derived [mm] | "
              "K&D [mm] (free, removed?) | straight [mm] (free, removed?) | most consistent [mm] (free, removed?) | "
