@@ -108,6 +108,7 @@ class ModelSurface:
     n_points: int = 0
     position_se: float | None = None
     cov: np.ndarray | None = None
+    _jacobian: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def x(self) -> np.ndarray:
@@ -126,7 +127,10 @@ class ModelSurface:
         if self.cov is None:
             se = self.position_se if self.position_se is not None else math.inf
             return np.full(len(q), float(se))
-        jac = SurfaceModel(self.type, self.part, task).jacobian(self.x, q)
+        if self._jacobian is None or self._jacobian[0] is not task:
+            self._jacobian = (task, SurfaceModel(self.type, self.part, task), self.x)
+        _, sm, x = self._jacobian
+        jac = sm.jacobian(x, q)
         return np.sqrt(np.clip(np.einsum("ni,ij,nj->n", jac, self.cov, jac), 0.0, None))
 
 

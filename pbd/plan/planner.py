@@ -461,8 +461,14 @@ class Planner:
         cat = self._model_catalogue
         own = self.own_surface(state)
         for _ in range(2):
-            which, deep = self.deepest_contact(x)
-            todo = np.flatnonzero((deep > depth) & (deep < self.cfg.push_out_depth))
+            near = np.flatnonzero(max_penetration(cat.task, x) > depth)  # cheap: vertex depths only
+            if not len(near):
+                break
+            found, deep = self.deepest_contact(x[near])
+            keep = (deep > depth) & (deep < self.cfg.push_out_depth)
+            todo = near[keep]
+            which = np.full(len(x), -1)
+            which[todo] = found[keep]
             if not len(todo):
                 break
             for j in np.unique(which[todo]):
