@@ -11,6 +11,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,9 +19,11 @@ from pbd.errors import ConfigError, FileFormatError, InputError
 from pbd.io.atomic import write_text
 from pbd.io.jsonio import read_json
 from pbd.learn.drift import DriftSettings
-from pbd.learn.pipeline import LearnResult
 from pbd.task.contacts import FREE, parse_formation
 from pbd.task.geometry import TaskGeometry
+
+if TYPE_CHECKING:  # the reader (pbd denoise) need not load the fitting stack
+    from pbd.learn.pipeline import LearnResult
 
 FORMAT = "pbd-model/1"
 

@@ -118,8 +118,10 @@ class Roadmap:
         """Inside a valid bounded subregion by at least eps, clear of every uncertain boundary
         by the distance asked (``clearance``), and each contact within the stretch of its edge
         that was touched (vectorised over q (N, 4))."""
-        return _valid(self.task, self.extra, self.patterns, q, self.bands) & self.within_extent(q) \
-            & _clear(self.task, self.extra, self.clearance, q)
+        q = np.atleast_2d(q)
+        phi = _phis(self.task, self.extra, q)
+        return _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q) \
+            & _clear_phi(self.clearance, phi, q)
 
     def within_extent(self, q: np.ndarray) -> np.ndarray:
         if self.extent is None or not len(self.surface.contacts):
@@ -174,15 +176,12 @@ class Roadmap:
 
 
 def _phis(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
-    """(N, k) values [m] of the boundary inequalities (each extra primitive's phi) at q."""
+    """(N, k) values [m] of the boundary inequalities (each extra primitive's phi) at q, all in
+    one evaluation of their stacked equations (CSurface)."""
     q = np.atleast_2d(q)
-    out = np.zeros((len(q), len(extra)))
-    if extra:
-        from pbd.task.contacts import surface_phi
-
-        for j, (c, p, _) in enumerate(extra):
-            out[:, j] = surface_phi(c.type, c.part, p, q, task)
-    return out
+    if not extra:
+        return np.zeros((len(q), 0))
+    return CSurface(task, tuple(c for c, _, _ in extra), tuple(p for _, p, _ in extra)).phi(q)
 
 
 def _signs(extra: list, phi: np.ndarray) -> np.ndarray:
@@ -191,12 +190,18 @@ def _signs(extra: list, phi: np.ndarray) -> np.ndarray:
     return np.where(phi > eps, 1, np.where(phi < -eps, -1, 0)).astype(int)
 
 
-def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
-           bands: dict[int, tuple[float, float]] | None = None) -> np.ndarray:
-    """Inside a valid bounded subregion: every informative boundary inequality beyond eps
-    with a sign pattern the demonstrations show, and every uninformative one (``bands``:
-    index -> the range of phi [m] the demonstrated points showed) within its band."""
-    phi = _phis(task, extra, q)
+def _codes(signs: np.ndarray) -> np.ndarray:
+    """Each row of signs (-1, 0, +1) as one integer (base 3), so that sets of sign patterns
+    compare as arrays."""
+    return (signs + 1) @ (3 ** np.arange(signs.shape[1], dtype=np.int64))
+
+
+def _valid_phi(extra: list, patterns: set, phi: np.ndarray,
+               bands: dict[int, tuple[float, float]] | None = None) -> np.ndarray:
+    """Inside a valid bounded subregion, from the boundary inequalities' values phi (N, k) [m]:
+    every informative inequality beyond eps with a sign pattern the demonstrations show, and
+    every uninformative one (``bands``: index -> the range of phi [m] the demonstrated points
+    showed) within its band."""
     pat = _signs(extra, phi)
     if pat.shape[1] == 0:
         return np.ones(len(pat), dtype=bool)
@@ -206,20 +211,18 @@ def _valid(task: TaskGeometry, extra: list, patterns: set, q: np.ndarray,
             ok &= (phi[:, j] >= lo) & (phi[:, j] <= hi)
         pat[:, list(bands)] = 1  # the band is the test for these
     strict = np.all(pat != 0, axis=1)
-    member = np.array([tuple(r) in patterns for r in pat])
-    return ok & strict & member
+    known = _codes(np.array(sorted(patterns), dtype=int).reshape(-1, pat.shape[1])) if patterns else np.zeros(0)
+    return ok & strict & np.isin(_codes(pat), known)
 
 
-def _clear(task: TaskGeometry, extra: list, clearance: dict[int, Callable[[np.ndarray], np.ndarray]],
-           q: np.ndarray) -> np.ndarray:
+def _clear_phi(clearance: dict[int, Callable[[np.ndarray], np.ndarray]], phi: np.ndarray,
+               q: np.ndarray) -> np.ndarray:
     """Whether each q (N, 4) is at least the asked distance [m] from every boundary inequality
-    that has one (``clearance``: index into ``extra`` -> q -> (N,) distance), on either side."""
-    q = np.atleast_2d(q)
+    that has one (``clearance``: index into ``extra`` -> q -> (N,) distance), on either side,
+    from their values phi (N, k) [m]."""
     ok = np.ones(len(q), dtype=bool)
-    if clearance:
-        phi = _phis(task, extra, q)
-        for j, need in clearance.items():
-            ok &= np.abs(phi[:, j]) >= need(q)
+    for j, need in clearance.items():
+        ok &= np.abs(phi[:, j]) >= need(q)
     return ok
 
 
@@ -228,11 +231,9 @@ def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     at a few points along each, projected onto S)."""
     if len(a) == 0:
         return np.zeros(0, dtype=bool)
-    ok = np.ones(len(a), dtype=bool)
-    for t in np.linspace(0, 1, rm.info.get("line_checks", 4) + 2)[1:-1]:
-        mid, conv = rm.surface.project(a + t * (b - a))
-        ok &= conv & rm.valid(mid)
-    return ok
+    t = np.linspace(0, 1, rm.info.get("line_checks", 4) + 2)[1:-1, None, None]
+    mid, conv = rm.surface.project((a + t * (b - a)).reshape(-1, 4))  # every check point at once
+    return (conv & rm.valid(mid)).reshape(len(t), len(a)).all(axis=0)
 
 
 def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator,
@@ -324,8 +325,9 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=not head_contact)
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
-            keep = ok & _valid(task, extra, patterns, q, bands) & task.within_limits(q) \
-                & _clear(task, extra, keep_off, q)
+            phi = _phis(task, extra, q)
+            keep = ok & _valid_phi(extra, patterns, phi, bands) & task.within_limits(q) \
+                & _clear_phi(keep_off, phi, q)
             if extent is not None:
                 ue = surface.along(q)
                 keep &= np.all((ue >= extent[:, 0]) & (ue <= extent[:, 1]), axis=1)
