@@ -111,13 +111,14 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     if len(set(names)) != len(names):
         raise InputError(f"two demonstrations share a name: {sorted(n for n in names if names.count(n) > 1)[0]}")
     labels = segment(task, demos, segmentation, progress)
-    ds, indep, holder, fits = _fit(task, demos, labels, joint, settings, progress)
+    evidence = confident_labels(demos, labels) if segmentation == "refined" else labels
+    ds, indep, holder, fits = _fit(task, demos, labels, evidence, joint, settings, progress)
     offsets: dict[str, np.ndarray] = {}
     for _ in range(drift.rounds if drift is not None else 0):
         # the drift of the original recordings against the latest fits, then fit again
         surfaces = {label: f.params for label, f in fits.items() if usable_surface(f.n_points, f.position_se)}
         fixed, offsets = compensate(task, demos, labels, surfaces, drift)
-        ds, indep, holder, fits = _fit(task, fixed, labels, joint, settings, None)
+        ds, indep, holder, fits = _fit(task, fixed, labels, evidence, joint, settings, None)
         if progress:
             largest = max((float(np.abs(o).max(initial=0.0)) for o in offsets.values()), default=0.0)
             progress(f"tracker drift taken out (largest {1e3 * largest:.2f} mm), fitted again")
@@ -131,17 +132,30 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     return res
 
 
-def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[str]], joint: bool,
-         settings: FitSettings | None, progress: Callable[[str], None] | None
+def confident_labels(demos: list[Demonstration], labels: dict[str, list[str]]) -> dict[str, list[str]]:
+    """The refined labels where the operator's agree with them, '' (no state) elsewhere: a
+    sample whose state the operator and the force signal disagree on is evidence for neither
+    surface. On the outside variant's seed 2 the holder fit from all refined labels turned the
+    holder 2.45 deg from the truth (residual scale 0.89 mm); from the agreeing ones 0.21 deg
+    (0.50 mm), with 88 % of the samples kept; elsewhere it changes the placement by less
+    than its standard deviation."""
+    by_name = {d.name: d for d in demos}
+    return {name: [r if r == o else "" for r, o in zip(lab, by_name[name].label)] for name, lab in labels.items()}
+
+
+def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[str]],
+         evidence: dict[str, list[str]], joint: bool, settings: FitSettings | None,
+         progress: Callable[[str], None] | None
          ) -> tuple[DataSets, dict[str, SurfaceFit], HolderFit | None, dict[str, SurfaceFit]]:
-    """Data sets, independent fits, the holder fit (None unless joint) and the reported fits."""
+    """Data sets, independent fits (from ``labels``), the holder fit (None unless joint; from
+    the samples ``evidence`` labels) and the reported fits."""
     ds = build_datasets(task, demos, labels)
     indep = fit_independent(ds.surfaces, task, settings)
     if progress:
         progress(f"fitted {len(indep)} surfaces independently (the paper's baseline)")
     if not joint:
         return ds, indep, None, indep
-    holder = fit_holder(task, demos, labels, [f.contact for f in indep.values()], settings)
+    holder = fit_holder(task, demos, evidence, [f.contact for f in indep.values()], settings)
     fits = {label: f for label, f in surface_fits(holder).items() if label in indep}
     if progress:
         g, sd = holder.placement, holder.placement_sd
