@@ -77,7 +77,7 @@ class PlannerSettings:
     passed through at the task level; clearance_sigmas: where the model gives a surface's
     parameter covariance, how many standard deviations of its position (ModelSurface.position_sd)
     count as where it may be: a path keeps that far from a boundary surface wherever it exceeds
-    ``usable_position`` (or follows the demonstration there), and a touched surface pushes a
+    ``clearance_above`` [m] (or follows the demonstration there), and a touched surface pushes a
     path out only where it is within ``usable_position`` (in place of ``known_reach``, which
     serves models without a covariance)."""
 
@@ -88,6 +88,7 @@ class PlannerSettings:
     push_out_depth: float = 3e-3
     label_contradiction: float = 3e-3
     clearance_sigmas: float = 3.0
+    clearance_above: float = 1e-3
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -325,11 +326,11 @@ class Planner:
     def clearances(self) -> dict[str, object]:
         """For every surface whose parameter covariance the model gives, the distance [m] a
         path is to keep from it at configurations q (N, 4): ``clearance_sigmas`` standard
-        deviations of its position there where that exceeds ``usable_position``, else 0."""
+        deviations of its position there where that exceeds ``clearance_above``, else 0."""
         out = {}
         for label, ms in self.model.surfaces.items():
             if ms.cov is not None:
-                out[label] = partial(_clearance, ms, self.task, self.cfg.clearance_sigmas, self.cfg.usable_position)
+                out[label] = partial(_clearance, ms, self.task, self.cfg.clearance_sigmas, self.cfg.clearance_above)
         return out
 
     def known_at(self, label: str, q: np.ndarray, tree: cKDTree) -> np.ndarray:
@@ -451,8 +452,9 @@ class Planner:
         """x (N, 4) with every point that goes more than ``depth`` [m] but less than
         ``push_out_depth`` into the model's fitted geometry (the holder fit knows every edge,
         touched or not) projected onto the surface of the contact that goes deepest, with the
-        state's own surfaces if they are trusted (a projection that moves a point further
-        than twice ``push_out_depth`` is not taken);
+        state's own surfaces if they are trusted (onto that surface alone where the two do
+        not meet there; a projection that moves a point further than twice ``push_out_depth``
+        is not taken);
         twice, since a push out of one solid can go into another. A model without a holder fit
         leaves x as it is (its nominal geometry is not known to be where the supports are)."""
         x = np.array(x, dtype=float)
@@ -480,6 +482,11 @@ class Planner:
                                                           own.params + one.params)
                 idx = todo[which[todo] == j]
                 y, ok = target.project(x[idx])
+                if target is not one and not ok.all():
+                    # not on the state's surfaces here (a via point the projection could not place):
+                    # out of the solid comes first
+                    y1, ok1 = one.project(x[idx])
+                    y, ok = np.where(ok[:, None], y, y1), ok | ok1
                 ok &= self.task.distance(y, x[idx]) <= 2 * self.cfg.push_out_depth  # a push, not a jump
                 x[idx[ok]] = y[ok]
         return x
