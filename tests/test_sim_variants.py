@@ -17,7 +17,7 @@ import pytest
 
 from conftest import ROOT
 
-from pbd.cli import default_demos_dir, main
+from pbd.cli import main
 from pbd.io.demo import read_demo, write_demo
 from pbd.learn.evaluation import truth_task
 from pbd.sim.checks import seated_formation
@@ -57,8 +57,13 @@ def sets(made):
 
 @pytest.fixture(scope="module")
 def default_demo1(task):
-    """The embedded default's demo1: seed 0, index 0, the default configuration."""
-    return read_demo(default_demos_dir() / "demo1.csv", task)
+    """The default's demo1 (seed 0, index 0, the default configuration), simulated here rather
+    than read from the embedded file: what a variant adds is compared bit for bit, and the
+    embedded file was made on another BLAS kernel, whose last bits differ (it agrees with this
+    to within a micrometre: tests/test_simulator.py)."""
+    from pbd.sim.simulator import simulate_demo
+
+    return simulate_demo(task, 0, 0, name="demo1")
 
 
 def _free(demo) -> np.ndarray:
