@@ -59,7 +59,14 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
 from pbd.learn.datasets import segments_of
-from pbd.learn.regression import FitSettings, SurfaceFit, SurfaceModel, inlier_mask
+from pbd.learn.regression import (
+    FitSettings,
+    SurfaceFit,
+    SurfaceModel,
+    condition_number,
+    inlier_mask,
+    position_uncertainty,
+)
 from pbd.task.contacts import FREE, PrimitiveContact, parse_formation
 from pbd.task.geometry import PARTS, CadUncertainty, Polygon, TaskGeometry, rotation
 
@@ -498,14 +505,12 @@ def surface_fits(fit: HolderFit, rule: Identification | None = None) -> dict[str
         r = sm.residual(x[j], q)
         jac = sm.jacobian(x[j], q)
         # how well it is known where it was touched (never touched: not known there at all)
-        pos = float(np.sqrt(np.max(np.einsum("ni,ij,nj->n", jac, covs[j], jac)))) if len(q) else float("inf")
+        pos = position_uncertainty(jac, covs[j]) if len(q) else float("inf")
         se = np.sqrt(np.clip(np.diag(covs[j]), 0.0, None))
         ok, reason = rule.judge(se, pos)
-        sv = np.linalg.svd(jac / np.maximum(np.linalg.norm(jac, axis=0), 1e-300), compute_uv=False) \
-            if len(q) >= 4 else np.array([1.0, 0.0])
         out[c.label] = SurfaceFit(
             c, x[j], se, float(np.sqrt(np.mean(r * r))) if len(r) else float("nan"), len(idx),
             v.states[c.label], v.demos[c.label], ok, reason,
-            float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"), method="holder",
+            condition_number(jac) if len(q) >= 4 else float("inf"), method="holder",
             inliers=fit.inliers[idx], position_se=pos, extra={"cov": covs[j]})
     return dict(sorted(out.items()))

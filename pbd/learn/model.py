@@ -17,6 +17,7 @@ import numpy as np
 
 from pbd.errors import ConfigError, FileFormatError, InputError
 from pbd.io.atomic import write_text
+from pbd.io.demo import truth_geometry
 from pbd.io.jsonio import read_json
 from pbd.learn.drift import DriftSettings
 from pbd.task.contacts import FREE, parse_formation
@@ -66,15 +67,6 @@ def model_dict(res: LearnResult) -> dict:
     return out
 
 
-def geometry_dict(task: TaskGeometry) -> dict:
-    """Polygons of a task as the demonstrations' ``truth.geometry`` holds them (formats.md)."""
-    h = task.head
-    return {"supports": [{"name": s.name, "polygon": s.polygon.vertices.tolist()} for s in task.supports],
-            "body": {"polygon": task.body.polygon.vertices.tolist()},
-            "head": {"polygon": h.polygon.vertices.tolist(), "origin": h.origin.tolist(), "axis": h.axis.tolist(),
-                     "delta_max": float(h.delta_max)}}
-
-
 def holder_dict(res: LearnResult) -> dict:
     """The holder fit: its placement against the CAD (about ``about``) with one-sigma
     uncertainties, the residual scale, and the fitted polygons (``geometry``)."""
@@ -84,7 +76,7 @@ def holder_dict(res: LearnResult) -> dict:
             "placement_sd": {"y": float(sd[0]), "z": float(sd[1]), "angle_rad": float(sd[2])},
             "about": fit.model.c0.tolist(), "sigma": float(fit.sigma),
             "samples": int(len(fit.inliers)), "outliers": int(np.count_nonzero(~fit.inliers)),
-            "geometry": geometry_dict(fit.geometry())}
+            "geometry": truth_geometry(fit.geometry())}
 
 
 def write_model(res: LearnResult, path: str | Path) -> Path:

@@ -199,7 +199,8 @@ def _orient(x: np.ndarray, nominal: np.ndarray) -> np.ndarray:
     return x
 
 
-def _condition(jac: np.ndarray) -> float:
+def condition_number(jac: np.ndarray) -> float:
+    """Condition number of the column-scaled Jacobian (inf where it is singular)."""
     scale = np.linalg.norm(jac, axis=0)
     sv = np.linalg.svd(jac / np.where(scale > 0, scale, 1.0), compute_uv=False)
     return float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
@@ -221,7 +222,7 @@ def statistics(model: SurfaceModel, x: np.ndarray, q: np.ndarray) -> tuple[float
     s2 = float(r @ r) / dof
     cov = s2 * np.linalg.pinv(jac.T @ jac, rcond=1e-15)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
-    return float(np.sqrt(np.mean(r * r))), se, _condition(jac), position_uncertainty(jac, cov)
+    return float(np.sqrt(np.mean(r * r))), se, condition_number(jac), position_uncertainty(jac, cov)
 
 
 def inlier_mask(r: np.ndarray, settings: FitSettings) -> np.ndarray:
@@ -286,107 +287,3 @@ def fit_surface(data: SurfaceData, task: TaskGeometry, settings: FitSettings | N
 def fit_independent(datasets: dict[str, SurfaceData], task: TaskGeometry,
                     settings: FitSettings | None = None) -> dict[str, SurfaceFit]:
     return {label: fit_surface(sd, task, settings) for label, sd in datasets.items()}
-
-
-# --- joint fit: shared physical features --------------------------------------------------------
-
-
-def surface_features(contact: PrimitiveContact) -> tuple[tuple, tuple]:
-    """The two physical features a primitive surface is made of: its vertex and its edge line.
-
-    VE: the part's vertex (part frame) and the support's edge line (task frame);
-    EV: the support's vertex (task frame) and the part's edge line (part frame).
-    Surfaces naming the same feature share its parameters in the joint fit.
-    """
-    if contact.type == "VE":
-        return ("vertex", contact.part, contact.vertex), ("line", contact.support, contact.edge)
-    return ("vertex", contact.support, contact.vertex), ("line", contact.part, contact.edge)
-
-
-def fit_joint(datasets: dict[str, SurfaceData], task: TaskGeometry, independent: dict[str, SurfaceFit],
-              settings: FitSettings | None = None) -> dict[str, SurfaceFit]:
-    """Fit all surfaces together, each physical vertex and edge line being one set of
-    parameters across every surface that involves it.
-
-    Starts from the independent fits (each feature from the surface that determines it
-    best); surfaces with too few points stay as they were.
-    """
-    cfg = settings or FitSettings()
-    usable = [k for k, f in independent.items() if f.n_points >= max(cfg.min_points, 5)]
-    if not usable:
-        return {k: f for k, f in independent.items()}
-    # feature layout and start values
-    slots: dict[tuple, int] = {}
-    start: list[float] = []
-    best_se: dict[tuple, float] = {}
-    for k in usable:
-        f = independent[k]
-        fv, fl = surface_features(f.contact)
-        for feat, vals, se in ((fv, f.x[:2], max(f.se[0], f.se[1])), (fl, f.x[2:], f.se[2])):
-            se = se if np.isfinite(se) else np.inf
-            if feat not in slots:
-                slots[feat] = len(start)
-                start += list(vals)
-                best_se[feat] = se
-            elif se < best_se[feat]:
-                start[slots[feat]:slots[feat] + 2] = list(vals)
-                best_se[feat] = se
-    x0 = np.array(start)
-    models = {k: SurfaceModel(independent[k].contact.type, independent[k].contact.part, task) for k in usable}
-    cols = {}
-    for k in usable:
-        fv, fl = surface_features(independent[k].contact)
-        cols[k] = np.r_[slots[fv], slots[fv] + 1, slots[fl], slots[fl] + 1]
-    keep = {k: independent[k].inliers if independent[k].inliers is not None
-            else np.ones(datasets[k].n_points, dtype=bool) for k in usable}
-    x_scale = np.tile([0.01, 0.01], len(x0) // 2)
-    for feat, i in slots.items():
-        if feat[0] == "line":
-            x_scale[i:i + 2] = [0.1, 0.01]
-    x = x0
-    for attempt in range(3):
-        # outliers were removed by the independent fits: plain least squares (Levenberg-
-        # Marquardt); then again without the outliers the joint surfaces show
-        pts = {k: datasets[k].q[keep[k]] for k in usable}
-        rows, r0 = {}, 0
-        for k in usable:
-            rows[k] = slice(r0, r0 + len(pts[k]))
-            r0 += len(pts[k])
-
-        def residual(x, pts=pts):
-            return np.concatenate([models[k].residual(x[cols[k]], pts[k]) for k in usable])
-
-        def jacobian(x, pts=pts, rows=rows, r0=r0):
-            jac = np.zeros((r0, len(x)))
-            for k in usable:
-                jac[rows[k], cols[k]] = models[k].jacobian(x[cols[k]], pts[k])
-            return jac
-
-        x = least_squares(residual, x, jac=jacobian, method="lm", x_scale=x_scale).x
-        if attempt == 2:
-            break
-        new_keep = {k: inlier_mask(models[k].residual(x[cols[k]], datasets[k].q), cfg) for k in usable}
-        new_keep = {k: v if v.sum() >= max(cfg.min_points, 5) else keep[k] for k, v in new_keep.items()}
-        if all(np.array_equal(new_keep[k], keep[k]) for k in usable):
-            break
-        keep = new_keep
-    jac = jacobian(x)
-    r = residual(x)
-    dof = max(len(r) - len(x), 1)
-    cov = float(r @ r) / dof * np.linalg.pinv(jac.T @ jac, rcond=1e-15)
-    se_all = np.sqrt(np.clip(np.diag(cov), 0, None))
-    out = dict(independent)
-    for k in usable:
-        f = independent[k]
-        xi = _orient(x[cols[k]], nominal_normal(f.contact, task))
-        ri = models[k].residual(xi, pts[k])
-        se = se_all[cols[k]]
-        ok, reason = judge(se, len(pts[k]), cfg)
-        sub = jac[rows[k]][:, cols[k]]
-        pos = position_uncertainty(sub, cov[np.ix_(cols[k], cols[k])])
-        out[k] = SurfaceFit(f.contact, xi, se, float(np.sqrt(np.mean(ri * ri))), f.n_points, f.states, f.demos, ok,
-                            reason, _condition(sub), method="joint", inliers=keep[k], position_se=pos,
-                            extra={"shared_with": sorted(j for j in usable if j != k and
-                                                         set(surface_features(independent[j].contact))
-                                                         & set(surface_features(f.contact)))})
-    return out

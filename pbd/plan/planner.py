@@ -145,6 +145,11 @@ def _clearance(ms, task: TaskGeometry, sigmas: float, tolerance: float, q: np.nd
     return np.where(need > tolerance, need, 0.0)
 
 
+def _on_both(own: CSurface | None, one: CSurface) -> CSurface:
+    """The surface on which a state's own contacts (None: not trusted) and one more hold."""
+    return one if own is None else CSurface(own.task, own.contacts + one.contacts, own.params + one.params)
+
+
 def _joined(*parts: str) -> str:
     """Reasons joined into one sentence, the empty ones left out."""
     return "; ".join(p for p in parts if p)
@@ -406,8 +411,7 @@ class Planner:
                     inside[np.flatnonzero(inside)[~self.known_at(one.contacts[0].label, x[inside], tree)]] = False
                 if not inside.any():
                     continue
-                target = one if surf is None else CSurface(self.task, surf.contacts + one.contacts,
-                                                           surf.params + one.params)
+                target = _on_both(surf, one)
                 y, ok = target.project(x[inside])
                 x[np.flatnonzero(inside)[ok]] = y[ok]
                 moved = moved or bool(ok.any())
@@ -421,6 +425,16 @@ class Planner:
         geo = self.model.geometry(self.task)
         return None if geo is None else ContactCatalogue(geo)
 
+    @cached_property
+    def _vertex_groups(self) -> dict[tuple[str, str, str, int], list[int]]:
+        """The model catalogue's contacts by the vertex they press and the polygon it goes into:
+        (type, vertex owner, other polygon's owner, vertex) -> catalogue columns."""
+        groups: dict[tuple[str, str, str, int], list[int]] = {}
+        for j, c in enumerate(self._model_catalogue.contacts):
+            key = (c.part, c.support, c.vertex) if c.type == "VE" else (c.support, c.part, c.vertex)
+            groups.setdefault((c.type,) + key, []).append(j)
+        return groups
+
     def deepest_contact(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per point of x (N, 4), the primitive contact of the model's fitted geometry that goes
         deepest into a solid (a vertex inside the other polygon, on the edge nearest it:
@@ -428,13 +442,9 @@ class Planner:
         cat = self._model_catalogue
         geo = cat.task
         dist = cat.segment_distances(x)  # (N, C)
-        groups: dict[tuple[str, str, str, int], list[int]] = {}
-        for j, c in enumerate(cat.contacts):
-            key = (c.part, c.support, c.vertex) if c.type == "VE" else (c.support, c.part, c.vertex)
-            groups.setdefault((c.type,) + key, []).append(j)
         best = np.full(len(x), -1)
         deep = np.zeros(len(x))
-        for (ctype, owner, other, vertex), cols in groups.items():
+        for (ctype, owner, other, vertex), cols in self._vertex_groups.items():
             if ctype == "VE":
                 pts = geo.part_vertices(x, owner)[:, vertex][:, None, :]
                 inside = points_in_polygon(pts, geo.support(other).polygon.vertices)[:, 0]
@@ -478,8 +488,7 @@ class Planner:
                 if own is not None and c in own.contacts:
                     continue
                 one = CSurface(self.task, (c,), (c.truth_params(cat.task),))
-                target = one if own is None else CSurface(self.task, own.contacts + one.contacts,
-                                                          own.params + one.params)
+                target = _on_both(own, one)
                 idx = todo[which[todo] == j]
                 y, ok = target.project(x[idx])
                 if target is not one and not ok.all():

@@ -234,6 +234,18 @@ def _settle(plan: Plan, c: _Ctx) -> None:
     plan.hold(c.dur(0.5), "release")
 
 
+def _loop_hesitate_swing(plan: Plan, c: _Ctx, rng: np.random.Generator) -> None:
+    """From the base in the seat: the injected loop (the base lifted 6 mm plus the press off the
+    floor and put back), a hesitation with micro-motions, then the swing upright and settling."""
+    lifted = plan.end + np.array([0.0, 0.006 + c.press, 0.0, 0.0])
+    down = plan.end
+    plan.move(lifted, c.dur(0.6), "lift off (loop)", noise=True)
+    plan.move(down, c.dur(0.6), "put back (loop)", noise=True)
+    plan.hold(c.dur(0.8), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
+    _swing_in(plan, c)
+    _settle(plan, c)
+
+
 def base_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
     """Enter from one side, the head leaning back; base into the seat, then swing upright.
 
@@ -242,13 +254,7 @@ def base_first(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan
     """
     c, theta, plan = _begin("base-first", feat, rng, side)
     _base_into_seat(plan, c, theta, side)
-    lifted = plan.end + np.array([0.0, 0.006 + c.press, 0.0, 0.0])
-    down = plan.end
-    plan.move(lifted, c.dur(0.6), "lift off (loop)", noise=True)
-    plan.move(down, c.dur(0.6), "put back (loop)", noise=True)
-    plan.hold(c.dur(0.8), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
-    _swing_in(plan, c)
-    _settle(plan, c)
+    _loop_hesitate_swing(plan, c, rng)
     return plan
 
 
@@ -471,13 +477,7 @@ def tipped_in(feat: Features, rng: np.random.Generator, side: int = -1) -> Plan:
     y_in = c.f.q_assembled[0] - side * 0.004
     _tip_in(plan, c, theta, y_in)
     plan.move(c.base_on(c.f.seat.z_floor, theta, y_in), c.dur(1.2), "base into seat")
-    lifted = plan.end + np.array([0.0, 0.006 + c.press, 0.0, 0.0])
-    down = plan.end
-    plan.move(lifted, c.dur(0.6), "lift off (loop)", noise=True)
-    plan.move(down, c.dur(0.6), "put back (loop)", noise=True)
-    plan.hold(c.dur(0.8), "hesitate", noise=True, wiggle=c.wiggle(), rng=rng)
-    _swing_in(plan, c)
-    _settle(plan, c)
+    _loop_hesitate_swing(plan, c, rng)
     return plan
 
 
