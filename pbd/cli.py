@@ -266,19 +266,23 @@ def cmd_fit(args) -> int:
 
 def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None = None,
                   config: Path | None = None):
+    from pbd.background import Background
     from pbd.io.atomic import write_text
     from pbd.learn.model import read_model
     from pbd.learn.pipeline import segment
     from pbd.plan.planner import denoise, settings_from_toml, write_plan
-    from pbd.plan.report import markdown
+    from pbd.plan.report import labelled_figures, markdown
 
     settings = settings_from_toml(config) if config is not None else None
     model = read_model(model_path, task)
     labels = segment(task, demos, model.segmentation)
-    plan = denoise(task, model, demos, labels, settings)
-    write_plan(plan, out)
-    if report is not None:
-        write_text(report, markdown(task, plan, demos))
+    # the report's figures that need the demonstrations alone (the oracle's true shortest
+    # paths, the raw and Kaiser & Dillmann baselines) on the other core while this one plans
+    with Background(labelled_figures, task, demos, labels, parallel=report is not None) as figures:
+        plan = denoise(task, model, demos, labels, settings)
+        write_plan(plan, out)
+        if report is not None:
+            write_text(report, markdown(task, plan, demos, figures.result()))
     return plan
 
 

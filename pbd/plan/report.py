@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbd.io.demo import Demonstration
+from pbd.learn.datasets import segments_of
 from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
@@ -122,13 +123,71 @@ def command_check(task: TaskGeometry, plan: Plan, geo: TaskGeometry) -> CommandC
     return CommandCheck(whole.depth, whole.depth_at, off, where, whole.points)
 
 
-def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[list[Row], str]:
-    """The table's rows, and which geometry judged obstacle-freeness ('true' or 'nominal')."""
+@dataclass(frozen=True)
+class DemonstrationFigures:
+    """The figures of a report row that depend on the demonstrated segment alone, not on the
+    plan: whether the raw path is obstacle-free, the Kaiser & Dillmann baseline's length [m]
+    and whether it is, and (ground truth, contact segments with injected suboptimal motion)
+    the true shortest path's length and the teacher's true length [m] (None elsewhere)."""
+
+    raw_free: bool
+    kd: float
+    kd_free: bool
+    shortest: float | None = None
+    taught: float | None = None
+
+
+def _free(path: np.ndarray, task: TaskGeometry, geo: TaskGeometry) -> bool:
+    """No support of ``geo`` penetrated beyond PENETRATION [m] anywhere along ``path``."""
+    return check_path(path, task, geo).free(PENETRATION)
+
+
+def demonstration_figures(task: TaskGeometry, geo: TaskGeometry, d: Demonstration, demonstrated: np.ndarray,
+                          state: str, index: int, start: int, stop: int) -> DemonstrationFigures:
+    """The plan-independent figures of segment ``index`` of demonstration ``d`` (samples
+    [start, stop), its points ``demonstrated`` (N, 4)), judged against ``geo``."""
+    kd = kaiser_dillmann(demonstrated, task, 1e-3, 1e-3)
+    shortest = taught_len = None
+    noisy = None if d.true_noise is None else bool(d.true_noise[start:stop].any())
+    if noisy and d.true_q is not None and d.truth_geometry and state != FREE:
+        taught = d.true_q[start:stop]
+        rng = np.random.default_rng([zlib.crc32(d.name.encode()), index])  # the same figure every run
+        # between the teacher's own (true) ends, as the teacher's length is
+        best_len = true_shortest(geo, state, taught[0], taught[-1], taught, rng)
+        if np.isfinite(best_len) and task.path_length(taught) > best_len + MIN_EXCESS:
+            shortest, taught_len = best_len, task.path_length(taught)
+    return DemonstrationFigures(_free(demonstrated, task, geo), task.path_length(kd), _free(kd, task, geo),
+                                shortest, taught_len)
+
+
+def labelled_figures(task: TaskGeometry, demos: list[Demonstration],
+                     labels: dict[str, list[str]]) -> dict[tuple, DemonstrationFigures]:
+    """:func:`demonstration_figures` of every labelled segment (the planner's segments, refused
+    ones included, :func:`pbd.learn.datasets.segments_of`), on the recorded points, keyed by
+    (demo, index, state, start, stop): what :func:`rows` needs of each before the plan is
+    there (``pbd denoise`` computes them on the other core while it plans)."""
+    geo, _ = judge_geometry(task, demos)
+    out = {}
+    for d in demos:
+        for i, seg in enumerate(segments_of(d.name, labels[d.name])):
+            out[(d.name, i, seg.state, seg.start, seg.stop)] = demonstration_figures(
+                task, geo, d, d.q[seg.start:seg.stop], seg.state, i, seg.start, seg.stop)
+    return out
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """The same array, bit for bit (shape, dtype and every value)."""
+    a, b = np.ascontiguousarray(a), np.ascontiguousarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
+         known: dict[tuple, DemonstrationFigures] | None = None) -> tuple[list[Row], str]:
+    """The table's rows, and which geometry judged obstacle-freeness ('true' or 'nominal').
+    known: :func:`labelled_figures`, used for a segment whose planned points are the recorded
+    ones bit for bit (else its figures are computed here: the same either way)."""
     geo, judge = judge_geometry(task, demos)
     by_name = {d.name: d for d in demos}
-
-    def free(path):
-        return check_path(path, task, geo).free(PENETRATION)
 
     # neighbours of each segment, for the most consistent demonstration of the same state pair
     # (a refused segment is nobody's neighbour: what happened there is not known)
@@ -146,14 +205,10 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
         ok = judged.free(PENETRATION)
         d = by_name[s.demo]
         noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())
-        shortest = taught_len = None
-        if noisy and d.true_q is not None and d.truth_geometry and s.state != FREE:
-            taught = d.true_q[s.start:s.stop]
-            rng = np.random.default_rng([zlib.crc32(s.demo.encode()), s.index])  # the same figure every run
-            # between the teacher's own (true) ends, as the teacher's length is
-            best_len = true_shortest(geo, s.state, taught[0], taught[-1], taught, rng)
-            if np.isfinite(best_len) and task.path_length(taught) > best_len + MIN_EXCESS:
-                shortest, taught_len = best_len, task.path_length(taught)
+        fig = (known or {}).get((s.demo, s.index, s.state, s.start, s.stop))
+        if fig is None or not _same(s.demonstrated, d.q[s.start:s.stop]):
+            fig = demonstration_figures(task, geo, d, s.demonstrated, s.state, s.index, s.start, s.stop)
+        shortest, taught_len = fig.shortest, fig.taught
 
         def excess_of(length: float) -> float | None:
             return None if shortest is None else (taught_len - length) / (taught_len - shortest)
@@ -164,14 +219,13 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> tuple[li
                 return "Yes"
             return "No noise" if noisy is False else "No"
 
-        kd = kaiser_dillmann(s.demonstrated, task, 1e-3, 1e-3)
         line = straight_line(s.derived[0], s.derived[-1], task)
         mc = best[key[(s.demo, s.index)]].shown
-        lk, ll, lm = task.path_length(kd), task.path_length(line), task.path_length(mc)
-        fk, fl, fm = free(kd), free(line), free(mc)
+        lk, ll, lm = fig.kd, task.path_length(line), task.path_length(mc)
+        fk, fl, fm = fig.kd_free, _free(line, task, geo), _free(mc, task, geo)
         out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok,
-                       judged.off, verdict(ok, lv), lk, fk, ll, fl, lm, fm, free(s.demonstrated), shortest, excess_of(lv),
-                       verdict(fk, lk), verdict(fl, ll), verdict(fm, lm)))
+                       judged.off, verdict(ok, lv), lk, fk, ll, fl, lm, fm, fig.raw_free, shortest,
+                       excess_of(lv), verdict(fk, lk), verdict(fl, ll), verdict(fm, lm)))
     return out, judge
 
 
@@ -189,8 +243,10 @@ def _yn(b: bool) -> str:
     return "yes" if b else "NO"
 
 
-def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration]) -> str:
-    rs, judge = rows(task, plan, demos)
+def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
+             known: dict[tuple, DemonstrationFigures] | None = None) -> str:
+    """The report (Markdown); known: as for :func:`rows`."""
+    rs, judge = rows(task, plan, demos, known)
     cc = command_check(task, plan, judge_geometry(task, demos)[0])
     goal = f" Goal `{plan.goal}`: {plan.goal_source}." if plan.goal else ""
     lines = ["# Noise removal", "", DEFINITIONS.format(judge=judge), "",

@@ -1,0 +1,86 @@
+"""Work done on the machine's other core while this process goes on: a function called in a
+forked child process, its result read back when it is needed.
+
+Method: ``os.fork`` through :mod:`multiprocessing`'s "fork" context, so the child starts
+with this process's memory (imported modules, demonstrations, geometry: nothing is pickled
+on the way in) and only the result is pickled back through a pipe. The child runs the same
+code on the same inputs, so the result is the one the function gives in this process, bit
+for bit; a function whose result depends on nothing but its arguments (a seeded random
+stream included) gives the same figures whether it ran beside the rest or after it.
+
+Where ``fork`` is not available (Windows; macOS does not offer it by default), or the child
+fails or dies, :meth:`Background.result` calls the function in this process instead: the
+same result, only later. Times are wall-clock seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import pickle
+import signal
+from collections.abc import Callable
+from typing import Any
+
+from pbd.errors import PbdError
+
+log = logging.getLogger(__name__)
+
+
+def _child(fn: Callable[..., Any], args: tuple, conn) -> None:
+    """In the forked child: ignore Ctrl-C and SIGTERM (the parent reports them and ends the
+    child), call fn and send ("ok", result) or ("error", text) to the parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        conn.send(("ok", fn(*args)))
+    except (PbdError, ArithmeticError, LookupError, ValueError, TypeError, RuntimeError, OSError,
+            pickle.PicklingError) as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+class Background:
+    """fn(*args) started in a forked child process (see the module's notes); :meth:`result`
+    waits for it. Use as a context manager, so that the child is ended if the parent stops
+    before it asked for the result."""
+
+    def __init__(self, fn: Callable[..., Any], *args: Any, parallel: bool = True):
+        self.fn, self.args = fn, args
+        self._proc = self._conn = None
+        if parallel and "fork" in multiprocessing.get_all_start_methods():
+            ctx = multiprocessing.get_context("fork")
+            self._conn, child_conn = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=_child, args=(fn, args, child_conn), daemon=True)
+            self._proc.start()
+            child_conn.close()
+
+    def result(self) -> Any:
+        """The function's result: the child's, or (no child, or it failed) computed here."""
+        if self._proc is not None:
+            try:
+                status, value = self._conn.recv()
+            except EOFError:  # the child died before it sent anything
+                status, value = "error", f"child process ended with exit code {self._proc.exitcode}"
+            finally:
+                self.close()
+            if status == "ok":
+                return value
+            log.debug("background %s failed (%s): computed in this process", self.fn.__name__, value)
+        return self.fn(*self.args)
+
+    def close(self) -> None:
+        """End the child (if still running) and release the pipe."""
+        if self._proc is not None:
+            if self._proc.is_alive():
+                self._proc.terminate()
+            self._proc.join()
+            self._conn.close()
+            self._proc = None
+
+    def __enter__(self) -> Background:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,76 @@
+"""Work on the other core (pbd.background) and the denoising report's figures computed there
+before the plan exists (pbd.plan.report.labelled_figures): the same figures as in-process."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from conftest import quiet_learn
+
+from pbd.background import Background
+from pbd.cli import default_demos_dir
+from pbd.io.demo import read_demo
+
+
+def _pid_and_norm(x: np.ndarray) -> tuple[int, float]:
+    return os.getpid(), float(np.linalg.norm(x))
+
+
+def _fails(x: float) -> float:
+    if os.getpid() != PARENT:
+        raise ValueError("only in the child")
+    return 2.0 * x
+
+
+PARENT = os.getpid()
+
+
+def test_a_background_result_is_the_function_s_result_computed_in_another_process():
+    x = np.arange(12.0).reshape(3, 4)
+    with Background(_pid_and_norm, x) as job:
+        pid, norm = job.result()
+    assert pid != os.getpid()
+    assert norm == _pid_and_norm(x)[1]  # bit for bit
+
+
+def test_a_background_function_that_fails_in_the_child_is_computed_in_this_process():
+    with Background(_fails, 1.5) as job:
+        assert job.result() == 3.0
+
+
+def test_without_parallel_work_the_function_runs_in_this_process():
+    with Background(_pid_and_norm, np.ones(4), parallel=False) as job:
+        pid, norm = job.result()
+    assert pid == os.getpid() and norm == 2.0
+
+
+def test_the_report_rows_from_figures_computed_before_the_plan_are_those_computed_after_it(task):
+    """On the embedded default: every row of the denoising report is the same, field for
+    field, whether its demonstration-only figures (raw and Kaiser & Dillmann baselines, the
+    oracle's true shortest path) came from a forked child before the plan or were computed
+    with it; and no derived path removes much more than all of the teacher's excess over the
+    true shortest path (the derived path lies on the fitted surface, the oracle's on the
+    true one: a little more than 100 % is round-off of the two, not 150 %)."""
+    from pbd.learn.model import read_model, write_model
+    from pbd.plan.planner import denoise
+    from pbd.plan.report import labelled_figures, rows
+
+    demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
+    res = quiet_learn(task, demos)
+    with tempfile.TemporaryDirectory() as tmp:  # the model as pbd denoise reads it
+        model = read_model(write_model(res, Path(tmp) / "m.json"), task)
+    with Background(labelled_figures, task, demos, res.labels) as job:
+        plan = denoise(task, model, demos, res.labels)
+        known = job.result()
+    before, judge = rows(task, plan, demos, known)
+    after, judge_after = rows(task, plan, demos)
+    assert judge == judge_after == "true"
+    assert before == after
+    oracle = [r for r in before if r.shortest is not None]
+    assert oracle, "the default has noisy contact segments with ground truth"
+    for r in oracle:
+        assert 0.0 < r.shortest < r.derived + 1e-3  # [m]: within a millimetre of the derived path or shorter
+        assert r.excess_removed is not None and r.excess_removed <= 1.5
