@@ -23,6 +23,8 @@ from pbd.plan.baselines import (
     straight_line,
 )
 from pbd.plan.csurface import CSurface
+from pbd.plan.planner import PlannerSettings
+from pbd.plan.standoff import stand_off
 from pbd.plan.taskgraph import NoSequenceError, best_sequence, transition_graph
 from pbd.task.contacts import assembled_formation, formation_label, parse_formation
 
@@ -205,7 +207,12 @@ def test_denoise_default_demonstrations(tmp_path, task):
         if s["method"] == "roadmap" and s["state"] != "free":
             cs = tuple(sorted(parse_formation(s["state"], task)))
             surf = CSurface(task, cs, tuple(m.surfaces[c.label].params for c in cs))
-            assert np.abs(surf.phi(np.array(s["derived"]))).max() < 1e-4
+            # on the fitted surfaces, stood off to their free side by what each one's
+            # uncertainty asks, never further than the half millimetre stand_off allows
+            want = np.array([stand_off(m.surfaces[c.label].position_se, PlannerSettings().clearance_sigmas)
+                             for c in cs])
+            assert np.all(want <= 0.5e-3 + 1e-12)
+            assert np.abs(surf.phi(np.array(s["derived"])) - want).max() < 1e-4
     cmd = np.array(plan["command"])
     assert np.all(np.isfinite(cmd)) and cmd.shape[1] == 4
     report = (tmp_path / "plan.md").read_text()

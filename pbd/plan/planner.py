@@ -39,6 +39,7 @@ from pbd.plan.csurface import CSurface
 from pbd.plan.roadmap import Boundary, Roadmap, RoadmapSettings, build_roadmap
 from pbd.plan.smoothing import smooth_track
 from pbd.plan.taskgraph import best_sequence, transition_graph
+from pbd.plan.standoff import grown_supports, stand_off
 from pbd.plan.verify import PENETRATION, SPACING, PathCheck, check_path, densify_at, onto_surface
 from pbd.task.clearance import max_penetration
 from pbd.task.contacts import (
@@ -79,7 +80,9 @@ class PlannerSettings:
     count as where it may be: a path keeps that far from a boundary surface wherever it exceeds
     ``clearance_above`` [m] (or follows the demonstration there), and a touched surface pushes a
     path out only where it is within ``usable_position`` (in place of ``known_reach``, which
-    serves models without a covariance)."""
+    serves models without a covariance); the same number of standard errors sets how far a
+    path stands off the fitted surfaces it moves on and the supports it passes
+    (:mod:`pbd.plan.standoff`)."""
 
     usable_position: float = 2e-3
     min_points: int = 20
@@ -161,8 +164,17 @@ def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:
 
 
 def _surface(task: TaskGeometry, model: CSpaceModel, state: str) -> CSurface:
+    """A state's C-surface as fitted: where the model says its contacts are."""
     contacts = tuple(sorted(parse_formation(state, task)))
     return CSurface(task, contacts, tuple(model.surfaces[c.label].params for c in contacts))
+
+
+def _standing_off(ms, sigmas: float) -> dict:
+    """A model surface's parameters moved to its free side by :func:`stand_off` (phi = ... - b,
+    so the offset b grows by it)."""
+    p = dict(ms.params)
+    p["b"] = float(p["b"]) + stand_off(ms.position_se, sigmas)
+    return p
 
 
 class Planner:
@@ -195,9 +207,24 @@ class Planner:
         self.roadmaps: dict[str, Roadmap | None] = {}
         self.reasons: dict[str, str] = {}
         self.consistency: dict[str, tuple[bool, str]] = {}
+        self._planning_params: dict[str, dict] = {}
 
     def points(self, seg: Segment) -> np.ndarray:
         return self.demos[seg.demo].q[seg.start:seg.stop]
+
+    def planning_params(self, label: str) -> dict:
+        """The parameters (b, c, d, e, f) paths are planned on for a primitive contact: its
+        fitted surface stood off to its free side by what its uncertainty asks (:func:`stand_off`,
+        ``clearance_sigmas`` standard errors); the evidence tests (:meth:`contradiction`,
+        :meth:`consistent_state`) use the fit as it is."""
+        if label not in self._planning_params:
+            self._planning_params[label] = _standing_off(self.model.surfaces[label], self.cfg.clearance_sigmas)
+        return self._planning_params[label]
+
+    def surface(self, state: str) -> CSurface:
+        """A state's C-surface as paths are planned on it (:meth:`planning_params`)."""
+        contacts = tuple(sorted(parse_formation(state, self.task)))
+        return CSurface(self.task, contacts, tuple(self.planning_params(c.label) for c in contacts))
 
     def smoothed(self, seg: Segment) -> np.ndarray:
         """A segment's configurations with the tracker noise taken out (smoothed over the
@@ -279,7 +306,7 @@ class Planner:
                     continue
                 oprims = parse_formation(other, self.task)
                 if prims < oprims and self.usable_state(other)[0]:
-                    surf = _surface(self.task, self.model, other)
+                    surf = self.surface(other)
                     clean = []
                     for seg in self.graph.nodes[other]["segments"]:
                         x, conv = surf.project(self.points(seg))
@@ -292,7 +319,7 @@ class Planner:
             try:
                 # one random stream per state: the same plan whatever order states are visited in
                 rng = np.random.default_rng([self.cfg.seed, zlib.crc32(state.encode())])
-                rm = build_roadmap(self.task, _surface(self.task, self.model, state), interior, boundaries,
+                rm = build_roadmap(self.task, self.surface(state), interior, boundaries,
                                    self.rmse, self.cfg.roadmap, rng, smoothed=True, clearance=self.clearances)
                 if not boundaries:
                     why = "no boundary C-surface demonstrated: no likely-free region"
@@ -320,7 +347,7 @@ class Planner:
                    if sg.state != FREE and c in parse_formation(sg.state, self.task)]
             if not pts:
                 continue
-            one = CSurface(self.task, (c,), (ms.params,))
+            one = CSurface(self.task, (c,), (self.planning_params(label),))
             pts = np.vstack(pts)
             lo, hi = np.percentile(one.along(pts)[:, 0], [1.0, 99.0])
             out.append((one, (float(lo), float(hi)),
@@ -398,7 +425,7 @@ class Planner:
         take the robot through a support the demonstrations showed."""
         x = np.array(x, dtype=float)
         own = set(parse_formation(state, self.task)) if state != FREE else set()
-        surf = _surface(self.task, self.model, state) if self.trusted(state) else None
+        surf = self.surface(state) if self.trusted(state) else None
         for _ in range(2):  # a push out of one surface can go into another
             moved = False
             for one, (lo, hi), tree in self.touched_surfaces:
@@ -420,10 +447,40 @@ class Planner:
         return x
 
     @cached_property
+    def untouched_stand_off(self) -> float:
+        """Distance [m] a path keeps from a support edge of the model's fitted geometry that no
+        demonstration touched (:func:`pbd.plan.standoff.stand_off` of the CAD's feature
+        tolerance: its position is known no better than that)."""
+        return stand_off(self.task.cad.feature_sd, self.cfg.clearance_sigmas)
+
+    @cached_property
     def _model_catalogue(self) -> ContactCatalogue | None:
-        """Every primitive contact of the model's fitted geometry (None without a holder fit)."""
+        """Every primitive contact of the model's fitted geometry with the supports grown by
+        :attr:`untouched_stand_off` (None without a holder fit): a path is pushed out of these."""
         geo = self.model.geometry(self.task)
-        return None if geo is None else ContactCatalogue(geo)
+        return None if geo is None else ContactCatalogue(grown_supports(geo, self.untouched_stand_off))
+
+    def contact_stand_off(self, label: str) -> float:
+        """Distance [m] a path keeps from a primitive contact of the model's geometry: that of
+        its fitted surface where the model has one (:meth:`planning_params`), else
+        :attr:`untouched_stand_off`."""
+        ms = self.model.surfaces.get(label)
+        return self.untouched_stand_off if ms is None else stand_off(ms.position_se, self.cfg.clearance_sigmas)
+
+    @cached_property
+    def _slack(self) -> np.ndarray:
+        """Per contact of the grown model geometry, how far [m] a point may be inside it and
+        still be as far from the fitted support as that contact's stand-off."""
+        return np.array([self.untouched_stand_off - self.contact_stand_off(c.label)
+                         for c in self._model_catalogue.contacts])
+
+    def stand_off_params(self, c) -> dict:
+        """The surface a path is pushed onto out of a primitive contact ``c`` of the grown
+        model geometry (:attr:`_model_catalogue`): the fitted one, stood off, where the model
+        has it, else the grown geometry's own."""
+        if c.label in self.model.surfaces:
+            return self.planning_params(c.label)
+        return c.truth_params(self._model_catalogue.task)
 
     @cached_property
     def _vertex_groups(self) -> dict[tuple[str, str, str, int], list[int]]:
@@ -436,9 +493,10 @@ class Planner:
         return groups
 
     def deepest_contact(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per point of x (N, 4), the primitive contact of the model's fitted geometry that goes
-        deepest into a solid (a vertex inside the other polygon, on the edge nearest it:
-        catalogue index, -1 where nothing penetrates) and its depth [m]."""
+        """Per point of x (N, 4), the primitive contact of the grown model geometry
+        (:attr:`_model_catalogue`) that goes deepest into a solid (a vertex inside the other
+        polygon, on the edge nearest it: catalogue index, -1 where nothing penetrates) and its
+        depth [m]."""
         cat = self._model_catalogue
         geo = cat.task
         dist = cat.segment_distances(x)  # (N, C)
@@ -459,25 +517,28 @@ class Planner:
         return best, deep
 
     def push_out_of_model(self, state: str, x: np.ndarray, depth: float = 1e-4) -> np.ndarray:
-        """x (N, 4) with every point that goes more than ``depth`` [m] but less than
-        ``push_out_depth`` into the model's fitted geometry (the holder fit knows every edge,
-        touched or not) projected onto the surface of the contact that goes deepest, with the
-        state's own surfaces if they are trusted (onto that surface alone where the two do
-        not meet there; a projection that moves a point further than twice ``push_out_depth``
-        is not taken);
-        twice, since a push out of one solid can go into another. A model without a holder fit
-        leaves x as it is (its nominal geometry is not known to be where the supports are)."""
+        """x (N, 4) with every point that comes nearer a support of the model's fitted geometry
+        (the holder fit knows every edge, touched or not) than its stand-off
+        (:meth:`contact_stand_off`) by more than ``depth`` [m], but goes less than
+        ``push_out_depth`` into it, projected onto the stood-off surface of the contact that
+        goes deepest (:meth:`stand_off_params`), with the state's own surfaces if they are
+        trusted (onto that surface alone where the two do not meet there; a projection that
+        moves a point further than twice ``push_out_depth`` is not taken); twice, since a
+        push out of one solid can go into another. A model without a holder fit leaves x as
+        it is (its nominal geometry is not known to be where the supports are)."""
         x = np.array(x, dtype=float)
         if self._model_catalogue is None:
             return x
         cat = self._model_catalogue
+        grown = self.untouched_stand_off
         own = self.own_surface(state)
         for _ in range(2):
             near = np.flatnonzero(max_penetration(cat.task, x) > depth)  # cheap: vertex depths only
             if not len(near):
                 break
             found, deep = self.deepest_contact(x[near])
-            keep = (deep > depth) & (deep < self.cfg.push_out_depth)
+            slack = np.where(found >= 0, self._slack[found], 0.0)
+            keep = (deep > slack + depth) & (deep < self.cfg.push_out_depth + grown)
             todo = near[keep]
             which = np.full(len(x), -1)
             which[todo] = found[keep]
@@ -487,7 +548,7 @@ class Planner:
                 c = cat.contacts[j]
                 if own is not None and c in own.contacts:
                     continue
-                one = CSurface(self.task, (c,), (c.truth_params(cat.task),))
+                one = CSurface(self.task, (c,), (self.stand_off_params(c),))
                 target = _on_both(own, one)
                 idx = todo[which[todo] == j]
                 y, ok = target.project(x[idx])
@@ -508,7 +569,7 @@ class Planner:
 
     def own_surface(self, state: str) -> CSurface | None:
         """The state's fitted C-surface where it is trusted (:meth:`trusted`), else None."""
-        return _surface(self.task, self.model, state) if self.trusted(state) else None
+        return self.surface(state) if self.trusted(state) else None
 
     def refine(self, state: str, path: np.ndarray) -> tuple[np.ndarray, PathCheck]:
         """A path made to lie on its state's C-surface along every edge and kept out of the
@@ -611,7 +672,7 @@ class Planner:
         (:meth:`push_out`) once its via points are in place."""
         if not self.trusted(state):
             return smooth
-        x, ok = _surface(self.task, self.model, state).project(smooth)
+        x, ok = self.surface(state).project(smooth)
         return np.where(ok[:, None], x, smooth)
 
     def plan_on(self, state: str, start: np.ndarray, goal: np.ndarray, demonstrated: np.ndarray) -> tuple[np.ndarray, str, str]:
@@ -643,7 +704,7 @@ class Planner:
             return p
         # no per-point reach test: the last sample of a state can already be across a fast
         # change (the head springing out), and belongs on this state's surface all the same
-        x, ok = _surface(self.task, self.model, target).project(p)
+        x, ok = self.surface(target).project(p)
         return x[0] if ok[0] else p
 
     def denoise_all(self) -> list[PlanSegment]:
