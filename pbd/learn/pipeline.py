@@ -12,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from pbd.background import Background
 from pbd.errors import InputError
 from pbd.io.demo import Demonstration
 from pbd.learn.bias import without_sensor_bias
@@ -150,12 +151,16 @@ def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[
     """Data sets, independent fits (from ``labels``), the holder fit (None unless joint; from
     the samples ``evidence`` labels) and the reported fits."""
     ds = build_datasets(task, demos, labels)
-    indep = fit_independent(ds.surfaces, task, settings)
+    # the baseline's independent fits on the other core while this one fits the holder model
+    # (which wants the same contacts: those of the data sets, in their order)
+    with Background(fit_independent, ds.surfaces, task, settings, parallel=joint) as baseline:
+        holder = fit_holder(task, demos, evidence, [sd.contact for sd in ds.surfaces.values()], settings) \
+            if joint else None
+        indep = baseline.result()
     if progress:
         progress(f"fitted {len(indep)} surfaces independently (the paper's baseline)")
-    if not joint:
+    if holder is None:
         return ds, indep, None, indep
-    holder = fit_holder(task, demos, evidence, [f.contact for f in indep.values()], settings)
     fits = {label: f for label, f in surface_fits(holder).items() if label in indep}
     if progress:
         g, sd = holder.placement, holder.placement_sd

@@ -5,24 +5,37 @@ white tracker noise makes a slow motion look many times longer than it was. A sm
 spline per coordinate (FITPACK's, scipy.interpolate.splrep) whose residual matches the
 noise level measured from the path itself (second differences, robustly) removes it
 without a tuned window; a Hampel filter first replaces rare outliers (which would pull any
-least-squares smoother) by the local median.
+least-squares smoother) by the local median (a running median over an odd window, the
+ends padded with the end samples: scipy.ndimage.median_filter's ``mode="nearest"``, in numpy,
+so that the path smoothing does not import scipy.ndimage).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from scipy.interpolate import splev, splrep
-from scipy.ndimage import median_filter
+
+
+def running_median(pts: np.ndarray, window: int) -> np.ndarray:
+    """Median of each column of pts (N, d) over the ``window`` samples centred on each sample
+    (window odd), the ends padded with the first and last samples: the same numbers as
+    ``scipy.ndimage.median_filter(pts, size=(window, 1), mode="nearest")``."""
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"the running median's window must be a positive odd number of samples, got {window}")
+    half = window // 2
+    padded = np.pad(pts, ((half, half), (0, 0)), mode="edge")
+    return np.median(sliding_window_view(padded, window, axis=0), axis=-1)
 
 
 def reject_outliers(pts: np.ndarray, window: int = 7, threshold: float = 6.0) -> np.ndarray:
     """pts (N, d) with samples further than ``threshold`` robust standard deviations (MAD of
-    the residual from a running median over ``window`` samples) from that median, in any
+    the residual from a running median over ``window`` samples, odd) from that median, in any
     coordinate, replaced by the median."""
     pts = np.asarray(pts, dtype=float)
     if len(pts) < window:
         return pts.copy()
-    med = median_filter(pts, size=(window, 1), mode="nearest")
+    med = running_median(pts, window)
     r = pts - med
     sigma = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0)
     bad = np.any(np.abs(r) > threshold * np.maximum(sigma, 1e-12), axis=1)
