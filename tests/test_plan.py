@@ -93,6 +93,37 @@ def test_projection_lands_on_the_surface_and_is_closest(task, seed, which):
 
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000))
+def test_a_point_the_head_contact_reaches_only_with_a_negative_compression_projects_with_the_head_sprung_out(task, seed):
+    """As the spindle leaves a head contact the head springs out (delta = 0) while the spindle
+    moves on: the closest point of the head contact's surface would need delta < 0. The
+    projection holds delta at 0, lands on the surface and is the closest such point (scipy's
+    constrained minimiser as the oracle)."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(seed)
+    c = parse_formation("head.v2/top.e0", task)
+    (c,) = tuple(c)
+    surf = CSurface(task, (c,), (c.truth_params(task),))
+    on, ok = surf.project(np.array([[0.55, 0.25, 0.6, 0.005]]))
+    assert ok.all()
+    q = on[0].copy()
+    q[3] = 0.0
+    # lowered until the sprung-out head is 1-3 mm below the top: reachable only with delta < 0
+    q[1] -= abs(surf.phi(q[None])[0, 0]) + rng.uniform(1e-3, 3e-3)
+    assert surf.phi(q[None])[0, 0] > 0
+    x, ok = surf.project(q[None])
+    assert ok.all() and x[0, 3] == 0.0
+    assert abs(surf.phi(x)[0, 0]) < 1e-9
+    w = task.metric_weights[:3]
+    best = minimize(lambda v: np.sum((w * (v - q[:3])) ** 2), x[0, :3], method="SLSQP",
+                    constraints=[{"type": "eq", "fun": lambda v: surf.phi(np.r_[v, 0.0][None])[0]}],
+                    options={"ftol": 1e-16, "maxiter": 200})
+    assert best.success
+    assert task.distance(x, q[None])[0] <= task.distance(np.r_[best.x, 0.0][None], q[None])[0] + 1e-7
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000))
 def test_projection_onto_nearly_redundant_fitted_surfaces_stays_local(task, seed):
     """Body flat on the floor and head flat on the ceiling constrain the tilt twice. Fitted
     equations are never exactly parallel: here each has its normal turned by up to 0.1 degree

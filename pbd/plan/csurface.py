@@ -118,12 +118,35 @@ class CSurface:
         ``tol`` [m, rad] in a step). q: (N, 4). Fitted surfaces of a redundant formation
         (e.g. base flat on the floor and head flat on the ceiling) need not meet exactly: a
         point counts as converged when every |phi| is within ``feasible`` [m].
+
+        The head's compression delta stays within [0, delta_max]: where the closest point
+        would need it beyond (the head sprung out as the spindle left a head contact), it is
+        held at that bound and the point projected in (y, z, theta) alone.
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         if not self.contacts or not len(q):
             return q.copy(), np.ones(len(q), dtype=bool)
+        winv2 = 1.0 / self.task.metric_weights ** 2
+        x = self._gauss_newton(q, winv2, iterations, tol)
+        dmax = self.task.head.delta_max
+        held = (x[:, 3] < 0.0) | (x[:, 3] > dmax)
+        x[:, 3] = np.clip(x[:, 3], 0.0, dmax)
+        ok = np.max(np.abs(self.stack.phi(x)), axis=1) < feasible
+        redo = np.flatnonzero(held & ~ok)
+        if len(redo):
+            start = q[redo].copy()
+            start[:, 3] = x[redo, 3]
+            frozen = winv2.copy()
+            frozen[3] = 0.0
+            x[redo] = self._gauss_newton(start, frozen, iterations, tol)
+            ok[redo] = np.max(np.abs(self.stack.phi(x[redo])), axis=1) < feasible
+        return x, ok
+
+    def _gauss_newton(self, q: np.ndarray, winv2: np.ndarray, iterations: int, tol: float) -> np.ndarray:
+        """The minimum-norm Gauss-Newton iteration of :meth:`project` from q (N, 4), with
+        inverse squared metric weights ``winv2`` (4,) (0 holds a coordinate); returns (N, 4)."""
         stack = self.stack
-        winv2 = (1.0 / self.task.metric_weights ** 2)[:, None, None]
+        winv2 = winv2[:, None, None]
         qt = np.ascontiguousarray(q.T)  # (4, N): every operation below over contiguous rows
         x = qt
         active = None  # indices of the points still moving (None: all); converged ones are left alone
@@ -147,6 +170,4 @@ class CSurface:
             if not len(active):
                 break
             xa, qa = x[:, active], qt[:, active]
-        x = x.T.copy()
-        x[:, 3] = np.clip(x[:, 3], 0.0, self.task.head.delta_max)
-        return x, np.max(np.abs(stack.phi(x)), axis=1) < feasible
+        return x.T.copy()
