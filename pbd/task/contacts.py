@@ -138,7 +138,16 @@ def _feature(text: str, label: str) -> tuple[str, str, int]:
 
 
 def parse_contact(label: str, task: TaskGeometry) -> PrimitiveContact:
-    """Parse ``<part>.v<i>/<part>.e<k>`` and check that the features exist in the task."""
+    """Parse ``<part>.v<i>/<part>.e<k>`` and check that the features exist in the task (once
+    per label and task: ``TaskGeometry.parsed_labels``)."""
+    key = ("contact", label)
+    hit = task.parsed_labels.get(key)
+    if hit is None:
+        hit = task.parsed_labels[key] = _parse_contact(label, task)
+    return hit
+
+
+def _parse_contact(label: str, task: TaskGeometry) -> PrimitiveContact:
     if label.count("/") != 1:
         raise LabelError(label, "a primitive contact is '<vertex>/<edge>', e.g. body.v0/bottom.e4")
     vtext, etext = label.split("/")
@@ -172,7 +181,16 @@ def formation_label(contacts) -> str:
 
 
 def parse_formation(label: str, task: TaskGeometry) -> frozenset[PrimitiveContact]:
-    """The primitive set of a formation label; 'free' is the empty set."""
+    """The primitive set of a formation label; 'free' is the empty set (once per label and
+    task: ``TaskGeometry.parsed_labels``)."""
+    key = ("formation", label)
+    hit = task.parsed_labels.get(key)
+    if hit is None:
+        hit = task.parsed_labels[key] = _parse_formation(label, task)
+    return hit
+
+
+def _parse_formation(label: str, task: TaskGeometry) -> frozenset[PrimitiveContact]:
     label = label.strip()
     if label == FREE:
         return frozenset()

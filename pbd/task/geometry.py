@@ -209,6 +209,13 @@ class TaskGeometry:
         raise KeyError(part)
 
     @cached_property
+    def parsed_labels(self) -> dict:
+        """Contact and formation labels already parsed against this task (label -> the
+        immutable result, :func:`pbd.task.contacts.parse_contact` and ``parse_formation``):
+        the planner parses the same few labels thousands of times."""
+        return {}
+
+    @cached_property
     def metric_weights(self) -> np.ndarray:
         """Per-coordinate scale of the C-space metric, (4,)."""
         return np.array([1.0, 1.0, self.theta_scale, self.delta_scale])
