@@ -120,8 +120,8 @@ class Roadmap:
         that was touched (vectorised over q (N, 4))."""
         q = np.atleast_2d(q)
         phi = _phis(self.task, self.extra, q)
-        return _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q) \
-            & _clear_phi(self.clearance, phi, q)
+        ok = _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q)
+        return _clear_phi(self.clearance, phi, q, ok)
 
     def within_extent(self, q: np.ndarray) -> np.ndarray:
         if self.extent is None or not len(self.surface.contacts):
@@ -216,13 +216,18 @@ def _valid_phi(extra: list, patterns: set, phi: np.ndarray,
 
 
 def _clear_phi(clearance: dict[int, Callable[[np.ndarray], np.ndarray]], phi: np.ndarray,
-               q: np.ndarray) -> np.ndarray:
+               q: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
     """Whether each q (N, 4) is at least the asked distance [m] from every boundary inequality
     that has one (``clearance``: index into ``extra`` -> q -> (N,) distance), on either side,
-    from their values phi (N, k) [m]."""
-    ok = np.ones(len(q), dtype=bool)
+    from their values phi (N, k) [m]; where: (N,) booleans, the points still in question
+    (False stays False: the distances, a model surface's position SD over the points, are
+    asked for only of the points that have passed every test so far)."""
+    ok = np.ones(len(q), dtype=bool) if where is None else np.array(where, dtype=bool)
     for j, need in clearance.items():
-        ok &= np.abs(phi[:, j]) >= need(q)
+        idx = np.flatnonzero(ok)
+        if not len(idx):
+            break
+        ok[idx] = np.abs(phi[idx, j]) >= need(q[idx])
     return ok
 
 
@@ -326,12 +331,11 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             q0 = r + (dst[:, None] * dirs) / w
             q, ok = surface.project(q0)
             phi = _phis(task, extra, q)
-            keep = ok & _valid_phi(extra, patterns, phi, bands) & task.within_limits(q) \
-                & _clear_phi(keep_off, phi, q)
+            keep = ok & _valid_phi(extra, patterns, phi, bands) & task.within_limits(q)
             if extent is not None:
                 ue = surface.along(q)
                 keep &= np.all((ue >= extent[:, 0]) & (ue <= extent[:, 1]), axis=1)
-            free_pts.append(q[keep])
+            free_pts.append(q[_clear_phi(keep_off, phi, q, keep)])
     free = np.vstack(free_pts) if free_pts else np.zeros((0, 4))
     mcd_l = cfg.mcd_l_factor * (float(np.mean(mds)) if mds else 0.0)
     steps = [task.distance(c[1:], c[:-1]).max() for c in chains if len(c) > 1]
