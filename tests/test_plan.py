@@ -25,7 +25,7 @@ from pbd.plan.baselines import (
 from pbd.plan.csurface import CSurface
 from pbd.plan.planner import PlannerSettings
 from pbd.plan.standoff import stand_off
-from pbd.plan.taskgraph import NoSequenceError, best_sequence, transition_graph
+from pbd.plan.taskgraph import NoSequenceError, best_sequence, candidate_sequences, transition_graph
 from pbd.task.contacts import assembled_formation, formation_label, parse_formation
 
 
@@ -57,6 +57,24 @@ def test_transition_graph_passes_no_transition_through_a_refused_segment():
     assert g.edges["x", "goal"]["examples"] == [("b", 1, 2)]  # b's, not a bridge over a's y
     assert g.nodes["x"]["visits"] == 2 and g.edges["free", "x"]["examples"] == [("a", 0, 1), ("b", 0, 1)]
     assert best_sequence(g, "goal", lambda s: 1.0) == ["free", "x", "goal"]
+
+
+def test_candidate_sequences_are_simple_demonstrated_paths_in_order_of_state_cost():
+    segs = []
+    for demo, states in (("a", ["free", "x", "goal"]), ("b", ["free", "y", "z", "goal"]),
+                         ("c", ["free", "x", "y", "x", "goal"])):
+        segs += [Segment(demo, st, 10 * i, 10 * i + 10) for i, st in enumerate(states)]
+    g = transition_graph(segs)
+    cost = {"x": 5.0, "y": 1.0, "z": 1.0, "goal": 1.0}.get
+    found = candidate_sequences(g, "goal", cost, 10)
+    assert found[0] == best_sequence(g, "goal", cost) == ["free", "y", "z", "goal"]
+    assert sorted(map(tuple, found)) == sorted({("free", "y", "z", "goal"), ("free", "x", "goal"),
+                                               ("free", "x", "y", "z", "goal"), ("free", "y", "x", "goal")})
+    totals = [sum(cost(st) for st in q[1:]) for q in found]
+    assert totals == sorted(totals)
+    assert candidate_sequences(g, "goal", cost, 2) == found[:2]
+    with pytest.raises(NoSequenceError):
+        candidate_sequences(g, "nowhere", cost, 3)
 
 
 def test_transition_graph_of_the_default_demos(task):
@@ -246,6 +264,12 @@ def test_denoise_default_demonstrations(tmp_path, task):
             assert np.abs(surf.phi(np.array(s["derived"])) - want).max() < 1e-4
     cmd = np.array(plan["command"])
     assert np.all(np.isfinite(cmd)) and cmd.shape[1] == 4
+    # the command is the shortest from first contact of those chained that pass their own check
+    compared = plan["sequences_compared"]
+    assert compared and compared[0]["sequence"][0] == "free"
+    passing = [c for c in compared if c["depth"] <= 5e-4]
+    chosen = next(c for c in compared if c["sequence"] == plan["sequence"])
+    assert chosen in passing and chosen["contact_length"] == min(c["contact_length"] for c in passing)
     report = (tmp_path / "plan.md").read_text()
     assert "| demo | # | state | method | noise removed? |" in report and "Kaiser & Dillmann" in report
     # ground truth: every contact segment with injected motion has its true shortest path, and

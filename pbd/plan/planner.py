@@ -36,9 +36,9 @@ from pbd.learn.datasets import Segment, segments_of
 from pbd.learn.drift import usable_surface
 from pbd.learn.model import CSpaceModel
 from pbd.plan.csurface import CSurface
-from pbd.plan.roadmap import Boundary, Roadmap, RoadmapSettings, build_roadmap
+from pbd.plan.roadmap import LENGTH_RESOLUTION, Boundary, Roadmap, RoadmapSettings, build_roadmap
 from pbd.plan.smoothing import smooth_track
-from pbd.plan.taskgraph import best_sequence, transition_graph
+from pbd.plan.taskgraph import best_sequence, candidate_sequences, transition_graph
 from pbd.plan.standoff import grown_supports, stand_off
 from pbd.plan.verify import PENETRATION, SPACING, PathCheck, check_path, densify_at, onto_surface
 from pbd.task.clearance import max_penetration
@@ -82,7 +82,9 @@ class PlannerSettings:
     path out only where it is within ``usable_position`` (in place of ``known_reach``, which
     serves models without a covariance); the same number of standard errors sets how far a
     path stands off the fitted surfaces it moves on and the supports it passes
-    (:mod:`pbd.plan.standoff`)."""
+    (:mod:`pbd.plan.standoff`); sequences: how many demonstrated sequences of states to the
+    goal (the least total state cost first) are chained into a command and compared by the
+    command's own length from its first contact."""
 
     usable_position: float = 2e-3
     min_points: int = 20
@@ -92,6 +94,7 @@ class PlannerSettings:
     label_contradiction: float = 3e-3
     clearance_sigmas: float = 3.0
     clearance_above: float = 1e-3
+    sequences: int = 6
     roadmap: RoadmapSettings = RoadmapSettings()
     seed: int = 0
 
@@ -208,6 +211,14 @@ class Planner:
         self.reasons: dict[str, str] = {}
         self.consistency: dict[str, tuple[bool, str]] = {}
         self._planning_params: dict[str, dict] = {}
+
+    @cached_property
+    def by_demo(self) -> dict[str, list[Segment]]:
+        """Every demonstration's segments (refused ones included), in order."""
+        out: dict[str, list[Segment]] = {}
+        for seg in self.segments:
+            out.setdefault(seg.demo, []).append(seg)
+        return out
 
     def points(self, seg: Segment) -> np.ndarray:
         return self.demos[seg.demo].q[seg.start:seg.stop]
@@ -709,10 +720,7 @@ class Planner:
 
     def denoise_all(self) -> list[PlanSegment]:
         out = []
-        by_demo: dict[str, list[Segment]] = {}
-        for seg in self.segments:
-            by_demo.setdefault(seg.demo, []).append(seg)
-        for demo, segs in by_demo.items():
+        for demo, segs in self.by_demo.items():
             for i, seg in enumerate(segs):
                 if seg in self.refused:
                     continue
@@ -748,13 +756,71 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     def cost(st: str) -> float:
         return min(lengths.get(st, [np.inf]))
 
-    goal, source, seq = choose_goal(pl, cost)
-    # which demonstrated segment of each state the command follows: the transitions are taken
-    # from one demonstration for as long as it follows the sequence (so that a state the
-    # roadmap cannot cross is crossed as that demonstration did), from another where not
-    by_demo: dict[str, list[Segment]] = {}
-    for sg in pl.segments:
-        by_demo.setdefault(sg.demo, []).append(sg)
+    goal, source, best = choose_goal(pl, cost)
+    options = [chain_command(pl, best)]
+    for seq in candidate_sequences(pl.graph, goal, cost, pl.cfg.sequences):
+        # the states' least derived lengths are what a command along seq would cost if it
+        # could use each state's shortest segment: one that cannot beat the shortest command
+        # so far even so is not chained
+        shortest = min(c.contact_length(task) for c in options)
+        if seq != best and _contact_cost(seq, cost) < shortest:
+            options.append(chain_command(pl, seq))
+    # the command that passes its own check, shortest from its first contact (the way there
+    # through free space starts wherever the robot is); equal ones in the order of their
+    # states' costs
+    cmd = min(options, key=lambda c: (c.verified.depth > PENETRATION, _resolved(c.contact_length(task))))
+    if cmd.sequence != best:
+        log.info("command: %s, %.1f mm from first contact (the states' least costs chose %s)",
+                 " -> ".join(cmd.sequence), 1e3 * cmd.contact_length(task), " -> ".join(best))
+    if cmd.verified.depth > PENETRATION:
+        log.warning("the command goes %.2f mm into the supports (model geometry) at its edge %.2f",
+                    1e3 * cmd.verified.depth, cmd.verified.depth_at)
+    seq, parts = cmd.sequence, cmd.parts
+    info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
+            "reasons": pl.reasons, "parts": parts, "part_reasons": cmd.reasons, "verified": cmd.verified,
+            "goal": f"goal {goal} ({source})", "uncertainty": used_uncertainty(task, model, seq, parts),
+            "sequences_compared": [(c.sequence, c.contact_length(task), c.verified.depth) for c in options]}
+    by_demo = pl.by_demo
+    index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
+    refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
+    return Plan(seq, segs, np.vstack(parts), cmd.methods, info, refused, goal, source)
+
+
+def _contact_cost(seq: list[str], cost) -> float:
+    """The sum [m] of ``cost`` over a sequence's states from its first contact state on."""
+    first = next((k for k, st in enumerate(seq) if st != FREE), len(seq))
+    return float(sum(cost(st) for st in seq[first:]))
+
+
+def _resolved(length: float) -> float:
+    """A length [m] at the roadmap's resolution, so that ways equal to round-off tie."""
+    return round(length / LENGTH_RESOLUTION) * LENGTH_RESOLUTION
+
+
+@dataclass
+class Command:
+    """The robot's path along one sequence of states: per state, the demonstrated segment it
+    follows, its path, how that was made and why; and its check along its whole length
+    against the planner's geometry."""
+
+    sequence: list[str]
+    used: list[Segment]
+    parts: list[np.ndarray]
+    methods: list[str]
+    reasons: list[str]
+    verified: PathCheck
+
+    def contact_length(self, task: TaskGeometry) -> float:
+        """Length [m, C-space metric] from the first contact state to the end."""
+        first = next((k for k, st in enumerate(self.sequence) if st != FREE), len(self.sequence))
+        return float(sum(task.path_length(x) for x in self.parts[first:]))
+
+
+def followed_segments(pl: Planner, seq: list[str]) -> list[Segment]:
+    """Which demonstrated segment of each state of ``seq`` the command follows: the
+    transitions are taken from one demonstration for as long as it follows the sequence (so
+    that a state the roadmap cannot cross is crossed as that demonstration did), from another
+    where not."""
     chosen: list[tuple[str, int]] = []
     for a, b in zip(seq[:-1], seq[1:]):
         examples = pl.graph.edges[a, b]["examples"]
@@ -765,13 +831,20 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         if not chosen:
             chosen.append((pick[0], pick[1]))
         elif (pick[0], pick[1]) != chosen[-1]:
-            log.info("command: %s is reached from a different demonstration (%s) than it was left", b, pick[0])
+            log.debug("command: %s is reached from a different demonstration (%s) than it was left", b, pick[0])
         chosen.append((pick[0], pick[2]))
-    used = [by_demo[d][j] for d, j in chosen]
+    return [pl.by_demo[d][j] for d, j in chosen]
+
+
+def chain_command(pl: Planner, seq: list[str]) -> Command:
+    """The command along a sequence of states: via points where the followed segments
+    (:func:`followed_segments`) change state, each state's path between them planned
+    (:meth:`Planner.plan_on`) and refined and verified (:meth:`Planner.finish`), and the
+    whole checked against the planner's geometry at ``SPACING``."""
+    used = followed_segments(pl, seq)
     ends = [pl.via_point(pl.ends(used[0])[0], seq[0], None)]
     for k in range(len(seq) - 1):
-        nxt = used[k + 1]
-        ends.append(pl.via_point(pl.ends(nxt)[0], seq[k + 1], seq[k]))
+        ends.append(pl.via_point(pl.ends(used[k + 1])[0], seq[k + 1], seq[k]))
     ends.append(pl.via_point(pl.ends(used[-1])[1], seq[-1], None))
     parts, methods, reasons = [], [], []
     for k, state in enumerate(seq):
@@ -781,21 +854,12 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         around = (seq[k - 1] if k > 0 else None, seq[k + 1] if k + 1 < len(seq) else None)
         path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used[k]), around)
         if method != "roadmap":
-            log.info("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
+            log.debug("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
         parts.append(path)
         methods.append(method)
         reasons.append(reason)
-    command = np.vstack(parts)
-    verified = check_path(command, task, pl.geometry, None, SPACING)
-    if verified.depth > PENETRATION:
-        log.warning("the command goes %.2f mm into the supports (model geometry) at its edge %.2f",
-                    1e3 * verified.depth, verified.depth_at)
-    info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
-            "reasons": pl.reasons, "parts": parts, "part_reasons": reasons, "verified": verified,
-            "goal": f"goal {goal} ({source})", "uncertainty": used_uncertainty(task, model, seq, parts)}
-    index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
-    refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
-    return Plan(seq, segs, command, methods, info, refused, goal, source)
+    verified = check_path(np.vstack(parts), pl.task, pl.geometry, None, SPACING)
+    return Command(list(seq), used, parts, methods, reasons, verified)
 
 
 def used_uncertainty(task: TaskGeometry, model: CSpaceModel, sequence: list[str], parts: list[np.ndarray]
@@ -904,7 +968,10 @@ def plan_dict(plan: Plan) -> dict:
     geometry: deepest penetration and distance off the fitted surface [m], and where, as edge
     index + fraction), and ``command_uncertainty``: per surface the command moves on, three
     standard deviations [m] of its position over the stretch the command uses it (null where
-    the model gives none)."""
+    the model gives none); ``sequences_compared``: the sequences of states a command was chained
+    along (the first is the least total state cost's), each with the command's length from its
+    first contact [m, C-space metric] and its deepest penetration of the model's geometry [m]:
+    the command is the one within ``PENETRATION`` that is shortest."""
     return {
         "format": FORMAT,
         "sequence": plan.sequence,
@@ -918,6 +985,8 @@ def plan_dict(plan: Plan) -> dict:
         "command_reasons": plan.info.get("part_reasons", []),
         "command_verified": _verified(plan.info.get("verified")),
         "command_uncertainty": {k: (v if np.isfinite(v) else None) for k, v in plan.info.get("uncertainty", {}).items()},
+        "sequences_compared": [{"sequence": list(q), "contact_length": float(n), "depth": float(d)}
+                               for q, n, d in plan.info.get("sequences_compared", [])],
         "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "start": r.start, "stop": r.stop,
                      "reason": r.reason} for r in plan.refused],
     }
@@ -934,7 +1003,8 @@ def settings_from_toml(path: str | Path) -> PlannerSettings:
     """Planner settings from a TOML file's ``[denoise]`` table (the paper's rules by default).
 
     Keys: ``seed``, ``usable_position`` [m], ``min_points``, ``projection_reach`` [m], ``known_reach`` [m],
-    ``push_out_depth`` [m], ``label_contradiction`` [m] and, in
+    ``push_out_depth`` [m], ``label_contradiction`` [m], ``clearance_sigmas``, ``clearance_above`` [m],
+    ``sequences`` and, in
     ``[denoise.roadmap]``, every field of RoadmapSettings (``samples``, ``md_factor``,
     ``eps_factor``, ``mcd_l_factor``, ``mcd_d`` [m], ``extent_margin`` [m], ``line_checks``,
     ``neighbours``). An unknown key is an error, not ignored.

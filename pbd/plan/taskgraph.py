@@ -10,6 +10,7 @@ demonstrated states win.
 from __future__ import annotations
 
 from collections.abc import Callable, Collection, Iterable
+from itertools import islice
 
 import networkx as nx
 
@@ -63,6 +64,27 @@ def transition_graph(segments: Iterable[Segment], refused: Collection[Segment] =
     return g
 
 
+def _weight(graph: nx.DiGraph, cost: Callable[[str], float]) -> Callable[[str, str, dict], float]:
+    """Edge weight u -> v [m]: the cost of passing through v, never below zero (Dijkstra),
+    plus the tie-break that favours the more often demonstrated."""
+    most = max(graph.nodes[n]["visits"] for n in graph)
+
+    def weight(u, v, _data):
+        return max(cost(v), 0.0) + TIE_BREAK * (most + 1 - graph.nodes[v]["visits"])
+
+    return weight
+
+
+def candidate_sequences(graph: nx.DiGraph, goal: str, cost: Callable[[str], float], limit: int,
+                        start: str = FREE) -> list[list[str]]:
+    """Up to ``limit`` demonstrated sequences from start to goal without a repeated state, in
+    order of total state cost [m] (:func:`best_sequence`'s first). Raises NoSequenceError if
+    there is none."""
+    if start not in graph or goal not in graph or not nx.has_path(graph, start, goal):
+        raise NoSequenceError(start, goal)
+    return list(islice(nx.shortest_simple_paths(graph, start, goal, weight=_weight(graph, cost)), limit))
+
+
 def best_sequence(graph: nx.DiGraph, goal: str | Collection[str], cost: Callable[[str], float],
                   start: str = FREE) -> list[str]:
     """The sequence of states from start to a goal of least total state cost [m].
@@ -78,13 +100,7 @@ def best_sequence(graph: nx.DiGraph, goal: str | Collection[str], cost: Callable
     if start not in graph or not reachable:
         raise NoSequenceError(start, wanted)
 
-    most = max(graph.nodes[n]["visits"] for n in graph)
-
-    def weight(u, v, _data):
-        # non-negative (Dijkstra): the tie-break favours visits without ever going below zero
-        return max(cost(v), 0.0) + TIE_BREAK * (most + 1 - graph.nodes[v]["visits"])
-
-    dist, paths = nx.single_source_dijkstra(graph, start, weight=weight)
+    dist, paths = nx.single_source_dijkstra(graph, start, weight=_weight(graph, cost))
     found = [g for g in reachable if g in dist]
     if not found:
         raise NoSequenceError(start, wanted)
