@@ -8,7 +8,8 @@ code on the same inputs, so the result is the one the function gives in this pro
 for bit; a function whose result depends on nothing but its arguments (a seeded random
 stream included) gives the same figures whether it ran beside the rest or after it.
 
-Where ``fork`` is not available (Windows; macOS does not offer it by default), or the child
+Where ``fork`` is not available (Windows; macOS does not offer it by default), in a daemonic
+process (which may have no children), where no process can be started, or if the child
 fails or dies, :meth:`Background.result` calls the function in this process instead: the
 same result, only later. Times are wall-clock seconds.
 """
@@ -49,11 +50,18 @@ class Background:
     def __init__(self, fn: Callable[..., Any], *args: Any, parallel: bool = True):
         self.fn, self.args = fn, args
         self._proc = self._conn = None
-        if parallel and "fork" in multiprocessing.get_all_start_methods():
+        # a daemonic process (a multiprocessing.Pool worker) may not have children
+        if parallel and "fork" in multiprocessing.get_all_start_methods() \
+                and not multiprocessing.current_process().daemon:
             ctx = multiprocessing.get_context("fork")
             self._conn, child_conn = ctx.Pipe(duplex=False)
-            self._proc = ctx.Process(target=_child, args=(fn, args, child_conn), daemon=True)
-            self._proc.start()
+            proc = ctx.Process(target=_child, args=(fn, args, child_conn), daemon=True)
+            try:
+                proc.start()
+                self._proc = proc
+            except OSError as exc:  # no process to be had (a limit): the work is done here, later
+                log.debug("no background process for %s (%s)", fn.__name__, exc)
+                self._conn.close()
             child_conn.close()
 
     def result(self) -> Any:

@@ -74,3 +74,17 @@ def test_the_report_rows_from_figures_computed_before_the_plan_are_those_compute
     for r in oracle:
         assert 0.0 < r.shortest < r.derived + 1e-3  # [m]: within a millimetre of the derived path or shorter
         assert r.excess_removed is not None and r.excess_removed <= 1.5
+
+
+def _in_a_pool_worker(x: np.ndarray) -> tuple[int, int, float]:
+    with Background(_pid_and_norm, x) as job:  # a daemonic worker may have no children
+        pid, norm = job.result()
+    return os.getpid(), pid, norm
+
+
+def test_in_a_daemonic_pool_worker_the_function_runs_in_the_worker():
+    import multiprocessing
+
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        worker, ran_in, norm = pool.apply(_in_a_pool_worker, (np.full(4, 2.0),))
+    assert worker == ran_in != os.getpid() and norm == 4.0
