@@ -37,7 +37,8 @@ from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.planner import Plan
-from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, true_surface
+from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, densify_at, true_surface
+from pbd.task.clearance import max_penetration
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
 
@@ -142,6 +143,15 @@ def _free(path: np.ndarray, task: TaskGeometry, geo: TaskGeometry) -> bool:
     return check_path(path, task, geo).free(PENETRATION)
 
 
+def _free_each(paths: list[np.ndarray], task: TaskGeometry, geo: TaskGeometry) -> list[bool]:
+    """:func:`_free` of each path, from one clearance evaluation over all their checked points
+    (a point's penetration depth is its own, so the same verdicts, at a fraction of the calls)."""
+    pts = [densify_at(p, task, SPACING)[0] for p in paths]
+    ends = np.cumsum([0] + [len(p) for p in pts])
+    pen = max_penetration(geo, np.vstack(pts)) if ends[-1] else np.zeros(0)
+    return [bool(b > a and pen[a:b].max() <= PENETRATION) for a, b in zip(ends[:-1], ends[1:])]
+
+
 def demonstration_figures(task: TaskGeometry, geo: TaskGeometry, d: Demonstration, demonstrated: np.ndarray,
                           state: str, index: int, start: int, stop: int) -> DemonstrationFigures:
     """The plan-independent figures of segment ``index`` of demonstration ``d`` (samples
@@ -198,8 +208,15 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
     for s in plan.segments:
         groups.setdefault(key[(s.demo, s.index)], []).append(s)
     best = {k: g[most_consistent([x.shown for x in g], task)] for k, g in groups.items()}
+    lines = [straight_line(s.derived[0], s.derived[-1], task) for s in plan.segments]
+    consistent = [best[key[(s.demo, s.index)]].shown for s in plan.segments]
+    # each straight line and each distinct most consistent demonstration checked in one go
+    distinct = list({id(mc): mc for mc in consistent}.values())
+    verdicts = _free_each(lines + distinct, task, geo)
+    lines_free = verdicts[:len(lines)]
+    mc_free = dict(zip((id(mc) for mc in distinct), verdicts[len(lines):]))
     out = []
-    for s in plan.segments:
+    for s, line, mc, fl in zip(plan.segments, lines, consistent, lines_free):
         ld, lv = task.path_length(s.shown), task.path_length(s.derived)
         judged = check_path(s.derived, task, geo, true_surface(geo, s.state))
         ok = judged.free(PENETRATION)
@@ -219,10 +236,8 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
                 return "Yes"
             return "No noise" if noisy is False else "No"
 
-        line = straight_line(s.derived[0], s.derived[-1], task)
-        mc = best[key[(s.demo, s.index)]].shown
         lk, ll, lm = fig.kd, task.path_length(line), task.path_length(mc)
-        fk, fl, fm = fig.kd_free, _free(line, task, geo), _free(mc, task, geo)
+        fk, fm = fig.kd_free, mc_free[id(mc)]
         out.append(Row(s.demo, s.index, s.state, s.method, ld, task.path_length(s.demonstrated), lv, ok,
                        judged.off, verdict(ok, lv), lk, fk, ll, fl, lm, fm, fig.raw_free, shortest,
                        excess_of(lv), verdict(fk, lk), verdict(fl, ll), verdict(fm, lm)))
