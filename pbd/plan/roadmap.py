@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
@@ -113,15 +113,21 @@ class Roadmap:
     extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
     bands: dict = field(default_factory=dict)  # uninformative boundary inequality -> (lo, hi) of phi [m]
     clearance: dict = field(default_factory=dict)  # boundary inequality index -> q (N, 4) -> distance to keep [m]
+    _search: tuple | None = field(default=None, init=False, repr=False, compare=False)  # (graph, its search CSR)
 
     def valid(self, q: np.ndarray) -> np.ndarray:
         """Inside a valid bounded subregion by at least eps, clear of every uncertain boundary
         by the distance asked (``clearance``), and each contact within the stretch of its edge
         that was touched (vectorised over q (N, 4))."""
+        ok, phi = self.inside(q)
+        return _clear_phi(self.clearance, phi, np.atleast_2d(q), ok)
+
+    def inside(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`valid` but for the clearance from uncertain boundaries: (N,) booleans, and
+        the boundary inequalities' values phi (N, k) [m] that test needs."""
         q = np.atleast_2d(q)
         phi = _phis(self.task, self.extra, q)
-        ok = _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q)
-        return _clear_phi(self.clearance, phi, q, ok)
+        return _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q), phi
 
     def within_extent(self, q: np.ndarray) -> np.ndarray:
         if self.extent is None or not len(self.surface.contacts):
@@ -152,6 +158,15 @@ class Roadmap:
             idx = np.union1d(idx, [nearest]).astype(int)
         return idx, self.task.distance(self.nodes[idx], q)
 
+    def search_graph(self) -> csr_matrix:
+        """The graph's quantised edge lengths [m] as a CSR matrix with two more rows and columns
+        (n: the start, n + 1: the goal, no edges yet), made once per graph: every search adds
+        its start's and goal's edges to it."""
+        if self._search is None or self._search[0] is not self.graph:
+            n, gg = len(self.nodes), self.graph
+            self._search = (gg, coo_matrix((_quantised(gg.data), (gg.row, gg.col)), shape=(n + 2, n + 2)).tocsr())
+        return self._search[1]
+
     def shortest(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
         """Least-cost path from start to goal through the roadmap (None if not connected)."""
         n = len(self.nodes)
@@ -162,9 +177,9 @@ class Roadmap:
         rows = np.r_[np.full(len(si), n), si, np.full(len(gi), n + 1), gi]
         cols = np.r_[si, np.full(len(si), n), gi, np.full(len(gi), n + 1)]
         vals = np.r_[sc, sc, gc, gc]
-        gg = self.graph
-        full = coo_matrix((_quantised(np.r_[gg.data, vals]), (np.r_[gg.row, rows], np.r_[gg.col, cols])),
-                          shape=(n + 2, n + 2)).tocsr()
+        # the start's and goal's edges are in rows and columns of their own: added to the
+        # graph's matrix they give the matrix of all the edges at once, entry for entry
+        full = self.search_graph() + coo_matrix((_quantised(vals), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
         dist, pred = dijkstra(full, directed=False, indices=n, return_predecessors=True)
         if not np.isfinite(dist[n + 1]):
             return None
@@ -238,7 +253,11 @@ def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.zeros(0, dtype=bool)
     t = np.linspace(0, 1, rm.info.get("line_checks", 4) + 2)[1:-1, None, None]
     mid, conv = rm.surface.project((a + t * (b - a)).reshape(-1, 4))  # every check point at once
-    return (conv & rm.valid(mid)).reshape(len(t), len(a)).all(axis=0)
+    inside, phi = rm.inside(mid)
+    ok = (conv & inside).reshape(len(t), len(a))
+    # the clearance (the costly test) only on the points of lines that pass everything else
+    ok &= ok.all(axis=0)
+    return _clear_phi(rm.clearance, phi, mid, ok.ravel()).reshape(len(t), len(a)).all(axis=0)
 
 
 def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator,
