@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbd.task.geometry import PARTS, TaskGeometry
-from pbd.task.planar import points_in_polygon, segment_projection, segments_cross
+from pbd.task.planar import next_vertices, points_in_polygon, segment_projection, segments_cross
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ def polygon_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     shape = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
     a = np.broadcast_to(a, shape + a.shape[-2:])
     b = np.broadcast_to(b, shape + b.shape[-2:])
-    a_next, b_next = np.roll(a, -1, axis=-2), np.roll(b, -1, axis=-2)
+    a_next, b_next = next_vertices(a), next_vertices(b)
     _, d_ab = segment_projection(a, b, b_next)  # a's vertices to b's edges (..., na, nb)
     _, d_ba = segment_projection(b, a, a_next)  # b's vertices to a's edges (..., nb, na)
     near_a = d_ab.min(axis=-1)  # (..., na) distance of each a vertex to b's boundary
@@ -120,7 +120,7 @@ def inside_depth(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     if inside.any():
         cand = cand[inside]
         poly = poly if shared else poly[inside]
-        ends = np.roll(poly, -1, axis=-2)
+        ends = next_vertices(poly)
         if shared:
             _, dist = segment_projection(cand, poly, ends)  # (K, n)
         else:

@@ -30,6 +30,13 @@ def segment_projection(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> tupl
     return t, np.sqrt(e0 * e0 + e1 * e1)
 
 
+def next_vertices(vertices: np.ndarray) -> np.ndarray:
+    """Each polygon's vertices (..., n, 2) shifted by one, vertex k + 1 (mod n) at k: the far
+    ends of the edges (``np.roll(vertices, -1, axis=-2)``, by slicing: several times less
+    overhead on the small polygons of the planner's inner loops)."""
+    return np.concatenate([vertices[..., 1:, :], vertices[..., :1, :]], axis=-2)
+
+
 def points_in_polygon(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     """Strict interior test (crossing number) of points (..., P, 2) against a polygon's vertices.
 
@@ -38,7 +45,7 @@ def points_in_polygon(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     Returns (..., P) booleans.
     """
     a = vertices
-    b = np.roll(vertices, -1, axis=-2)
+    b = next_vertices(vertices)
     py = points[..., :, None, 0]
     pz = points[..., :, None, 1]
     ay, az = a[..., None, :, 0], a[..., None, :, 1]
