@@ -270,12 +270,16 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
     from pbd.io.atomic import write_text
     from pbd.learn.model import read_model
     from pbd.learn.pipeline import segment
-    from pbd.plan.planner import denoise, settings_from_toml, write_plan
-    from pbd.plan.report import labelled_figures, markdown
 
-    settings = settings_from_toml(config) if config is not None else None
     model = read_model(model_path, task)
-    labels = segment(task, demos, model.segmentation)
+    # the segmentation (numpy alone) on the other core while this one loads the planner
+    # (scipy's interpolation, sparse graphs and k-d trees, networkx)
+    with Background(segment, task, demos, model.segmentation) as seg:
+        from pbd.plan.planner import denoise, settings_from_toml, write_plan
+        from pbd.plan.report import labelled_figures, markdown
+
+        settings = settings_from_toml(config) if config is not None else None
+        labels = seg.result()
     # the report's figures that need the demonstrations alone (the oracle's true shortest
     # paths, the raw and Kaiser & Dillmann baselines) on the other core while this one plans
     with Background(labelled_figures, task, demos, labels, parallel=report is not None) as figures:
@@ -287,15 +291,14 @@ def denoise_demos(task, demos, model_path: Path, out: Path, report: Path | None 
 
 
 def cmd_denoise(args) -> int:
-    from pbd.plan.planner import goal_line
-    from pbd.task.clearance import max_penetration
-
     task, demos, report = _demos_and_report(args)
     if demos is None:
         return 2
     t0 = time.perf_counter()
     plan = denoise_demos(task, demos, Path(args.model), Path(args.out), report,
                          Path(args.config) if args.config else None)
+    from pbd.plan.planner import goal_line  # loaded by denoise_demos (after its segmentation has started)
+    from pbd.task.clearance import max_penetration
     _say(f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}")
     for s in plan.segments:
         ld, lv = task.path_length(s.shown), task.path_length(s.derived)

@@ -88,3 +88,29 @@ def test_in_a_daemonic_pool_worker_the_function_runs_in_the_worker():
     with multiprocessing.get_context("fork").Pool(1) as pool:
         worker, ran_in, norm = pool.apply(_in_a_pool_worker, (np.full(4, 2.0),))
     assert worker == ran_in != os.getpid() and norm == 4.0
+
+
+def test_learning_from_unlabelled_demonstrations_says_so_though_the_segmentation_ran_in_a_child(task):
+    """The refinement runs in a forked child while the fitting modules load; a bad input there
+    is still the one-line input error of the parent (exit code 2 on the command line)."""
+    from dataclasses import replace
+
+    import pytest
+
+    from pbd.errors import InputError
+    from pbd.learn.pipeline import learn
+
+    d = read_demo(default_demos_dir() / "demo1.csv", task)
+    with pytest.raises(InputError, match="no 'label' column"):
+        learn(task, [replace(d, label=None)])
+    with pytest.raises(InputError, match="segmentation must be one of"):
+        learn(task, [d], segmentation="guess")
+
+
+def test_the_segmentation_s_progress_messages_reach_the_caller_in_order(task):
+    from pbd.learn.pipeline import learn
+
+    demos = [read_demo(default_demos_dir() / f"demo{i}.csv", task) for i in (1, 2)]
+    said = []
+    learn(task, demos, progress=said.append)
+    assert [m for m in said if m.startswith("segmented")] == ["segmented demo1", "segmented demo2"]

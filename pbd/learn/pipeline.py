@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -20,8 +20,6 @@ from pbd.learn.datasets import DataSets, build_datasets
 from pbd.learn.drift import DriftSettings, compensate, usable_surface
 from pbd.learn.evaluation import parameter_errors, rigid_placement, truth_task
 from pbd.learn.evidence import estimate_friction
-from pbd.learn.holder import HolderFit, fit_holder, surface_fits
-from pbd.learn.regression import FitSettings, SurfaceFit, fit_independent
 from pbd.learn.segmentation import (
     RefineSettings,
     boundary_errors,
@@ -29,6 +27,10 @@ from pbd.learn.segmentation import (
     refine_labels,
 )
 from pbd.task.geometry import TaskGeometry
+
+if TYPE_CHECKING:  # the fitting modules import scipy.optimize: only learn() loads them (_import_fitting)
+    from pbd.learn.holder import HolderFit
+    from pbd.learn.regression import FitSettings, SurfaceFit
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +113,13 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     names = [d.name for d in demos]
     if len(set(names)) != len(names):
         raise InputError(f"two demonstrations share a name: {sorted(n for n in names if names.count(n) > 1)[0]}")
-    labels = segment(task, demos, segmentation, progress)
+    # the segmentation (numpy alone) on the other core while this one loads the fitting
+    # modules; its progress messages are passed on when it is done
+    with Background(_segment_saying, task, demos, segmentation) as seg:
+        _import_fitting()
+        labels, said = seg.result()
+    for msg in said if progress else ():
+        progress(msg)
     evidence = confident_labels(demos, labels) if segmentation == "refined" else labels
     ds, indep, holder, fits = _fit(task, demos, labels, evidence, joint, settings, progress)
     offsets: dict[str, np.ndarray] = {}
@@ -133,6 +141,18 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     return res
 
 
+def _segment_saying(task: TaskGeometry, demos: list[Demonstration], mode: str) -> tuple[dict[str, list[str]], list[str]]:
+    """:func:`segment`, and the progress messages it gave, in order."""
+    said: list[str] = []
+    return segment(task, demos, mode, said.append), said
+
+
+def _import_fitting() -> None:
+    """Load the fitting modules (holder, regression: scipy.optimize, about 0.3 s)."""
+    import pbd.learn.holder  # noqa: F401
+    import pbd.learn.regression  # noqa: F401
+
+
 def confident_labels(demos: list[Demonstration], labels: dict[str, list[str]]) -> dict[str, list[str]]:
     """The refined labels where the operator's agree with them, '' (no state) elsewhere: a
     sample whose state the operator and the force signal disagree on is evidence for neither
@@ -150,6 +170,9 @@ def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[
          ) -> tuple[DataSets, dict[str, SurfaceFit], HolderFit | None, dict[str, SurfaceFit]]:
     """Data sets, independent fits (from ``labels``), the holder fit (None unless joint; from
     the samples ``evidence`` labels) and the reported fits."""
+    from pbd.learn.holder import fit_holder, surface_fits
+    from pbd.learn.regression import fit_independent
+
     ds = build_datasets(task, demos, labels)
     # the baseline's independent fits on the other core while this one fits the holder model
     # (which wants the same contacts: those of the data sets, in their order)
