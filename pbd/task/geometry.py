@@ -33,6 +33,30 @@ def rotation(theta: np.ndarray | float) -> np.ndarray:
     return out
 
 
+#: from this many rotated points on, rotate by components rather than with np.einsum (whose
+#: per-element cost is about ten times theirs; below it, its smaller call overhead wins)
+_COMPONENTS_FROM = 128
+
+
+def rotate(r: np.ndarray, pts: np.ndarray, transpose: bool = False) -> np.ndarray:
+    """R p (R^T p if ``transpose``) for rotations r (..., 2, 2) and points pts (..., m, 2)
+    (broadcast), (..., m, 2): ``np.einsum("...ij,...mj->...mi", r, pts)`` (``"...ji,..."``),
+    bit for bit. By components each coordinate is summed as einsum sums it, from 0:
+    ``0 + r_i0 p_0 + r_i1 p_1`` (so that a zero keeps einsum's sign)."""
+    pts = np.asarray(pts, dtype=float)
+    shape = np.broadcast_shapes(r.shape[:-2], pts.shape[:-2]) + pts.shape[-2:]
+    if int(np.prod(shape[:-1])) < _COMPONENTS_FROM:
+        return np.einsum("...ji,...mj->...mi" if transpose else "...ij,...mj->...mi", r, pts)
+    x, y = pts[..., 0], pts[..., 1]
+    r = r[..., None, :, :]  # over the points
+    a, b = (r[..., 0, 0], r[..., 1, 0]) if transpose else (r[..., 0, 0], r[..., 0, 1])
+    c, d = (r[..., 0, 1], r[..., 1, 1]) if transpose else (r[..., 1, 0], r[..., 1, 1])
+    out = np.empty(shape)
+    out[..., 0] = 0.0 + a * x + b * y
+    out[..., 1] = 0.0 + c * x + d * y
+    return out
+
+
 def rotation_derivative(theta: np.ndarray | float) -> np.ndarray:
     """dR/dtheta [..., 2, 2] [1/rad]."""
     theta = np.asarray(theta, dtype=float)
@@ -240,13 +264,13 @@ class TaskGeometry:
         elif part != "body":
             raise KeyError(part)
         r = rotation(q[..., 2])
-        return q[..., None, :2] + np.einsum("...ij,...mj->...mi", r, pts)
+        return q[..., None, :2] + rotate(r, pts)
 
     def to_part(self, q: np.ndarray, part: str, points: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`to_task`: task-plane points (m, 2) into the part's frame, (..., m, 2)."""
         q = np.asarray(q, dtype=float)
         r = rotation(q[..., 2])
-        local = np.einsum("...ji,...mj->...mi", r, np.asarray(points, dtype=float) - q[..., None, :2])
+        local = rotate(r, np.asarray(points, dtype=float) - q[..., None, :2], transpose=True)
         if part == "head":
             local = local - self.head_offset(q[..., 3])[..., None, :]
         elif part != "body":
