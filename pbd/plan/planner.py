@@ -451,6 +451,7 @@ class Planner:
                     continue
                 target = _on_both(surf, one)
                 y, ok = target.project(x[inside])
+                ok &= self.task.distance(y, x[inside]) <= 2 * self.cfg.push_out_depth  # a push, not a jump
                 x[np.flatnonzero(inside)[ok]] = y[ok]
                 moved = moved or bool(ok.any())
             if not moved:
@@ -582,7 +583,7 @@ class Planner:
         """The state's fitted C-surface where it is trusted (:meth:`trusted`), else None."""
         return self.surface(state) if self.trusted(state) else None
 
-    def refine(self, state: str, path: np.ndarray) -> tuple[np.ndarray, PathCheck]:
+    def refine(self, state: str, path: np.ndarray, onto: bool = True) -> tuple[np.ndarray, PathCheck]:
         """A path made to lie on its state's C-surface along every edge and kept out of the
         supports, and its verification.
 
@@ -593,8 +594,9 @@ class Planner:
         ``SPACING`` apart against :attr:`geometry`, and where an edge still goes deeper than
         ``PENETRATION`` its checked points become vertices, projected and pushed out again
         (twice at most). Returns the path and its :class:`PathCheck` (penetration of
-        :attr:`geometry`, distance off the fitted surface)."""
-        surf = self.own_surface(state)
+        :attr:`geometry`, distance off the fitted surface). ``onto`` False: the path is only
+        pushed out and checked, not put onto the state's surface."""
+        surf = self.own_surface(state) if onto else None
         x = np.array(path, dtype=float)
         for _ in range(3):
             if surf is not None:
@@ -662,6 +664,8 @@ class Planner:
         exempt = frozenset().union(*(parse_formation(n, self.task) for n in neighbours if n and n != FREE))
         x, check = self.refine(state, path)
         deep, short, said = self.judge(state, x, check, exempt)
+        if method != "roadmap" and check.depth > self.cfg.push_out_depth:
+            return self._as_recorded(state, path, demonstrated, reason, x, check)
         if not said or method != "roadmap":
             return x, method, _joined(reason, said), check
         demo = self.fallback(state, demonstrated)
@@ -674,6 +678,22 @@ class Planner:
                                                       f"path{tail}"), alt
         return x, method, _joined(reason, f"the roadmap's path {said}; the demonstrated path goes deeper "
                                           f"({alt_said})"), check
+
+    def _as_recorded(self, state: str, path: np.ndarray, demonstrated: np.ndarray, reason: str, x: np.ndarray,
+                     check: PathCheck) -> tuple[np.ndarray, str, str, PathCheck]:
+        """A demonstrated path that, put onto its state's surface, goes deeper than
+        ``push_out_depth`` into :attr:`geometry` (part of the segment was not in that state: its
+        label early or late, and the projection drags it through a support): the path as
+        recorded (``demonstrated``, smoothed) between the same ends as ``path``, only pushed out
+        of the supports, where that goes less deep. Returns (path, method, reason, check) as
+        :meth:`finish` does."""
+        inner = demonstrated[1:-1] if len(demonstrated) > 2 else np.zeros((0, 4))
+        y, alt = self.refine(state, np.vstack([path[0], inner, path[-1]]), onto=False)
+        if alt.depth >= check.depth:
+            return x, "demonstrated", _joined(reason, f"goes {1e3 * check.depth:.2f} mm into the supports along "
+                                                      f"its length (edge {check.depth_at:.2f}; model geometry)"), check
+        return y, "demonstrated", _joined(reason, f"put onto its surfaces it went {1e3 * check.depth:.2f} mm into the "
+                                                  f"supports: as recorded (smoothed), not projected"), alt
 
     def fallback(self, state: str, smooth: np.ndarray) -> np.ndarray:
         """The demonstrated path, its tracker noise smoothed out (:meth:`smoothed`: projecting
