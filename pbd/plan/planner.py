@@ -659,8 +659,10 @@ class Planner:
         uncertain surface than it may (:meth:`judge`; the contacts of the ``neighbours``
         states, which the path is to make at its ends, excepted) gives way to it unless that
         goes deeper: what the teacher showed there is evidence, a roadmap's shortcut near a
-        surface the data do not place is not. ``reason`` says which and why. Returns (path,
-        method, reason, check)."""
+        surface the data do not place is not. A demonstrated path that, put onto its surfaces,
+        goes deeper than ``push_out_depth`` is taken as recorded where that goes less deep
+        (:meth:`_as_recorded`). ``reason`` says which and why. Returns (path, method, reason,
+        check)."""
         exempt = frozenset().union(*(parse_formation(n, self.task) for n in neighbours if n and n != FREE))
         x, check = self.refine(state, path)
         deep, short, said = self.judge(state, x, check, exempt)
@@ -671,6 +673,8 @@ class Planner:
         demo = self.fallback(state, demonstrated)
         demo = np.vstack([path[0], demo[1:-1], path[-1]]) if len(demo) > 2 else np.vstack([path[0], path[-1]])
         y, alt = self.refine(state, demo)
+        if alt.depth > self.cfg.push_out_depth:
+            y, _, _, alt = self._as_recorded(state, demo, demonstrated, "", y, alt)
         alt_deep, _, alt_said = self.judge(state, y, alt, exempt)
         if alt_deep < deep or (short > 0 and alt_deep <= deep):
             tail = f" (which itself {alt_said}, as demonstrated)" if alt_said else ""
