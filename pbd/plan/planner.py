@@ -514,13 +514,16 @@ class Planner:
         dist = cat.segment_distances(x)  # (N, C)
         best = np.full(len(x), -1)
         deep = np.zeros(len(x))
+        inside_of: dict[tuple[str, str, str], np.ndarray] = {}  # every vertex of an owner against a polygon, once
         for (ctype, owner, other, vertex), cols in self._vertex_groups.items():
-            if ctype == "VE":
-                pts = geo.part_vertices(x, owner)[:, vertex][:, None, :]
-                inside = points_in_polygon(pts, geo.support(other).polygon.vertices)[:, 0]
-            else:
-                local = geo.to_part(x, other, geo.support(owner).polygon.vertices[vertex:vertex + 1])
-                inside = points_in_polygon(local, geo.part_polygon(other).vertices)[:, 0]
+            if (ctype, owner, other) not in inside_of:
+                if ctype == "VE":
+                    pts = geo.part_vertices(x, owner)
+                    inside_of[ctype, owner, other] = points_in_polygon(pts, geo.support(other).polygon.vertices)
+                else:
+                    local = geo.to_part(x, other, geo.support(owner).polygon.vertices)
+                    inside_of[ctype, owner, other] = points_in_polygon(local, geo.part_polygon(other).vertices)
+            inside = inside_of[ctype, owner, other][:, vertex]
             # a vertex inside a polygon is as deep as its distance to the polygon's nearest edge
             near = np.argmin(dist[:, cols], axis=1)
             d = np.where(inside, dist[np.arange(len(x)), np.asarray(cols)[near]], 0.0)
