@@ -211,6 +211,7 @@ class Planner:
         self.reasons: dict[str, str] = {}
         self.consistency: dict[str, tuple[bool, str]] = {}
         self._planning_params: dict[str, dict] = {}
+        self.command_parts: dict[tuple, tuple[np.ndarray, str, str]] = {}  # see command_part
 
     @cached_property
     def by_demo(self) -> dict[str, list[Segment]]:
@@ -863,6 +864,24 @@ def followed_segments(pl: Planner, seq: list[str]) -> list[Segment]:
     return [pl.by_demo[d][j] for d, j in chosen]
 
 
+def command_part(pl: Planner, state: str, start: np.ndarray, goal: np.ndarray, used: Segment,
+                 around: tuple[str | None, str | None]) -> tuple[np.ndarray, str, str]:
+    """The command's path on one state between two via points (:meth:`Planner.plan_on`,
+    refined and verified by :meth:`Planner.finish`), the demonstrated segment ``used`` its
+    fallback, ``around`` the states before and after: (path, method, reason). Kept per
+    planner, since candidate sequences share states between the same via points."""
+    key = (state, start.tobytes(), goal.tobytes(), used, around)
+    if key not in pl.command_parts:
+        path, method, reason = pl.plan_on(state, start, goal, pl.smoothed(used))
+        if method != "roadmap":
+            path = np.vstack([start, path[1:-1], goal])
+        path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used), around)
+        if method != "roadmap":
+            log.debug("state %s: command follows %s's demonstrated path (%s)", state, used.demo, reason)
+        pl.command_parts[key] = (path, method, reason)
+    return pl.command_parts[key]
+
+
 def chain_command(pl: Planner, seq: list[str]) -> Command:
     """The command along a sequence of states: via points where the followed segments
     (:func:`followed_segments`) change state, each state's path between them planned
@@ -875,13 +894,8 @@ def chain_command(pl: Planner, seq: list[str]) -> Command:
     ends.append(pl.via_point(pl.ends(used[-1])[1], seq[-1], None))
     parts, methods, reasons = [], [], []
     for k, state in enumerate(seq):
-        path, method, reason = pl.plan_on(state, ends[k], ends[k + 1], pl.smoothed(used[k]))
-        if method != "roadmap":
-            path = np.vstack([ends[k], path[1:-1], ends[k + 1]])
         around = (seq[k - 1] if k > 0 else None, seq[k + 1] if k + 1 < len(seq) else None)
-        path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used[k]), around)
-        if method != "roadmap":
-            log.debug("state %s: command follows %s's demonstrated path (%s)", state, used[k].demo, reason)
+        path, method, reason = command_part(pl, state, ends[k], ends[k + 1], used[k], around)
         parts.append(path)
         methods.append(method)
         reasons.append(reason)
