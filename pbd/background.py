@@ -75,7 +75,8 @@ class Background:
                 self.close()
             if status == "ok":
                 return value
-            log.debug("background %s failed (%s): computed in this process", self.fn.__name__, value)
+            # the same result, only later; but a child that fails where this process would not is a fault to see
+            log.warning("background %s failed (%s): computed in this process", self.fn.__name__, value)
         return self.fn(*self.args)
 
     def close(self) -> None:
