@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -273,6 +274,16 @@ def test_embedded_default_task_is_the_reference(task):
         np.testing.assert_array_equal(d.support(s).polygon.vertices, task.support(s).polygon.vertices)
     np.testing.assert_array_equal(d.body.polygon.vertices, task.body.polygon.vertices)
     np.testing.assert_array_equal(d.head.polygon.vertices, task.head.polygon.vertices)
+
+
+def test_the_task_files_shipped_with_the_package_are_the_repositorys_byte_for_byte():
+    from pbd.sim.variants import TASK_DIR
+
+    repo = Path(__file__).resolve().parent.parent / "config" / "tasks"
+    shipped = sorted(TASK_DIR.glob("*.toml"))
+    assert {p.name for p in shipped} >= {"spindle.toml", "spindle_offset_narrow.toml"}
+    for p in shipped:
+        assert p.read_bytes() == (repo / p.name).read_bytes(), p.name
 
 
 def test_loader_keeps_raw_numbers(geo):

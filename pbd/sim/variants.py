@@ -31,8 +31,9 @@ from pbd.sim.sensors import SensorModel
 from pbd.sim.simulator import SimulatorConfig
 from pbd.task.geometry import TaskGeometry, default_task_path, geometry_from_dict, rotation
 
-#: where the task files of the variants' holders are (the repository's config/tasks/)
-TASK_DIR = Path(__file__).resolve().parent.parent.parent / "config" / "tasks"
+#: where the task files of the variants' holders are: copies of the repository's config/tasks/
+#: shipped with the package, so that an installed pbd (not only a checkout) has them
+TASK_DIR = Path(__file__).resolve().parent.parent / "data" / "tasks"
 
 
 @dataclass(frozen=True)
@@ -170,7 +171,7 @@ def task_path(variant: Variant) -> Path:
         return default_task_path()
     path = TASK_DIR / variant.task_file
     if not path.is_file():
-        raise ConfigError(f"variant '{variant.name}': task file {path} not found (config/tasks/ of the repository)")
+        raise ConfigError(f"variant '{variant.name}': task file {path} not found (pbd/data/tasks/ of the package)")
     return path
 
 
