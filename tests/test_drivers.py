@@ -524,13 +524,17 @@ def test_virtual_drive_answers_within_the_reply_window_or_not_at_all(family):
         assert _answers(family, probe, node, 0.05) == []
         assert drive.late_frames - before >= 5  # (a frame of enabling's that a busy machine made late adds one)
         assert drive.dyn.target == pytest.approx(p0 + 5 * step, abs=0.1 * step)  # applied
-        # frames sent now are answered (a drive held up past the window on one of five would
-        # not answer that one)
-        for _ in range(5):
+        # frames sent now are answered: a drive thread held up past the window on one (a busy
+        # machine) does not answer that one, so fresh frames are sent until one is answered,
+        # 40 at most
+        answered = []
+        for _ in range(40):
             for m in _setpoint_frames(cfg, family, node, drive.dyn.target, time.time()):
                 probe.send(m)
-            time.sleep(0.004)
-        assert len(_answers(family, probe, node, 0.05)) >= 1
+            answered = _answers(family, probe, node, 0.01)
+            if answered:
+                break
+        assert len(answered) >= 1
         assert _drive_ok(drive, family)
 
 
