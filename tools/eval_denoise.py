@@ -33,7 +33,7 @@ from pbd.learn.model import read_model, write_model
 from pbd.learn.pipeline import learn
 from pbd.plan.baselines import straight_line
 from pbd.plan.oracle import true_shortest
-from pbd.plan.planner import denoise
+from pbd.plan.planner import denoise, first_contact
 from pbd.plan.report import command_check, judge_geometry
 from pbd.plan.smoothing import smooth_track
 from pbd.plan.verify import ON_SURFACE, PENETRATION, check_path, true_surface
@@ -152,8 +152,7 @@ def main() -> None:
     print(f"{name}: command {len(plan.command)} points ({cc.points} checked): deepest penetration "
           f"{1e3 * cc.depth:.2f} mm along its length ({'within' if cc.depth <= PENETRATION else 'BEYOND'} 0.5 mm), "
           f"farthest from its state's {judge} C-surface {1e3 * cc.off:.2f} mm ({cc.off_state or '-'})")
-    first = next((k for k, st in enumerate(plan.sequence) if st != FREE), len(plan.sequence))
-    contact_len = sum(task.path_length(x) for x in plan.info["parts"][first:])
+    contact_len = sum(task.path_length(x) for x in plan.info["parts"][first_contact(plan.sequence):])
     raw, smooth, true = span_lengths(task, demos, res.labels, plan.sequence[-1])
     if raw:
         print(f"{name}: command from first contact to the goal {1e3 * contact_len:.0f} mm vs the median of the "

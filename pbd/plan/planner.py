@@ -166,18 +166,15 @@ def _usable(model: CSpaceModel, label: str, cfg: PlannerSettings) -> bool:
     return s is not None and usable_surface(s.n_points, s.position_se, cfg.min_points, cfg.usable_position)
 
 
+def _formation_surface(task: TaskGeometry, state: str, params_of) -> CSurface:
+    """A state's C-surface, each of its contacts' parameters from ``params_of(label)``."""
+    contacts = tuple(sorted(parse_formation(state, task)))
+    return CSurface(task, contacts, tuple(params_of(c.label) for c in contacts))
+
+
 def _surface(task: TaskGeometry, model: CSpaceModel, state: str) -> CSurface:
     """A state's C-surface as fitted: where the model says its contacts are."""
-    contacts = tuple(sorted(parse_formation(state, task)))
-    return CSurface(task, contacts, tuple(model.surfaces[c.label].params for c in contacts))
-
-
-def _standing_off(ms, sigmas: float) -> dict:
-    """A model surface's parameters moved to its free side by :func:`stand_off` (phi = ... - b,
-    so the offset b grows by it)."""
-    p = dict(ms.params)
-    p["b"] = float(p["b"]) + stand_off(ms.position_se, sigmas)
-    return p
+    return _formation_surface(task, state, lambda label: model.surfaces[label].params)
 
 
 class Planner:
@@ -230,13 +227,15 @@ class Planner:
         ``clearance_sigmas`` standard errors); the evidence tests (:meth:`contradiction`,
         :meth:`consistent_state`) use the fit as it is."""
         if label not in self._planning_params:
-            self._planning_params[label] = _standing_off(self.model.surfaces[label], self.cfg.clearance_sigmas)
+            # phi = ... - b: the offset b grows by the stand-off
+            p = dict(self.model.surfaces[label].params)
+            p["b"] = float(p["b"]) + self.contact_stand_off(label)
+            self._planning_params[label] = p
         return self._planning_params[label]
 
     def surface(self, state: str) -> CSurface:
         """A state's C-surface as paths are planned on it (:meth:`planning_params`)."""
-        contacts = tuple(sorted(parse_formation(state, self.task)))
-        return CSurface(self.task, contacts, tuple(self.planning_params(c.label) for c in contacts))
+        return _formation_surface(self.task, state, self.planning_params)
 
     def smoothed(self, seg: Segment) -> np.ndarray:
         """A segment's configurations with the tracker noise taken out (smoothed over the
@@ -790,16 +789,16 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         # the states' least derived lengths are what a command along seq would cost if it
         # could use each state's shortest segment: one that cannot beat the shortest command
         # so far even so is not chained
-        shortest = min(c.contact_length(task) for c in options)
+        shortest = min(c.contact_length for c in options)
         if seq != best and _contact_cost(seq, cost) < shortest:
             options.append(chain_command(pl, seq))
     # the command that passes its own check, shortest from its first contact (the way there
     # through free space starts wherever the robot is); equal ones in the order of their
     # states' costs
-    cmd = min(options, key=lambda c: (c.verified.depth > PENETRATION, _resolved(c.contact_length(task))))
+    cmd = min(options, key=lambda c: (c.verified.depth > PENETRATION, _resolved(c.contact_length)))
     if cmd.sequence != best:
         log.info("command: %s, %.1f mm from first contact (the states' least costs chose %s)",
-                 " -> ".join(cmd.sequence), 1e3 * cmd.contact_length(task), " -> ".join(best))
+                 " -> ".join(cmd.sequence), 1e3 * cmd.contact_length, " -> ".join(best))
     if cmd.verified.depth > PENETRATION:
         log.warning("the command goes %.2f mm into the supports (model geometry) at its edge %.2f",
                     1e3 * cmd.verified.depth, cmd.verified.depth_at)
@@ -807,17 +806,21 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     info = {"roadmaps": {st: (rm.info if rm is not None else None) for st, rm in pl.roadmaps.items()},
             "reasons": pl.reasons, "parts": parts, "part_reasons": cmd.reasons, "verified": cmd.verified,
             "goal": f"goal {goal} ({source})", "uncertainty": used_uncertainty(task, model, seq, parts),
-            "sequences_compared": [(c.sequence, c.contact_length(task), c.verified.depth) for c in options]}
+            "sequences_compared": [(c.sequence, c.contact_length, c.verified.depth) for c in options]}
     by_demo = pl.by_demo
     index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
     refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
     return Plan(seq, segs, np.vstack(parts), cmd.methods, info, refused, goal, source)
 
 
+def first_contact(sequence: list[str]) -> int:
+    """Index of a sequence's first contact state (its length if it has none)."""
+    return next((k for k, st in enumerate(sequence) if st != FREE), len(sequence))
+
+
 def _contact_cost(seq: list[str], cost) -> float:
     """The sum [m] of ``cost`` over a sequence's states from its first contact state on."""
-    first = next((k for k, st in enumerate(seq) if st != FREE), len(seq))
-    return float(sum(cost(st) for st in seq[first:]))
+    return float(sum(cost(st) for st in seq[first_contact(seq):]))
 
 
 def _resolved(length: float) -> float:
@@ -837,11 +840,7 @@ class Command:
     methods: list[str]
     reasons: list[str]
     verified: PathCheck
-
-    def contact_length(self, task: TaskGeometry) -> float:
-        """Length [m, C-space metric] from the first contact state to the end."""
-        first = next((k for k, st in enumerate(self.sequence) if st != FREE), len(self.sequence))
-        return float(sum(task.path_length(x) for x in self.parts[first:]))
+    contact_length: float  # [m, C-space metric] from the first contact state to the end
 
 
 def followed_segments(pl: Planner, seq: list[str]) -> list[Segment]:
@@ -900,7 +899,8 @@ def chain_command(pl: Planner, seq: list[str]) -> Command:
         methods.append(method)
         reasons.append(reason)
     verified = check_path(np.vstack(parts), pl.task, pl.geometry, None, SPACING)
-    return Command(list(seq), used, parts, methods, reasons, verified)
+    length = float(sum(pl.task.path_length(x) for x in parts[first_contact(seq):]))
+    return Command(list(seq), used, parts, methods, reasons, verified, length)
 
 
 def used_uncertainty(task: TaskGeometry, model: CSpaceModel, sequence: list[str], parts: list[np.ndarray]
