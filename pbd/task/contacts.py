@@ -137,14 +137,20 @@ def _feature(text: str, label: str) -> tuple[str, str, int]:
     return m.group(1), m.group(2), int(m.group(3))
 
 
+def _parsed_once(task: TaskGeometry, kind: str, label: str, parse):
+    """``parse(label, task)``, remembered in ``task.parsed_labels`` under (kind, label); a
+    label that does not parse raises every time and is not remembered."""
+    key = (kind, label)
+    hit = task.parsed_labels.get(key)
+    if hit is None:
+        hit = task.parsed_labels[key] = parse(label, task)
+    return hit
+
+
 def parse_contact(label: str, task: TaskGeometry) -> PrimitiveContact:
     """Parse ``<part>.v<i>/<part>.e<k>`` and check that the features exist in the task (once
     per label and task: ``TaskGeometry.parsed_labels``)."""
-    key = ("contact", label)
-    hit = task.parsed_labels.get(key)
-    if hit is None:
-        hit = task.parsed_labels[key] = _parse_contact(label, task)
-    return hit
+    return _parsed_once(task, "contact", label, _parse_contact)
 
 
 def _parse_contact(label: str, task: TaskGeometry) -> PrimitiveContact:
@@ -183,11 +189,7 @@ def formation_label(contacts) -> str:
 def parse_formation(label: str, task: TaskGeometry) -> frozenset[PrimitiveContact]:
     """The primitive set of a formation label; 'free' is the empty set (once per label and
     task: ``TaskGeometry.parsed_labels``)."""
-    key = ("formation", label)
-    hit = task.parsed_labels.get(key)
-    if hit is None:
-        hit = task.parsed_labels[key] = _parse_formation(label, task)
-    return hit
+    return _parsed_once(task, "formation", label, _parse_formation)
 
 
 def _parse_formation(label: str, task: TaskGeometry) -> frozenset[PrimitiveContact]:
