@@ -7,6 +7,7 @@ used only by :func:`evaluate` to report errors, never by :func:`learn`.
 from __future__ import annotations
 
 import logging
+import sys
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Callable
 
@@ -114,8 +115,9 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     if len(set(names)) != len(names):
         raise InputError(f"two demonstrations share a name: {sorted(n for n in names if names.count(n) > 1)[0]}")
     # the segmentation (numpy alone) on the other core while this one loads the fitting
-    # modules; its progress messages are passed on when it is done
-    with Background(_segment_saying, task, demos, segmentation) as seg:
+    # modules, where there is that to overlap (a fresh process: not a notebook, a test or a
+    # tool that has fitted before); its progress messages are passed on when it is done
+    with Background(_segment_saying, task, demos, segmentation, parallel=not _fitting_loaded()) as seg:
         _import_fitting()
         labels, said = seg.result()
     for msg in said if progress else ():
@@ -145,6 +147,11 @@ def _segment_saying(task: TaskGeometry, demos: list[Demonstration], mode: str) -
     """:func:`segment`, and the progress messages it gave, in order."""
     said: list[str] = []
     return segment(task, demos, mode, said.append), said
+
+
+def _fitting_loaded() -> bool:
+    """Whether the fitting modules (:func:`_import_fitting`) are loaded already."""
+    return "pbd.learn.holder" in sys.modules and "pbd.learn.regression" in sys.modules
 
 
 def _import_fitting() -> None:
