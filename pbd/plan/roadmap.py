@@ -30,6 +30,13 @@ do not place.
 
 Neighbour searches use k-d trees and the line checks are vectorised; the shortest path is
 scipy's Dijkstra on a sparse graph.
+
+:func:`build_roadmap` runs these steps in turn, one function each: 1 and 2
+:func:`_boundary_inequalities` and :func:`_bounded_region` (a :class:`Region`), 3
+:func:`_likely_free`, 4 :func:`_interior_chains`, :func:`_join_distance`, :func:`_chain_edges`
+and :func:`_join_edges`, 5 :func:`_link_edges` and :func:`_edge_graph`; then
+:meth:`Roadmap.shortest` searches it. The settings (:class:`RoadmapSettings`) travel with the
+roadmap, its ``info`` holds what the build found.
 """
 
 from __future__ import annotations
@@ -97,9 +104,49 @@ class Boundary:
     clean: list[np.ndarray]
 
 
+@dataclass(frozen=True, eq=False)
+class Region:
+    """The bounded region of one C-surface S: where likely-free points and straight links may lie.
+
+    extra: the boundary inequalities (contact, params, eps [m]); patterns: the sign patterns
+    (tuples of -1 / +1) of them that the demonstrated points of S show; bands: uninformative
+    inequality index -> (lo, hi) of its phi [m]; extent: (m, 2) touched stretch [m] of each of
+    S's contacts' edges (None: S has no contact); clearance: inequality index -> q (N, 4) ->
+    (N,) distance [m] to keep from it.
+    """
+
+    task: TaskGeometry
+    surface: CSurface
+    extra: list
+    patterns: set
+    bands: dict
+    extent: np.ndarray | None
+    clearance: dict
+
+    def inside(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inside a valid bounded subregion by at least eps and each contact within the touched
+        stretch of its edge, for q (N, 4): (N,) booleans, and the boundary inequalities' values
+        phi (N, k) [m] that the clearance test needs."""
+        q = np.atleast_2d(q)
+        phi = _phis(self.task, self.extra, q)
+        return _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q), phi
+
+    def within_extent(self, q: np.ndarray) -> np.ndarray:
+        """(N,) whether each q (N, 4) has every contact of S within the stretch [m] of its edge
+        that was touched (all True without contacts or extent)."""
+        if self.extent is None or not len(self.surface.contacts):
+            return np.ones(len(np.atleast_2d(q)), dtype=bool)
+        u = self.surface.along(q)
+        return np.all((u >= self.extent[:, 0]) & (u <= self.extent[:, 1]), axis=1)
+
+
 @dataclass
 class Roadmap:
-    """The roadmap of one C-surface, reusable for several start/goal pairs."""
+    """The roadmap of one C-surface, reusable for several start/goal pairs.
+
+    settings: the rules it was built with (line_checks is used again for each start and
+    goal's links); info: what the build found (counts, distances [m]), results only.
+    """
 
     task: TaskGeometry
     surface: CSurface
@@ -113,7 +160,13 @@ class Roadmap:
     extent: np.ndarray | None = None  # (m, 2) touched stretch of each contact's edge [m]
     bands: dict = field(default_factory=dict)  # uninformative boundary inequality -> (lo, hi) of phi [m]
     clearance: dict = field(default_factory=dict)  # boundary inequality index -> q (N, 4) -> distance to keep [m]
+    settings: RoadmapSettings = field(default_factory=RoadmapSettings)
     _search: tuple | None = field(default=None, init=False, repr=False, compare=False)  # (graph, its search CSR)
+
+    @property
+    def region(self) -> Region:
+        """The bounded region the roadmap's nodes and links lie in."""
+        return Region(self.task, self.surface, self.extra, self.patterns, self.bands, self.extent, self.clearance)
 
     def valid(self, q: np.ndarray) -> np.ndarray:
         """Inside a valid bounded subregion by at least eps, clear of every uncertain boundary
@@ -125,15 +178,11 @@ class Roadmap:
     def inside(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`valid` but for the clearance from uncertain boundaries: (N,) booleans, and
         the boundary inequalities' values phi (N, k) [m] that test needs."""
-        q = np.atleast_2d(q)
-        phi = _phis(self.task, self.extra, q)
-        return _valid_phi(self.extra, self.patterns, phi, self.bands) & self.within_extent(q), phi
+        return self.region.inside(q)
 
     def within_extent(self, q: np.ndarray) -> np.ndarray:
-        if self.extent is None or not len(self.surface.contacts):
-            return np.ones(len(np.atleast_2d(q)), dtype=bool)
-        u = self.surface.along(q)
-        return np.all((u >= self.extent[:, 0]) & (u <= self.extent[:, 1]), axis=1)
+        """(N,) whether each q (N, 4) has every contact within the touched stretch [m] of its edge."""
+        return self.region.within_extent(q)
 
     @cached_property
     def tree(self) -> cKDTree:
@@ -141,14 +190,14 @@ class Roadmap:
         return cKDTree(self.nodes * self.task.metric_weights)
 
     def _connect(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nodes a free point q can be joined to (straight line inside the region), and costs."""
+        """Nodes a free point q can be joined to (straight line inside the region), and costs [m]."""
         tree = self.tree
         radius = max(self.mcd_l, 1e-9)
         idx = np.array(tree.query_ball_point(q * self.task.metric_weights, radius * 3), dtype=int)
         if len(idx) == 0:
             d, i = tree.query(q * self.task.metric_weights, k=min(3, len(self.nodes)))
             idx = np.atleast_1d(i)
-        ok = _lines_valid(self, np.repeat(q[None], len(idx), 0), self.nodes[idx])
+        ok = _lines_valid(self.region, np.repeat(q[None], len(idx), 0), self.nodes[idx], self.settings.line_checks)
         idx = idx[ok]
         # a via point is where a demonstrated chain arrives at or leaves the surface: it is
         # joined to the nearest demonstrated (interior) point as the demonstration was
@@ -168,26 +217,38 @@ class Roadmap:
         return self._search[1]
 
     def shortest(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
-        """Least-cost path from start to goal through the roadmap (None if not connected)."""
+        """Least-cost path (K, 4) from start to goal (each (4,)) through the roadmap, in the
+        C-space metric [m] (None if not connected)."""
         n = len(self.nodes)
         si, sc = self._connect(start)
         gi, gc = self._connect(goal)
         if len(si) == 0 or len(gi) == 0:
             return None
-        rows = np.r_[np.full(len(si), n), si, np.full(len(gi), n + 1), gi]
-        cols = np.r_[si, np.full(len(si), n), gi, np.full(len(gi), n + 1)]
-        vals = np.r_[sc, sc, gc, gc]
         # the start's and goal's edges are in rows and columns of their own: added to the
         # graph's matrix they give the matrix of all the edges at once, entry for entry
-        full = self.search_graph() + coo_matrix((_quantised(vals), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
+        full = self.search_graph() + _end_edges(n, si, sc, gi, gc)
         dist, pred = dijkstra(full, directed=False, indices=n, return_predecessors=True)
         if not np.isfinite(dist[n + 1]):
             return None
-        path = [n + 1]
-        while path[-1] != n:
-            path.append(int(pred[path[-1]]))
-        pts = np.vstack([start if i == n else goal if i == n + 1 else self.nodes[i] for i in reversed(path)])
-        return pts
+        return np.vstack([start if i == n else goal if i == n + 1 else self.nodes[i]
+                          for i in _walk_back(pred, n, n + 1)])
+
+
+def _end_edges(n: int, si: np.ndarray, sc: np.ndarray, gi: np.ndarray, gc: np.ndarray) -> csr_matrix:
+    """The start's (node n) and goal's (node n + 1) edges to nodes si and gi, of lengths sc and
+    gc [m], quantised, as a symmetric (n + 2, n + 2) CSR matrix."""
+    rows = np.r_[np.full(len(si), n), si, np.full(len(gi), n + 1), gi]
+    cols = np.r_[si, np.full(len(si), n), gi, np.full(len(gi), n + 1)]
+    vals = np.r_[sc, sc, gc, gc]
+    return coo_matrix((_quantised(vals), (rows, cols)), shape=(n + 2, n + 2)).tocsr()
+
+
+def _walk_back(pred: np.ndarray, source: int, target: int) -> list[int]:
+    """The node indices from source to target along a shortest-path tree's predecessors."""
+    path = [target]
+    while path[-1] != source:
+        path.append(int(pred[path[-1]]))
+    return path[::-1]
 
 
 def _phis(task: TaskGeometry, extra: list, q: np.ndarray) -> np.ndarray:
@@ -246,18 +307,19 @@ def _clear_phi(clearance: dict[int, Callable[[np.ndarray], np.ndarray]], phi: np
     return ok
 
 
-def _lines_valid(rm: Roadmap, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _lines_valid(region: Region, a: np.ndarray, b: np.ndarray, line_checks: int) -> np.ndarray:
     """Whether the straight lines a -> b (each (M, 4)) stay in the bounded region (checked
-    at a few points along each, projected onto S)."""
+    at ``line_checks`` points along each, projected onto S, and clear of uncertain boundaries
+    by the distance [m] asked)."""
     if len(a) == 0:
         return np.zeros(0, dtype=bool)
-    t = np.linspace(0, 1, rm.info.get("line_checks", 4) + 2)[1:-1, None, None]
-    mid, conv = rm.surface.project((a + t * (b - a)).reshape(-1, 4))  # every check point at once
-    inside, phi = rm.inside(mid)
+    t = np.linspace(0, 1, line_checks + 2)[1:-1, None, None]
+    mid, conv = region.surface.project((a + t * (b - a)).reshape(-1, 4))  # every check point at once
+    inside, phi = region.inside(mid)
     ok = (conv & inside).reshape(len(t), len(a))
     # the clearance (the costly test) only on the points of lines that pass everything else
     ok &= ok.all(axis=0)
-    return _clear_phi(rm.clearance, phi, mid, ok.ravel()).reshape(len(t), len(a)).all(axis=0)
+    return _clear_phi(region.clearance, phi, mid, ok.ravel()).reshape(len(t), len(a)).all(axis=0)
 
 
 def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator,
@@ -283,32 +345,24 @@ def _tangent_directions(jac: np.ndarray, w: np.ndarray, rng: np.random.Generator
     return u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
 
 
-def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarray], boundaries: list[Boundary],
-                  rmse: dict[str, float], settings: RoadmapSettings | None = None,
-                  rng: np.random.Generator | None = None, smoothed: bool = False,
-                  clearance: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> Roadmap:
-    """Build the roadmap of one C-surface from its interior chains and boundary segments.
-
-    interior: the demonstrated points of each visit of the formation (measured, or with the
-    tracker noise already taken out if ``smoothed``); rmse: the RMSE [m] of each primitive
-    surface (label -> m), for eps; clearance: per boundary primitive (label), the distance [m]
-    likely-free points and links must keep from it at configurations q (N, 4) (where its
-    position is not known well enough; none given: eps alone).
-    """
-    cfg = settings or RoadmapSettings()
-    rng = rng or np.random.default_rng(0)
-    w = task.metric_weights
+def _boundary_inequalities(surface: CSurface, boundaries: list[Boundary], rmse: dict[str, float],
+                           eps_factor: float) -> list[tuple]:
+    """The extra primitives of every boundary formation (those not on S), each once, in the
+    order the boundaries name them: (contact, params, eps [m]), eps = eps_factor x the
+    primitive's RMSE [m] (0.5 mm where none is known)."""
     own = {c.label for c in surface.contacts}
-    # boundary inequalities: the extra primitives of every boundary formation
     extra, seen = [], set()
     for b in boundaries:
         for c, p in zip(b.surface.contacts, b.surface.params):
             if c.label not in own and c.label not in seen:
                 seen.add(c.label)
-                extra.append((c, p, cfg.eps_factor * rmse.get(c.label, 5e-4)))
-    keep_off = {j: (clearance or {})[c.label] for j, (c, _, _) in enumerate(extra) if c.label in (clearance or {})}
-    head_contact = any(c.part == "head" for c in surface.contacts)
-    # interior chains on S, the tracker's noise smoothed out first
+                extra.append((c, p, eps_factor * rmse.get(c.label, 5e-4)))
+    return extra
+
+
+def _interior_chains(surface: CSurface, interior: list[np.ndarray], smoothed: bool) -> list[np.ndarray]:
+    """Each visit's demonstrated points (n, 4) projected onto S (the tracker's noise smoothed
+    out first unless ``smoothed``), keeping those the projection reaches; ValueError if none."""
     chains = []
     for pts in interior:
         x, ok = surface.project(pts if smoothed else smooth_track(pts))
@@ -316,103 +370,150 @@ def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarr
             chains.append(x[ok])
     if not chains:
         raise ValueError("no interior points project onto the surface")
-    inner = np.vstack(chains)
-    touched = [inner] + [c for b in boundaries for c in b.clean]
+    return chains
+
+
+def _bounded_region(task: TaskGeometry, surface: CSurface, extra: list, inner: np.ndarray,
+                    touched: list[np.ndarray], keep_off: dict, extent_margin: float) -> Region:
+    """The bounded region of S from its demonstrated points inner (n, 4): the sign patterns of
+    the boundary inequalities they show; a band (the range of phi [m] they showed) for an
+    inequality none of them clears by eps, which tells nothing about which side is free; and
+    each contact's touched stretch [m] of its edge (inner and the touched boundary points
+    ``touched``), widened by extent_margin [m]."""
     if surface.contacts:
-        u = np.vstack([surface.along(t) for t in touched])
-        extent = np.column_stack([u.min(axis=0) - cfg.extent_margin, u.max(axis=0) + cfg.extent_margin])
+        u = np.vstack([surface.along(t) for t in [inner] + touched])
+        extent = np.column_stack([u.min(axis=0) - extent_margin, u.max(axis=0) + extent_margin])
     else:
         extent = None
     phi = _phis(task, extra, inner)
     pat = _signs(extra, phi)
-    # a boundary inequality no demonstrated point of S clears by eps tells nothing about which
-    # side of it is free: the region is held to the band of it that the demonstrations showed
     bands = {}
     for j in range(pat.shape[1]):
         if not np.any(pat[:, j] != 0):
             bands[j] = (float(phi[:, j].min()), float(phi[:, j].max()))
             pat[:, j] = 1
     patterns = {tuple(r) for r in pat if np.all(r != 0)} if pat.shape[1] else {()}
-    # likely-free points next to the clean boundary segments
+    return Region(task, surface, extra, patterns, bands, extent, keep_off)
+
+
+def _likely_free(region: Region, boundaries: list[Boundary], cfg: RoadmapSettings,
+                 rng: np.random.Generator) -> tuple[np.ndarray, list[float]]:
+    """Likely-free points (F, 4) next to the clean boundary segments, and the md [m, C-space
+    metric] of each segment that drew some: from a random point R of a segment, a point on S
+    at a random distance in (0, md] along a random tangent direction, projected onto S and
+    kept inside the region, the task's limits and the clearance [m] asked."""
+    task, surface, w = region.task, region.surface, region.task.metric_weights
+    hold_delta = not any(c.part == "head" for c in surface.contacts)
     free_pts, mds = [], []
     for b in boundaries:
         for clean in b.clean:
             if len(clean) < 2:
                 continue
-            length = task.path_length(clean)
-            md = cfg.md_factor * max(length, 1e-4)
+            md = cfg.md_factor * max(task.path_length(clean), 1e-4)
             mds.append(md)
             k = max(1, cfg.samples // max(1, len(b.clean)))
             r = clean[rng.integers(0, len(clean), k)]
             dst = rng.uniform(0, 1, k) * md
             dst = np.where(dst <= 0, md, dst)
-            dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=not head_contact)
-            q0 = r + (dst[:, None] * dirs) / w
-            q, ok = surface.project(q0)
-            phi = _phis(task, extra, q)
-            keep = ok & _valid_phi(extra, patterns, phi, bands) & task.within_limits(q)
-            if extent is not None:
-                ue = surface.along(q)
-                keep &= np.all((ue >= extent[:, 0]) & (ue <= extent[:, 1]), axis=1)
-            free_pts.append(q[_clear_phi(keep_off, phi, q, keep)])
-    free = np.vstack(free_pts) if free_pts else np.zeros((0, 4))
-    mcd_l = cfg.mcd_l_factor * (float(np.mean(mds)) if mds else 0.0)
-    steps = [task.distance(c[1:], c[:-1]).max() for c in chains if len(c) > 1]
-    # the paper's rule (largest step between successive interior points), but not beyond ten
-    # typical steps: one tracker glitch must not join every chain to every other
-    typical = float(np.median(np.concatenate([task.distance(c[1:], c[:-1]) for c in chains if len(c) > 1]))) \
-        if steps else 0.0
-    mcd_d = cfg.mcd_d if cfg.mcd_d is not None else (min(max(steps), 10 * typical) if steps else 0.0)
+            dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=hold_delta)
+            q, ok = surface.project(r + (dst[:, None] * dirs) / w)
+            inside, phi = region.inside(q)
+            keep = ok & inside & task.within_limits(q)
+            free_pts.append(q[_clear_phi(region.clearance, phi, q, keep)])
+    return (np.vstack(free_pts) if free_pts else np.zeros((0, 4))), mds
+
+
+def _join_distance(task: TaskGeometry, chains: list[np.ndarray], mcd_d: float | None) -> float:
+    """mcd_d [m, C-space metric]: the setting if given, else the paper's rule (the largest step
+    between successive interior points), but not beyond ten typical (median) steps: one tracker
+    glitch must not join every chain to every other; 0 if no chain has two points."""
+    if mcd_d is not None:
+        return mcd_d
+    steps = [task.distance(c[1:], c[:-1]) for c in chains if len(c) > 1]
+    if not steps:
+        return 0.0
+    return min(max(float(s.max()) for s in steps), 10 * float(np.median(np.concatenate(steps))))
+
+
+def _chain_edges(chains: list[np.ndarray]) -> np.ndarray:
+    """(E, 2) node index pairs of successive points of each chain, the chains numbered in turn."""
+    starts = np.cumsum([0] + [len(c) for c in chains[:-1]])
+    return np.vstack([np.column_stack([i, i + 1]) for i in
+                      (np.arange(off, off + len(c) - 1) for off, c in zip(starts, chains))])
+
+
+def _join_edges(task: TaskGeometry, chains: list[np.ndarray], mcd_d: float) -> np.ndarray:
+    """(J, 2) node index pairs of interior points within mcd_d [m] of each other on different
+    chains, or on one chain where it comes back (more than RETURN_FACTOR x mcd_d along it
+    between them: its next few points are not a return)."""
+    if mcd_d <= 0:
+        return np.zeros((0, 2), dtype=int)
+    w = task.metric_weights
+    owner = np.concatenate([np.full(len(c), j) for j, c in enumerate(chains)])
+    pairs = cKDTree(np.vstack(chains) * w).query_pairs(mcd_d, output_type="ndarray")
+    if len(pairs):
+        arc = np.concatenate([np.r_[0.0, np.cumsum(task.distance(c[1:], c[:-1]))] for c in chains])
+        back = np.abs(arc[pairs[:, 0]] - arc[pairs[:, 1]]) > RETURN_FACTOR * mcd_d
+        pairs = pairs[(owner[pairs[:, 0]] != owner[pairs[:, 1]]) | back]
+    return pairs
+
+
+def _link_edges(region: Region, nodes: np.ndarray, n_in: int, mcd_l: float, cfg: RoadmapSettings) -> np.ndarray:
+    """(L, 2) node index pairs within mcd_l [m] of each other, at least one of them likely-free
+    (index n_in or beyond), whose straight line stays in the region: each node to at most
+    ``neighbours`` nearest, so that construction stays N log N however densely the likely-free
+    points are drawn."""
+    w = region.task.metric_weights
+    k = min(cfg.neighbours + 1, len(nodes))
+    dd, ii = cKDTree(nodes * w).query(nodes * w, k=k, distance_upper_bound=mcd_l)
+    src = np.repeat(np.arange(len(nodes)), k - 1)
+    dst = ii[:, 1:].ravel()
+    keep = np.isfinite(dd[:, 1:].ravel()) & (dst < len(nodes))
+    pairs = np.unique(np.sort(np.column_stack([src[keep], dst[keep]]), axis=1), axis=0)
+    pairs = pairs[(pairs[:, 0] >= n_in) | (pairs[:, 1] >= n_in)]  # L and K links
+    return pairs[_lines_valid(region, nodes[pairs[:, 0]], nodes[pairs[:, 1]], cfg.line_checks)]
+
+
+def _edge_graph(task: TaskGeometry, nodes: np.ndarray, pairs: np.ndarray) -> coo_matrix:
+    """The symmetric sparse (N, N) matrix of the edges' lengths [m, C-space metric, at least
+    1e-12 so that none is lost as a zero] for node index pairs (E, 2)."""
+    r, c = pairs[:, 0], pairs[:, 1]
+    d = np.maximum(task.distance(nodes[r], nodes[c]), 1e-12)
+    return coo_matrix((np.r_[d, d], (np.r_[r, c], np.r_[c, r])), shape=(len(nodes), len(nodes)))
+
+
+def build_roadmap(task: TaskGeometry, surface: CSurface, interior: list[np.ndarray], boundaries: list[Boundary],
+                  rmse: dict[str, float], settings: RoadmapSettings | None = None,
+                  rng: np.random.Generator | None = None, smoothed: bool = False,
+                  clearance: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None) -> Roadmap:
+    """Build the roadmap of one C-surface from its interior chains and boundary segments.
+
+    interior: the demonstrated points (n, 4) of each visit of the formation (measured, or with
+    the tracker noise already taken out if ``smoothed``); rmse: the RMSE [m] of each primitive
+    surface (label -> m), for eps; clearance: per boundary primitive (label), the distance [m]
+    likely-free points and links must keep from it at configurations q (N, 4) (where its
+    position is not known well enough; none given: eps alone).
+    """
+    cfg = settings or RoadmapSettings()
+    rng = rng or np.random.default_rng(0)
+    extra = _boundary_inequalities(surface, boundaries, rmse, cfg.eps_factor)
+    keep_off = {j: (clearance or {})[c.label] for j, (c, _, _) in enumerate(extra) if c.label in (clearance or {})}
+    chains = _interior_chains(surface, interior, smoothed)
+    inner = np.vstack(chains)
+    region = _bounded_region(task, surface, extra, inner, [c for b in boundaries for c in b.clean], keep_off,
+                             cfg.extent_margin)
+    free, mds = _likely_free(region, boundaries, cfg, rng)
+    md_mean = float(np.mean(mds)) if mds else 0.0
+    mcd_l = cfg.mcd_l_factor * md_mean
+    mcd_d = _join_distance(task, chains, cfg.mcd_d)
     nodes = np.vstack([inner, free])
     kind = np.r_[np.zeros(len(inner), dtype=int), np.ones(len(free), dtype=int)]
-    rm = Roadmap(task, surface, nodes, kind, None, extra, patterns, mcd_l,
-                 {"line_checks": cfg.line_checks, "n_interior": len(inner), "n_free": len(free),
-                  "n_chains": len(chains),
-                  "mcd_l": mcd_l, "mcd_d": mcd_d, "md_mean": float(np.mean(mds)) if mds else 0.0,
-                  "banded": [extra[j][0].label for j in bands],
-                  "kept_clear": [extra[j][0].label for j in keep_off]}, extent, bands, keep_off)
-    # edges: D (chains and joins), L (free-free), K links (interior-free)
-    rows, cols = [], []
-    off = 0
-    for c in chains:
-        i = np.arange(off, off + len(c) - 1)
-        rows.append(i)
-        cols.append(i + 1)
-        off += len(c)
-    tree = cKDTree(nodes * w)
-    n_in = len(inner)
-    rm.info["n_joins"] = 0
-    if mcd_d > 0:
-        owner = np.concatenate([np.full(len(c), j) for j, c in enumerate(chains)])
-        pairs = cKDTree(inner * w).query_pairs(mcd_d, output_type="ndarray")
-        if len(pairs):
-            # within one chain, only where it comes back: the way along it between the two
-            # points is several times the join (its next few points are not a return)
-            arc = np.concatenate([np.r_[0.0, np.cumsum(task.distance(c[1:], c[:-1]))] for c in chains])
-            back = np.abs(arc[pairs[:, 0]] - arc[pairs[:, 1]]) > RETURN_FACTOR * mcd_d
-            pairs = pairs[(owner[pairs[:, 0]] != owner[pairs[:, 1]]) | back]
-        if len(pairs):
-            rows.append(pairs[:, 0])
-            cols.append(pairs[:, 1])
-            rm.info["n_joins"] = int(len(pairs))
-    if mcd_l > 0 and len(free):
-        # each node to at most `neighbours` nearest within mcd_l: construction stays N log N
-        # however densely the likely-free points are drawn
-        k = min(cfg.neighbours + 1, len(nodes))
-        dd, ii = tree.query(nodes * w, k=k, distance_upper_bound=mcd_l)
-        src = np.repeat(np.arange(len(nodes)), k - 1)
-        dst = ii[:, 1:].ravel()
-        keep = np.isfinite(dd[:, 1:].ravel()) & (dst < len(nodes))
-        pairs = np.unique(np.sort(np.column_stack([src[keep], dst[keep]]), axis=1), axis=0)
-        if len(pairs):
-            pairs = pairs[(pairs[:, 0] >= n_in) | (pairs[:, 1] >= n_in)]  # L and K links
-            ok = _lines_valid(rm, nodes[pairs[:, 0]], nodes[pairs[:, 1]])
-            pairs = pairs[ok]
-            rows.append(pairs[:, 0])
-            cols.append(pairs[:, 1])
-    r = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
-    c = np.concatenate(cols) if cols else np.zeros(0, dtype=int)
-    d = np.maximum(task.distance(nodes[r], nodes[c]), 1e-12)
-    rm.graph = coo_matrix((np.r_[d, d], (np.r_[r, c], np.r_[c, r])), shape=(len(nodes), len(nodes)))
-    rm.info["n_edges"] = int(len(r))
-    return rm
+    # edges: D (chains and joins), L (free-free) and K (interior-free) links
+    joins = _join_edges(task, chains, mcd_d)
+    links = _link_edges(region, nodes, len(inner), mcd_l, cfg) if mcd_l > 0 and len(free) else np.zeros((0, 2), int)
+    pairs = np.vstack([_chain_edges(chains), joins, links])
+    info = {"n_interior": len(inner), "n_free": len(free), "n_chains": len(chains), "mcd_l": mcd_l, "mcd_d": mcd_d,
+            "md_mean": md_mean, "banded": [extra[j][0].label for j in region.bands],
+            "kept_clear": [extra[j][0].label for j in keep_off], "n_joins": int(len(joins)), "n_edges": int(len(pairs))}
+    return Roadmap(task, surface, nodes, kind, _edge_graph(task, nodes, pairs), extra, region.patterns, mcd_l, info,
+                   region.extent, region.bands, keep_off, cfg)
