@@ -201,19 +201,17 @@ def _json_default(obj):
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
-def write_demo(demo: Demonstration, directory: str | Path, exclusive: bool = False) -> tuple[Path, Path]:
-    """Write ``directory/NAME.csv`` and ``directory/NAME.json`` (``pbd-demo/1``), atomically
-    (:mod:`pbd.io.atomic`: a write that fails or is killed midway leaves the previous pair).
-
-    Floats are written with ``repr`` (shortest exact round trip). ``samples`` is always recorded.
-    Raises ValueError for an inconsistent Demonstration (shapes, non-finite values, bad names):
-    the writer never produces a file the reader would reject for its structure.
-    exclusive: never replace an existing file of that name (FileExistsError instead).
-    Returns (csv_path, json_path).
-    """
-    name = str(demo.name)
+def _check_stem(name: str) -> str:
+    """The demonstration's name as a plain file stem (no directory part), else ValueError."""
+    name = str(name)
     if not name or "/" in name or "\\" in name or name in (".", ".."):
         raise ValueError(f"demonstration name {name!r} is not a plain file stem")
+    return name
+
+
+def _core_arrays(demo: Demonstration) -> tuple[np.ndarray, np.ndarray, float]:
+    """The sample times t (N,) [s], configurations q (N, 4) [m, rad] and rate [Hz] of demo,
+    checked for shape and sign (and its source for a known one), else ValueError."""
     t = np.asarray(demo.t, dtype=float)
     if t.ndim != 1:
         raise ValueError(f"t must be 1-D (N,), got shape {t.shape}")
@@ -226,46 +224,61 @@ def write_demo(demo: Demonstration, directory: str | Path, exclusive: bool = Fal
         raise ValueError(f"rate_hz must be a positive number, got {demo.rate_hz!r}")
     if demo.source and demo.source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES} (or empty), got {demo.source!r}")
+    return t, q, rate
 
-    header: list[str] = []
-    cells: list[list[str]] = []
 
-    def add(col: str, strings: list[str]) -> None:
-        header.append(col)
-        cells.append(strings)
-
-    _check_column("t", t, n)
-    add("t", _float_cells(t))
-    for i, col in enumerate(Q_COLUMNS):
-        add(col, _float_cells(_check_column(col, q[:, i], n)))
+def _measured_columns(demo: Demonstration, t: np.ndarray, q: np.ndarray) -> list[tuple[str, list[str]]]:
+    """(name, cells) of the measured columns in file order: t [s], the configuration [m, rad],
+    the support wrenches [N, N*m] by name and the label; ValueError for a bad one."""
+    n = len(t)
+    out = [("t", _float_cells(_check_column("t", t, n)))]
+    out += [(col, _float_cells(_check_column(col, q[:, i], n))) for i, col in enumerate(Q_COLUMNS)]
     for col in sorted(demo.wrench):
         if not _WRENCH.match(col):
             raise ValueError(f"wrench column {col!r} is not f_<support>_y, f_<support>_z or m_<support>_x")
-        add(col, _float_cells(_check_column(col, demo.wrench[col], n)))
+        out.append((col, _float_cells(_check_column(col, demo.wrench[col], n))))
     if demo.label is not None:
-        add(LABEL_COLUMN, _check_column(LABEL_COLUMN, demo.label, n, numeric=False))
+        out.append((LABEL_COLUMN, _check_column(LABEL_COLUMN, demo.label, n, numeric=False)))
+    return out
+
+
+def _truth_columns(demo: Demonstration, n: int) -> list[tuple[str, list[str]]]:
+    """(name, cells) of the ground-truth columns present (true configuration [m, rad], true
+    formation, noise flag 0/1) in file order; ValueError for a bad one."""
+    out = []
     if demo.true_q is not None:
         tq = np.asarray(demo.true_q, dtype=float)
         if tq.shape != (n, 4):
             raise ValueError(f"true_q must have shape ({n}, 4), got {tq.shape}")
-        for i, col in enumerate(TRUE_Q_COLUMNS):
-            add(col, _float_cells(_check_column(col, tq[:, i], n)))
+        out += [(col, _float_cells(_check_column(col, tq[:, i], n))) for i, col in enumerate(TRUE_Q_COLUMNS)]
     if demo.true_state is not None:
-        add(TRUE_STATE_COLUMN, _check_column(TRUE_STATE_COLUMN, demo.true_state, n, numeric=False))
+        out.append((TRUE_STATE_COLUMN, _check_column(TRUE_STATE_COLUMN, demo.true_state, n, numeric=False)))
     if demo.true_noise is not None:
         noise = _check_column(TRUE_NOISE_COLUMN, demo.true_noise, n)
         if not np.all((noise == 0) | (noise == 1)):
             raise ValueError("true_noise must hold only 0 and 1")
-        add(TRUE_NOISE_COLUMN, [str(int(v)) for v in noise.tolist()])
+        out.append((TRUE_NOISE_COLUMN, [str(int(v)) for v in noise.tolist()]))
+    return out
+
+
+def _extra_columns(demo: Demonstration, n: int, header: list[str]) -> list[tuple[str, list[str]]]:
+    """(name, cells) of the other numeric columns (integers and booleans as integers), none
+    clashing with the format's columns or those already in header; ValueError otherwise."""
+    out = []
     for col, values in demo.extra_columns.items():
         if col in KNOWN_COLUMNS or _WRENCH.match(col) or col in header or not col or col != col.strip():
             raise ValueError(f"extra column {col!r} clashes with a column of the format (or is not a clean name)")
         arr = _check_column(col, values, n)
         if np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool:
-            add(col, [str(int(v)) for v in arr.tolist()])
+            out.append((col, [str(int(v)) for v in arr.tolist()]))
         else:
-            add(col, _float_cells(arr))
+            out.append((col, _float_cells(arr)))
+    return out
 
+
+def _sidecar(demo: Demonstration, rate: float, n: int) -> dict:
+    """The JSON sidecar of demo (format, task, rate_hz [Hz], source, units, seed, samples,
+    truth, then any other meta key), in that order."""
     sidecar: dict = {"format": FORMAT}
     if "task" in demo.meta:
         sidecar["task"] = demo.meta["task"]
@@ -284,6 +297,26 @@ def write_demo(demo: Demonstration, directory: str | Path, exclusive: bool = Fal
         if key in _SIDECAR_KEYS or key == "task":
             continue
         sidecar[key] = value
+    return sidecar
+
+
+def write_demo(demo: Demonstration, directory: str | Path, exclusive: bool = False) -> tuple[Path, Path]:
+    """Write ``directory/NAME.csv`` and ``directory/NAME.json`` (``pbd-demo/1``), atomically
+    (:mod:`pbd.io.atomic`: a write that fails or is killed midway leaves the previous pair).
+
+    Floats are written with ``repr`` (shortest exact round trip). ``samples`` is always recorded.
+    Raises ValueError for an inconsistent Demonstration (shapes, non-finite values, bad names):
+    the writer never produces a file the reader would reject for its structure.
+    exclusive: never replace an existing file of that name (FileExistsError instead).
+    Returns (csv_path, json_path).
+    """
+    name = _check_stem(demo.name)
+    t, q, rate = _core_arrays(demo)
+    n = len(t)
+    columns = _measured_columns(demo, t, q) + _truth_columns(demo, n)
+    columns += _extra_columns(demo, n, [col for col, _ in columns])
+    header, cells = [col for col, _ in columns], [strings for _, strings in columns]
+    sidecar = _sidecar(demo, rate, n)
 
     directory = Path(directory)
     csv_path, json_path = directory / f"{name}.csv", directory / f"{name}.json"
@@ -605,20 +638,11 @@ def _check_formations(col: str, values: list[str], lines: list[int], pos: int,
     return (lines[i], pos, col, f"formation {values[i]!r} is not valid in task '{task.name}': {bad[values[i]]}")
 
 
-def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
-    """Read and validate a demonstration; ``path`` is the .csv, the .json or their common stem.
-
-    task: the task the demonstration was recorded for; its limits [m, rad] bound the configuration
-    columns (to catch degrees and millimetres) and its features are what labels may name.
-    Raises DemoFormatError (file, line, column, reason) for anything that breaks formats.md.
-    """
-    csv_path, json_path = _paths(path)
-    side = _read_sidecar(json_path, csv_path)
-    header, rows, lines = _read_rows(csv_path)
-    kinds = _check_header(header, csv_path, json_path, task, side["units"])
-    order = {col: i for i, col in enumerate(header)}
-
-    n, samples = len(rows), side["samples"]
+def _check_line_counts(rows: list[list[str]], lines: list[int], width: int, samples: int,
+                       csv_path: Path, json_path: Path) -> None:
+    """As many data lines as the sidecar's ``samples`` (and at least one), each with ``width``
+    fields (one per header column), else DemoFormatError at the line that breaks it."""
+    n = len(rows)
     if n != samples:
         last = lines[-1] if lines else 1
         hint = "a truncated copy?" if n < samples else "lines added, or the sidecar belongs to another file?"
@@ -626,13 +650,16 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
                                         f"samples = {samples} ({hint})", line=last)
     if n == 0:
         raise DemoFormatError(csv_path, "no samples: the CSV has a header but no data lines", line=1)
-    width = len(header)
     for row, line in zip(rows, lines):
         if len(row) != width:
             what = "blank line" if not any(c.strip() for c in row) else f"{len(row)} fields"
             raise DemoFormatError(csv_path, f"{what}, expected {width} (one per header column)", line=line)
 
-    columns = dict(zip(header, zip(*rows)))
+
+def _read_numbers(columns: dict[str, tuple[str, ...]], kinds: dict[str, str], lines: list[int],
+                  order: dict[str, int], csv_path: Path) -> dict[str, np.ndarray]:
+    """Every column but the formations as floats (in their units: s, m, rad, N, N*m), each cell a
+    number and finite, else DemoFormatError at the earliest bad cell."""
     numbers: dict[str, np.ndarray] = {}
     problems = []
     for col, kind in kinds.items():
@@ -651,20 +678,38 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
             problems.append((lines[i], order[col], col,
                              f"{columns[col][i].strip()!r} is not a finite number (NaN and infinity are not allowed)"))
     _raise_first(problems, csv_path)
+    return numbers
+
+
+def _check_wrenches(numbers: dict[str, np.ndarray], kinds: dict[str, str], lines: list[int],
+                    order: dict[str, int], csv_path: Path) -> None:
+    """Every support wrench within its physical range (:func:`wrench_problem`: FORCE_LIMIT [N],
+    MOMENT_LIMIT [N*m]), else DemoFormatError at the earliest sample beyond it."""
+    problems = []
     for col in (c for c, k in kinds.items() if k == "wrench"):
         problem = wrench_problem(col, numbers[col])
         if problem:
             problems.append((lines[problem[0]], order[col], col, problem[1]))
     _raise_first(problems, csv_path)
-    if TRUE_NOISE_COLUMN in numbers:
-        noise = numbers[TRUE_NOISE_COLUMN]
-        bad = np.flatnonzero((noise != 0) & (noise != 1))
-        if bad.size:
-            i = int(bad[0])
-            raise DemoFormatError(csv_path, f"true_noise = {columns[TRUE_NOISE_COLUMN][i].strip()!r}, "
-                                            f"must be 0 or 1", line=lines[i], column=TRUE_NOISE_COLUMN)
 
-    t = numbers["t"]
+
+def _check_noise_flags(numbers: dict[str, np.ndarray], columns: dict[str, tuple[str, ...]], lines: list[int],
+                       csv_path: Path) -> None:
+    """The ``true_noise`` column, if present, holds only 0 and 1, else DemoFormatError."""
+    if TRUE_NOISE_COLUMN not in numbers:
+        return
+    noise = numbers[TRUE_NOISE_COLUMN]
+    bad = np.flatnonzero((noise != 0) & (noise != 1))
+    if bad.size:
+        i = int(bad[0])
+        raise DemoFormatError(csv_path, f"true_noise = {columns[TRUE_NOISE_COLUMN][i].strip()!r}, "
+                                        f"must be 0 or 1", line=lines[i], column=TRUE_NOISE_COLUMN)
+
+
+def _check_times(t: np.ndarray, lines: list[int], rate: float, csv_path: Path, json_path: Path) -> None:
+    """The sample times t (N,) [s] strictly increasing, and their median step within
+    RATE_TOLERANCE of 1 / rate [Hz] (naming the time unit they look like when not), else
+    DemoFormatError."""
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
@@ -673,8 +718,7 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
         raise DemoFormatError(csv_path, f"t {how}: t = {float(t[i])!r} s after t = {float(t[i - 1])!r} s "
                                         f"on line {lines[i - 1]} (t must be strictly increasing)",
                               line=lines[i], column="t")
-    rate = float(side["rate_hz"])
-    if n >= 2:
+    if len(t) >= 2:
         step = float(np.median(dt))
         nominal = 1.0 / rate
         if abs(step - nominal) > RATE_TOLERANCE * nominal:
@@ -683,9 +727,13 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
                                             f"{json_path.name} says rate_hz = {rate:g} (step {nominal:.6g} s)"
                                             + (f"; t: {hint}" if hint else ""), column="t")
 
-    _check_ranges(numbers, order, lines, task, csv_path)
 
+def _read_formations(columns: dict[str, tuple[str, ...]], lines: list[int], order: dict[str, int],
+                     task: TaskGeometry, csv_path: Path) -> dict[str, list[str]]:
+    """The formation columns present (label, true_state), cells stripped, each a formation of
+    the task or empty, else DemoFormatError at the earliest bad one."""
     strings: dict[str, list[str]] = {}
+    problems = []
     for col in STRING_COLUMNS:
         if col in columns:
             strings[col] = [c.strip() for c in columns[col]]
@@ -693,25 +741,29 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
             if problem:
                 problems.append(problem)
     _raise_first(problems, csv_path)
+    return strings
 
+
+def _demonstration(csv_path: Path, side: dict, header: list[str], kinds: dict[str, str],
+                   numbers: dict[str, np.ndarray], strings: dict[str, list[str]]) -> Demonstration:
+    """The Demonstration of checked columns (SI units) and sidecar: every sidecar key without a
+    field of its own, and the truth's keys but its geometry, go to ``meta``."""
     truth = side.get("truth") or {}
-    if side.get("task") is not None and side["task"] != task.name:
-        logger.warning("%s: recorded for task %r, read with task %r", json_path, side["task"], task.name)
     meta = {k: v for k, v in side.items() if k not in _SIDECAR_KEYS}
     rest = {k: v for k, v in truth.items() if k != "geometry"}
     if rest:
         meta["truth"] = rest
     has_true = TRUE_Q_COLUMNS[0] in numbers
-    demo = Demonstration(
+    return Demonstration(
         name=csv_path.stem,
-        t=t,
+        t=numbers["t"],
         q=np.column_stack([numbers[c] for c in Q_COLUMNS]),
         wrench={c: numbers[c] for c in sorted(c for c, k in kinds.items() if k == "wrench")},
         label=strings.get(LABEL_COLUMN),
         true_q=np.column_stack([numbers[c] for c in TRUE_Q_COLUMNS]) if has_true else None,
         true_state=strings.get(TRUE_STATE_COLUMN),
         true_noise=numbers[TRUE_NOISE_COLUMN].astype(int) if TRUE_NOISE_COLUMN in numbers else None,
-        rate_hz=rate,
+        rate_hz=float(side["rate_hz"]),
         source=side.get("source") or "",
         seed=side.get("seed"),
         truth_geometry=truth.get("geometry"),
@@ -719,7 +771,36 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
                        if kinds[c] == "num" and c not in KNOWN_COLUMNS},
         meta=meta,
     )
-    logger.debug("read %s: %d samples at %g Hz, %d columns", csv_path, n, rate, width)
+
+
+def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
+    """Read and validate a demonstration; ``path`` is the .csv, the .json or their common stem.
+
+    task: the task the demonstration was recorded for; its limits [m, rad] bound the configuration
+    columns (to catch degrees and millimetres) and its features are what labels may name.
+    Raises DemoFormatError (file, line, column, reason) for anything that breaks formats.md.
+    The checks run in this order, the first that fails raising: sidecar, CSV text, header,
+    line counts, numbers, wrench ranges, noise flags, time stamps and rate, configuration
+    ranges, formations.
+    """
+    csv_path, json_path = _paths(path)
+    side = _read_sidecar(json_path, csv_path)
+    header, rows, lines = _read_rows(csv_path)
+    kinds = _check_header(header, csv_path, json_path, task, side["units"])
+    order = {col: i for i, col in enumerate(header)}
+    _check_line_counts(rows, lines, len(header), side["samples"], csv_path, json_path)
+    columns = dict(zip(header, zip(*rows)))
+    numbers = _read_numbers(columns, kinds, lines, order, csv_path)
+    _check_wrenches(numbers, kinds, lines, order, csv_path)
+    _check_noise_flags(numbers, columns, lines, csv_path)
+    rate = float(side["rate_hz"])
+    _check_times(numbers["t"], lines, rate, csv_path, json_path)
+    _check_ranges(numbers, order, lines, task, csv_path)
+    strings = _read_formations(columns, lines, order, task, csv_path)
+    if side.get("task") is not None and side["task"] != task.name:
+        logger.warning("%s: recorded for task %r, read with task %r", json_path, side["task"], task.name)
+    demo = _demonstration(csv_path, side, header, kinds, numbers, strings)
+    logger.debug("read %s: %d samples at %g Hz, %d columns", csv_path, len(rows), rate, len(header))
     return demo
 
 
