@@ -34,6 +34,12 @@ from pbd.task.geometry import TaskGeometry
 
 log = logging.getLogger(__name__)
 
+#: The fewest points [count] a C-surface (line) fit takes, whatever FitSettings.min_points
+#: says: more than the fit's four parameters (c, d, alpha, b), since the Levenberg-Marquardt
+#: refit needs at least as many residuals as parameters and one more leaves a residual to
+#: judge the fit by.
+FEWEST_FIT_POINTS = 5
+
 
 @dataclass(frozen=True)
 class FitSettings:
@@ -245,6 +251,12 @@ def judge(se: np.ndarray, n_points: int, settings: FitSettings) -> tuple[bool, s
     return (not reasons), "; ".join(reasons) if reasons else "ok"
 
 
+def fewest_fit_points(settings: FitSettings) -> int:
+    """The fewest points [count] a surface is fitted from (and refitted from, its outliers
+    dropped): settings.min_points, never fewer than FEWEST_FIT_POINTS."""
+    return max(settings.min_points, FEWEST_FIT_POINTS)
+
+
 def fit_surface(data: SurfaceData, task: TaskGeometry, settings: FitSettings | None = None) -> SurfaceFit:
     """Fit one primitive C-surface to its points (independent fit)."""
     cfg = settings or FitSettings()
@@ -252,7 +264,7 @@ def fit_surface(data: SurfaceData, task: TaskGeometry, settings: FitSettings | N
     model = SurfaceModel(c.type, c.part, task)
     nominal = nominal_normal(c, task)
     q = data.q
-    if len(q) < max(cfg.min_points, 5):
+    if len(q) < fewest_fit_points(cfg):
         par = c.truth_params(task)  # the nominal (config) geometry, marked as not identified
         x = np.array([par["c"], par["d"], np.arctan2(par["f"], par["e"]), par["b"]])
         log.warning("surface %s: only %d points, not fitted (nominal kept, marked unidentified)", c.label, len(q))
@@ -272,7 +284,7 @@ def fit_surface(data: SurfaceData, task: TaskGeometry, settings: FitSettings | N
         if best is None or sol.cost < best.cost:
             best = sol
     keep = inlier_mask(model.residual(best.x, q), cfg)
-    if keep.sum() >= max(cfg.min_points, 5) and not keep.all():
+    if keep.sum() >= fewest_fit_points(cfg) and not keep.all():
         best = least_squares(model.residual, best.x, jac=model.jacobian, args=(q[keep],), method="lm",
                              x_scale=np.array([0.01, 0.01, 0.1, 0.01]))
     x = _orient(best.x, nominal)
