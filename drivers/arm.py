@@ -31,6 +31,7 @@ from pbd.errors import LimitViolation
 log = logging.getLogger(__name__)
 
 FIRST_FEEDBACK_POLL = 0.01  # [s] between requests for the drives' first feedback
+FIRST_FEEDBACK_TIMEOUT = 1.0  # [s, wall clock] how long connect() waits for every drive's first feedback
 
 
 @dataclass
@@ -62,8 +63,8 @@ class ArmDriver:
 
     # -- life cycle --------------------------------------------------------------------------------
 
-    def connect(self, timeout: float = 1.0) -> None:
-        """Set the drives up and wait for every one's first feedback."""
+    def connect(self, timeout: float = FIRST_FEEDBACK_TIMEOUT) -> None:
+        """Set the drives up and wait for every one's first feedback, for `timeout` [s, wall clock]."""
         if self.protocol is not None:
             return
         proto = protocol_class(self.config.protocol.family)(self.bus, self.config)
@@ -158,6 +159,10 @@ class ArmDriver:
     def sample_compliant(self) -> None:
         self._need().sample_compliant()
 
+    def events(self) -> list[str]:
+        """The drives' events so far (EMCY, heartbeat, bus), oldest first; none when not connected."""
+        return self.protocol.event_list() if self.is_connected else []
+
     def read_state(self) -> ArmState:
         proto = self._need()
         # One snapshot: a reply that comes while the state is read would otherwise give a
@@ -172,4 +177,4 @@ class ArmDriver:
         faults = [(HeartbeatLoss if isinstance(f, HeartbeatLoss) else FaultReport)(self.joints[f[0]], f[1], f[2])
                   for f in proto.faults()]
         res = proto.velocity_resolution() / np.array([j.scale for j in joints])
-        return ArmState(pos, vel, res, age, stamps, np.array([e for _, _, _, e in snap]), faults, list(proto.events))
+        return ArmState(pos, vel, res, age, stamps, np.array([e for _, _, _, e in snap]), faults, proto.event_list())

@@ -39,6 +39,7 @@ import threading
 import can
 
 from drivers.errors import LockstepOverrun, LockstepTimeout
+from drivers.frame_clock import send_guarded
 
 log = logging.getLogger(__name__)
 
@@ -83,11 +84,13 @@ class LockstepBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         others = self.owner._expect(self)
+        sent = False
         try:
             self.inner.send(msg, timeout)
-        except BaseException:  # not sent, whatever the error: no bus waits for it
-            self.owner._unexpect(others)
-            raise
+            sent = True
+        finally:
+            if not sent:  # not sent, whatever the error: no bus waits for it
+                self.owner._unexpect(others)
 
     def _recv_internal(self, timeout):
         if self._pending:
@@ -137,6 +140,14 @@ class LockstepClock:
 
     def every(self, period: float, fn, name: str) -> _Ticker:
         return self.owner.every(period, fn, name)
+
+    def send_periodic(self, bus: can.BusABC, msg: can.Message, period: float, lock=None,
+                      on_error=None) -> _Ticker:
+        """msg on bus every `period` [s] of virtual time (a ticker, the first a period from
+        now; python-can's cyclic tasks run on the wall clock), sent as FrameClock's are
+        (drivers.frame_clock.send_guarded: a copy, under `lock`, a can.CanError to on_error)."""
+        return self.owner.every(period, lambda now: send_guarded(bus, msg, lock, on_error),
+                                f"cyclic 0x{msg.arbitration_id:X}")
 
     def after(self, delay: float, fn, *args) -> None:
         self.owner.after(delay, fn, *args)

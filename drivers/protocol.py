@@ -93,8 +93,10 @@ class DriveProtocol(ABC):
         self.bus, self.config = bus, config
         self.feedback = [DriveFeedback() for _ in config.joints]
         self.clock = FrameClock(f"{config.bus.interface} bus {config.bus.channel}")
-        self.feedback_lock = threading.Lock()  # held while a reply updates its DriveFeedback
-        self.events: list[str] = []  # EMCY, heartbeat and bus events, newest last
+        # Held by every callback that writes what others read (a reply's DriveFeedback, events,
+        # a family's own records of the drives), and by the readers.
+        self.feedback_lock = threading.Lock()
+        self.events: list[str] = []  # EMCY, heartbeat and bus events, newest last (note(), event_list())
 
     @abstractmethod
     def connect(self) -> None:
@@ -149,4 +151,15 @@ class DriveProtocol(ABC):
 
     def faults(self) -> list[tuple[int, int, str]]:
         """(drive index, code, text) of every drive that reports a fault now."""
-        return [(i, f.fault[0], f.fault[1]) for i, f in enumerate(self.feedback) if f.fault]
+        with self.feedback_lock:
+            return [(i, f.fault[0], f.fault[1]) for i, f in enumerate(self.feedback) if f.fault]
+
+    def note(self, text: str) -> None:
+        """Add an event (under feedback_lock: callbacks of other threads add them too)."""
+        with self.feedback_lock:
+            self.events.append(text)
+
+    def event_list(self) -> list[str]:
+        """A copy of the events so far, oldest first."""
+        with self.feedback_lock:
+            return list(self.events)

@@ -31,6 +31,8 @@ from drivers.virtual_drive import VirtualDriveBase
 log = logging.getLogger(__name__)
 
 NMT_CODE = {name: code for code, name in NMT_STATES.items()}  # the state byte a heartbeat carries
+HEARTBEAT_BASE = 0x700  # a node's heartbeat COB-ID is this + its node id (CiA 301)
+NOTIFIER_STOP = 0.2  # [s] how long close() waits for canopen's notifier thread to end
 
 
 class VirtualCiA402Drive(VirtualDriveBase):
@@ -52,7 +54,7 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.master_heartbeat = 0.0
         self.master_id = protocol.master_node_id
         network.subscribe(0x80, self._on_sync)
-        network.subscribe(0x700 + self.master_id, self._on_master_heartbeat)
+        network.subscribe(HEARTBEAT_BASE + self.master_id, self._on_master_heartbeat)
         self._set_actual()
 
     # -- SDO / NMT -------------------------------------------------------------------------------
@@ -67,7 +69,9 @@ class VirtualCiA402Drive(VirtualDriveBase):
         self.pdo_ready = True
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
-        self.master_heartbeat = self.clock.monotonic(timestamp)
+        seen = self.clock.monotonic(timestamp)  # when it was on the bus
+        with self.lock:  # as every callback of the drive: tick() reads it under the lock
+            self.master_heartbeat = seen
 
     def _start_heartbeat(self, heartbeat_time_ms: int) -> None:
         self._stop_heartbeat()
@@ -83,7 +87,7 @@ class VirtualCiA402Drive(VirtualDriveBase):
     def _beat(self, now: float) -> None:
         """One heartbeat (NMT state), unless its loss is injected."""
         if not self.faults.no_heartbeat:
-            self.network.send_message(0x700 + self.spec.node_id, [NMT_CODE[self.node.nmt.state]])
+            self.network.send_message(HEARTBEAT_BASE + self.spec.node_id, [NMT_CODE[self.node.nmt.state]])
 
     # -- RPDO / SYNC -------------------------------------------------------------------------------
 
@@ -182,7 +186,7 @@ def attach(bus, config, positions, rng, clock=None):
         for d in drives:
             d.node.nmt.stop_heartbeat()
         if network.notifier is not None:
-            network.notifier.stop(0.2)
+            network.notifier.stop(NOTIFIER_STOP)
         network.bus = None
 
     return drives, close

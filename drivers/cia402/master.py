@@ -7,6 +7,21 @@ position, TPDO1 = statusword + position actual, both synchronous (every SYNC). T
 the master's heartbeat producer, and per cycle: every RPDO, then one SYNC; the drives answer the
 SYNC with their TPDO. EMCY messages and the drives' heartbeats are watched. Times [s] are the
 protocol's clock's (drivers.frame_clock): the wall clock on hardware, virtual time in lockstep.
+
+The master's heartbeat (COB-ID 0x700 + master_node_id, data [0x05]: NMT operational) goes out
+every heartbeat_period by the clock's send_periodic: on the wall clock python-can's cyclic
+sender (the kernel's broadcast manager on SocketCAN, elsewhere python-can's thread on absolute
+times, under canopen's network.send_lock like the PDOs and SYNC), in lockstep a ticker on
+virtual time. close() stops it before anything else.
+
+Two rules hold for every callback (the notifier's thread: TPDO, EMCY, a drive's heartbeat; the
+heartbeat sender's, for a send that failed):
+- lock: whatever it writes that others read (feedback, the drives' heartbeat times, the last
+  EMCY codes, events) it writes under the one feedback_lock, and the readers (snapshot(),
+  faults(), heartbeat_age(), event_list()) read under it;
+- clock: every time it records is when the frame was on the bus, the frame's python-can
+  timestamp through the protocol's clock (self.clock.monotonic(timestamp)), never the time the
+  callback happens to run (a held-up notifier thread would age every drive at once).
 """
 
 from __future__ import annotations
@@ -49,27 +64,28 @@ HEARTBEAT_ERROR = 0x8130  # CiA 301: life guard or heartbeat error
 RESET_PAUSE = 0.01  # [s] after a fault reset, before the next controlword
 STEP_PAUSE = 0.005  # [s] between the controlwords of enabling, and between SYNCs while waiting
 SDO_TIMEOUT = 0.5  # [s] for each SDO answer during set-up
-STATE_TIMEOUT = 0.5  # [s] for every drive to reach a power state
+STATE_TIMEOUT = 0.5  # [s, wall clock] for every drive to reach a power state
+NMT_OPERATIONAL = 0x05  # the state byte of the master's heartbeat (CiA 301)
+HEARTBEAT_BASE = 0x700  # a node's heartbeat COB-ID is this + its node id (CiA 301)
+NOTIFIER_STOP = 0.2  # [s] how long close() waits for canopen's notifier thread to end
 
 
 class HeartbeatProducer:
-    """The master's heartbeat (NMT state operational) every period [s] on `clock` (a thread
-    on the wall clock, virtual time in lockstep); a send that fails is noted in events, not
-    raised (a bus-off is the streamer's to handle)."""
+    """The master's heartbeat (NMT state operational) every period [s] by clock.send_periodic
+    (python-can's cyclic sender on the wall clock, virtual time in lockstep), under `lock`
+    (canopen's network.send_lock); a send that fails is noted (note(text), the first failure
+    only), not raised (a bus-off is the streamer's to handle)."""
 
-    def __init__(self, bus, cob_id: int, period: float, events: list, clock):
-        self.bus, self.period, self.events = bus, period, events
-        self.msg = can.Message(arbitration_id=cob_id, data=[0x05], is_extended_id=False)
+    def __init__(self, bus, cob_id: int, period: float, note, clock, lock=None):
+        self.period, self.note = period, note
+        self.msg = can.Message(arbitration_id=cob_id, data=[NMT_OPERATIONAL], is_extended_id=False)
         self.failures = 0
-        self._task = clock.every(period, self._beat, f"heartbeat 0x{cob_id:X}")
+        self._task = clock.send_periodic(bus, self.msg, period, lock, self._failed)
 
-    def _beat(self, now: float) -> None:
-        try:
-            self.bus.send(self.msg)
-        except can.CanError as exc:
-            self.failures += 1
-            if self.failures == 1:
-                self.events.append(f"master heartbeat not sent: {exc}")
+    def _failed(self, exc: can.CanError) -> None:
+        self.failures += 1
+        if self.failures == 1:
+            self.note(f"master heartbeat not sent: {exc}")
 
     def stop(self) -> None:
         self._task.stop()
@@ -98,7 +114,7 @@ class CiA402Protocol(DriveProtocol):
             node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT
             self.network.add_node(node)
             self.nodes.append(node)
-            self.network.subscribe(0x700 + jd.node_id, self._heartbeat_callback(i))
+            self.network.subscribe(HEARTBEAT_BASE + jd.node_id, self._heartbeat_callback(i))
             node.emcy.add_callback(self._emcy_callback(i))
         self.network.nmt.state = "PRE-OPERATIONAL"
         period_us = int(round(1e6 / proto.rate_hz))
@@ -132,8 +148,9 @@ class CiA402Protocol(DriveProtocol):
             except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
                 raise DriverError(f"{jd.name} (node {jd.node_id}): set-up over SDO failed: {exc}") from None
             tp.add_callback(self._tpdo_callback(i))
-        self._heartbeat_task = HeartbeatProducer(self.bus, 0x700 + proto.master_node_id, proto.heartbeat_period,
-                                                 self.events, self.clock)
+        self._heartbeat_task = HeartbeatProducer(self.bus, HEARTBEAT_BASE + proto.master_node_id,
+                                                 proto.heartbeat_period, self.note, self.clock,
+                                                 self.network.send_lock)
         self.network.nmt.state = "OPERATIONAL"
 
     # -- callbacks (notifier thread) ---------------------------------------------------------------
@@ -168,26 +185,32 @@ class CiA402Protocol(DriveProtocol):
             with self.feedback_lock:  # as a TPDO: read_state() sees the fault with its code
                 self._last_emcy[i] = entry.code
                 self.feedback[i].fault = (entry.code, text)
-            self.events.append(f"EMCY {self.config.joints[i].name}: 0x{entry.code:04X} {text}")
+                self.events.append(f"EMCY {self.config.joints[i].name}: 0x{entry.code:04X} {text}")
         return on_emcy
 
     def _heartbeat_callback(self, i: int):
         def on_heartbeat(can_id, data, timestamp):
-            self._heartbeat_seen[i] = self.clock.monotonic(timestamp)  # when it was on the bus
+            seen = self.clock.monotonic(timestamp)  # when it was on the bus
+            with self.feedback_lock:
+                self._heartbeat_seen[i] = seen
         return on_heartbeat
 
     def heartbeat_age(self) -> np.ndarray:
         """Seconds since each drive's last heartbeat was on the bus (inf before the first)."""
         now = self.clock.now()
-        return np.array([now - t if t else np.inf for t in self._heartbeat_seen])
+        with self.feedback_lock:
+            seen = list(self._heartbeat_seen)
+        return np.array([now - t if t else np.inf for t in seen])
 
     def faults(self) -> list[FaultReport]:
         """The drives' own faults, then a HeartbeatLoss for each drive without a fault whose
         last heartbeat is older than heartbeat_timeout."""
-        out = [FaultReport(*f) for f in super().faults()]
+        reported = super().faults()
+        out = [FaultReport(*f) for f in reported]
+        faulted = {i for i, _, _ in reported}
         age = self.heartbeat_age()
         for i, a in enumerate(age):
-            if np.isfinite(a) and a > self.config.protocol.heartbeat_timeout and not self.feedback[i].fault:
+            if np.isfinite(a) and a > self.config.protocol.heartbeat_timeout and i not in faulted:
                 out.append(HeartbeatLoss(i, HEARTBEAT_ERROR, f"heartbeat lost ({1e3 * a:.0f} ms)"))
         return out
 
@@ -261,7 +284,7 @@ class CiA402Protocol(DriveProtocol):
             for node in self.nodes:
                 node.pdo.stop()
             if self.network.notifier is not None:
-                self.network.notifier.stop(0.2)
+                self.network.notifier.stop(NOTIFIER_STOP)
             self.network.bus = None  # the bus belongs to the caller
             self.network = None
 

@@ -5,6 +5,14 @@ answered by a reply frame that a python-can Notifier hands to ``_on_reply``.
 In contact segments the stiffness drops to ``contact_kp`` / ``contact_kd``. A quick stop is
 pure damping (kp = 0, kd = stop_kd, zero velocity); disabling sends the disable frame.
 Frames go out as CAN FD (with bitrate switch) when the bus config says fd = true.
+
+Two rules hold for the reply callback (the notifier's thread), as for every callback of the
+drivers (drivers.cia402.master):
+- lock: what it writes that others read (the drive's feedback, events) it writes under the one
+  feedback_lock, and the readers (snapshot(), faults(), event_list()) read under it;
+- clock: the time it records is when the reply was on the bus, the frame's python-can
+  timestamp through the protocol's clock (self.clock.monotonic(msg.timestamp)), never the
+  time the callback happens to run.
 """
 
 from __future__ import annotations
@@ -22,12 +30,15 @@ from drivers.protocol import DriveProtocol
 log = logging.getLogger(__name__)
 
 CLEAR_PAUSE = 0.01  # [s] after clearing errors, before enabling
-ENABLE_TIMEOUT = 0.5  # [s] for every actuator to report itself enabled
+ENABLE_TIMEOUT = 0.5  # [s, wall clock] for every actuator to report itself enabled
 POLL_PAUSE = 0.002  # [s] between looks at the replies while enabling
+NOTIFIER_POLL = 0.05  # [s] how long the reply notifier's thread waits on the bus at a time
+NOTIFIER_STOP = 0.2  # [s] how long close() waits for the notifier's thread to end
 
 
 class MITProtocol(DriveProtocol):
     feedback_lag_cycles = 2
+
     def __init__(self, bus, config):
         super().__init__(bus, config)
         self.ranges = config.protocol.mit
@@ -46,19 +57,18 @@ class MITProtocol(DriveProtocol):
             return
         r = codec.unpack_reply(bytes(msg.data), self.ranges)
         stamp = self.clock.monotonic(msg.timestamp)
-        fb = self.feedback[i]
         faulted = r["state"] >= codec.STATE_ERROR_MIN
         with self.feedback_lock:  # read_state() sees a reply whole, its time with its values
+            fb = self.feedback[i]
             fb.position, fb.velocity, fb.torque = r["position"], r["velocity"], r["torque"]
             fb.temperature = r["t_rotor"]
             fb.stamp = stamp
             fb.enabled = r["state"] == codec.STATE_ENABLED
             fb.status = "enabled" if fb.enabled else codec.ERROR_TEXT.get(r["state"], "disabled")
-            new = faulted and fb.fault is None
+            if faulted and fb.fault is None:
+                self.events.append(f"{self.config.joints[i].name}: error 0x{r['state']:X} "
+                                   f"{codec.ERROR_TEXT.get(r['state'], '')}")
             fb.fault = (r["state"], codec.ERROR_TEXT.get(r["state"], "fault")) if faulted else None
-        if new:
-            self.events.append(f"{self.config.joints[i].name}: error 0x{r['state']:X} "
-                               f"{codec.ERROR_TEXT.get(r['state'], '')}")
 
     def velocity_resolution(self) -> np.ndarray:
         return np.full(len(self.config.joints), 2 * self.ranges.v_max / 4095)
@@ -68,7 +78,7 @@ class MITProtocol(DriveProtocol):
             self.bus.send(self._frame(j.node_id, data))
 
     def connect(self) -> None:
-        self._notifier = can.Notifier(self.bus, [self._on_reply], 0.05)
+        self._notifier = can.Notifier(self.bus, [self._on_reply], NOTIFIER_POLL)
         self._all(codec.DISABLE)  # a known state; every actuator answers with its position
 
     def enable(self, positions: np.ndarray) -> None:
@@ -122,7 +132,7 @@ class MITProtocol(DriveProtocol):
 
     def close(self) -> None:
         if self._notifier is not None:
-            self._notifier.stop(0.2)
+            self._notifier.stop(NOTIFIER_STOP)
             self._notifier = None
 
     @classmethod
