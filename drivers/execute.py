@@ -49,6 +49,8 @@ from pbd.io.atomic import replacing, write_text
 
 log = logging.getLogger(__name__)
 
+SAME_RATE = 1e-9  # [Hz] a trajectory's rate this close to the drives' is theirs: not resampled
+
 
 @dataclass
 class Execution:
@@ -70,7 +72,7 @@ def prepare(traj, config: DrivesConfig) -> tuple[np.ndarray, np.ndarray]:
     check_times(traj.t, traj.rate_hz, where["source"], where["lines"])
     check_trajectory(traj.t, P, config, V, **where)
     rate = config.protocol.rate_hz
-    resampled = abs(traj.rate_hz - rate) > 1e-9
+    resampled = abs(traj.rate_hz - rate) > SAME_RATE
     if resampled:
         log.info("resampling the trajectory from %g Hz to the drives' %g Hz", traj.rate_hz, rate)
         stream, _ = resample(traj.t, P, V, rate)

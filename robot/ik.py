@@ -19,6 +19,13 @@ from robot.kinematics import RobotModel
 
 log = logging.getLogger(__name__)
 
+# The Levenberg-Marquardt damping grows with the error, so that far from the solution the steps
+# stay short: lambda = ik.damping + DAMPING_GROWTH * |e|^2, with |e|^2 the squared norm of the
+# 6-vector error taken as numbers (linear part in m, angular part in rad; lambda is added to
+# J J^T, in the same units).
+DAMPING_GROWTH = 1e-4
+TRUST_REGION = 0.5  # [rad] a step moves no joint further than this (larger steps are scaled down)
+
 
 @dataclass
 class IKResult:
@@ -75,16 +82,15 @@ class IKSolver:
                 return IKResult(q, ep, ea, it, True)
             if it == iters:
                 break
-            # The damping grows with the error: far from the solution it keeps steps short.
-            lam = cfg.damping + 1e-4 * float(e @ e)
+            lam = cfg.damping + DAMPING_GROWTH * float(e @ e)
             A = Je @ Je.T + lam * eye
             pinv = Je.T @ np.linalg.inv(A)
             dq = -pinv @ e
             if it == 0:
                 dq += (np.eye(len(q)) - pinv @ Je) @ (cfg.posture_gain * (self.robot.posture - q))
             step = float(np.abs(dq).max())
-            if step > 0.5:  # a trust region in joint space [rad]
-                dq *= 0.5 / step
+            if step > TRUST_REGION:
+                dq *= TRUST_REGION / step
             q = np.clip(q + dq, self.lo, self.hi)
         return IKResult(q, ep, ea, iters, False)
 

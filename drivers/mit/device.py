@@ -14,7 +14,12 @@ import can
 from drivers.mit import codec
 from drivers.virtual_drive import VirtualDriveBase
 
-REFERENCE_KP = 120.0  # the stiffness at which the joint's time constant is dyn.tau
+REFERENCE_KP = 120.0  # [N m/rad] the stiffness at which the joint's time constant is REFERENCE_TAU
+REFERENCE_TAU = 0.002  # [s] the joint's time constant at REFERENCE_KP (it grows as kp drops)
+MOSFET_TEMPERATURE = 35.0  # [deg C] what every reply reports for the driver's MOSFETs
+ROTOR_TEMPERATURE = 30.0  # [deg C] and for the rotor
+NOTIFIER_POLL = 0.05  # [s] how long the drives' notifier thread waits on the bus at a time
+NOTIFIER_STOP = 0.2  # [s] how long close() waits for that thread to end
 
 
 class VirtualMITDrive(VirtualDriveBase):
@@ -66,7 +71,7 @@ class VirtualMITDrive(VirtualDriveBase):
 
     def _step(self, now: float) -> None:
         if self.state == codec.STATE_ENABLED and self.kp > 0:
-            self.dyn.tau = 0.002 * REFERENCE_KP / self.kp
+            self.dyn.tau = REFERENCE_TAU * REFERENCE_KP / self.kp
         self.dyn.step(self._mode(), now, self.faults.jammed)
         if self.state == codec.STATE_ENABLED and self.kp > 0 and self.following_error_exceeded(now):
             self.state = codec.STATE_OVERLOAD
@@ -76,7 +81,7 @@ class VirtualMITDrive(VirtualDriveBase):
         position = self.dyn.position if at is None else self.dyn.position_at(at)
         torque = self.kp * (self.dyn.target - position) - self.kd * self.dyn.velocity
         data = codec.pack_reply(self.spec.node_id, self.state, position, self.dyn.velocity, torque,
-                                35.0, 30.0, self.ranges)
+                                MOSFET_TEMPERATURE, ROTOR_TEMPERATURE, self.ranges)
         msg = can.Message(arbitration_id=codec.REPLY_BASE + self.spec.node_id, data=data, is_extended_id=False,
                           is_fd=self._fd, bitrate_switch=self._fd)
         self._reply(self.bus.send, msg)
@@ -100,9 +105,9 @@ def attach(bus, config, positions, rng, clock=None):
     own wall clock); returns (drives, close)."""
     drives = [VirtualMITDrive(bus, spec, config.protocol, float(p), rng, clock)
               for spec, p in zip(config.joints, positions)]
-    notifier = can.Notifier(bus, [d.on_message for d in drives], 0.05)
+    notifier = can.Notifier(bus, [d.on_message for d in drives], NOTIFIER_POLL)
 
     def close():
-        notifier.stop(0.2)
+        notifier.stop(NOTIFIER_STOP)
 
     return drives, close
