@@ -96,6 +96,12 @@ class Stop:
         text = f"{self.reason.value}: {self.detail}" if self.detail else self.reason.value
         return text + ("; quick stop (second request)" if self.quick else "")
 
+    def record(self) -> dict:
+        """The stop for summary.json: reason (the StopReason's value), joint, detail, quick and
+        signal (its name, e.g. "SIGTERM", or None)."""
+        return {"reason": self.reason.value, "joint": self.joint, "detail": self.detail, "quick": self.quick,
+                "signal": signal.Signals(self.signal).name if self.signal is not None else None}
+
 
 COMPLETED = Stop(StopReason.COMPLETED)
 
@@ -203,7 +209,8 @@ class StreamResult:
         return out
 
     def summary(self) -> dict:
-        """The run's figures (summary.json). On the wall clock the timing figures are
+        """The run's figures (summary.json): stop_reason is the stop in words (str(Stop)), stop
+        the same as fields (Stop.record: the StopReason's value, joint, detail...). On the wall clock the timing figures are
         measurements; in lockstep (clock "lockstep") virtual time moves one period per cycle,
         so jitter_us, deadline_misses and latency_ms are null (their members too) and
         not_measured gives the reason and the figures (null on the wall clock). The measured
@@ -217,7 +224,8 @@ class StreamResult:
         over = "the streaming cycles" if self.load_over_cycles else "the run since the bus opened"
         measured_load = self.measured_load if timed or self.load_over_cycles else None
         return {
-            "stop_reason": self.stop_reason, "fault_cycle": self.fault_cycle, "clock": self.clock,
+            "stop_reason": self.stop_reason, "stop": self.stop.record(), "fault_cycle": self.fault_cycle,
+            "clock": self.clock,
             "not_measured": None if timed else {"reason": NOT_MEASURED, "figures": list(TIMING_FIGURES)},
             "cycles": int(len(self.t)), "duration": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
             "max_following_error": ferr.tolist() if len(self.t) > self.lag else [],
@@ -333,7 +341,7 @@ class Streamer:
         self._lock = threading.Lock()
         self._bus = arm.bus
         self.errors_seen = 0
-        self.lag = type(arm.protocol).feedback_lag_cycles if arm.protocol is not None else 1
+        self.lag = type(arm.protocol).feedback_lag_cycles if arm.is_connected else 1
         self.window = config.protocol.reply_window * self.period  # how soon a drive answers [s]
         self._policy = policy  # from prepare_process(), if the caller ran it
 
@@ -618,7 +626,7 @@ class Streamer:
             return np.array([getattr(r, name) for r in recs], dtype=dtype).reshape(len(recs), nj)
 
         return StreamResult(m.stop or COMPLETED, m.fault_cycle, col("t"), table("commanded"), table("measured"),
-                            col("lateness"), m.misses, col("latency"), m.at_rest, events=list(self.arm.read_state().events) if self.arm.protocol else [],
+                            col("lateness"), m.misses, col("latency"), m.at_rest, events=self.arm.events(),
                             measured_load=getattr(self._bus, "measured_load", lambda: float("nan"))(),
                             sent=col("sent", bool), lag=self.lag, fresh=table("fresh", bool),
                             stamps=table("stamps"), send_start=col("send_start"), send_end=col("send_end"),

@@ -578,7 +578,7 @@ def _bare_streamer(cfg):
     from drivers.frame_clock import FrameClock
     from drivers.streaming import Streamer
 
-    return Streamer(SimpleNamespace(bus=None, protocol=None, clock=FrameClock()), cfg)
+    return Streamer(SimpleNamespace(bus=None, protocol=None, is_connected=False, clock=FrameClock()), cfg)
 
 
 def _state(cfg, age=None, positions=None):
