@@ -87,6 +87,7 @@ class CyclicSend:
 
     def __init__(self, bus: can.BusABC, msg: can.Message, period: float, lock=None, on_error=None):
         self.period = period
+        self._stopped = False
         if has_cyclic_sender(bus):
             self.native = True
             self._task = bus.send_periodic(msg, period)
@@ -95,7 +96,15 @@ class CyclicSend:
             self._task = ThreadBasedCyclicSendTask(_GuardedSender(bus, lock, on_error), threading.Lock(), msg, period)
 
     def stop(self) -> None:
-        self._task.stop()
+        """End the sending (a second call does nothing). A cyclic sender of the interface's that
+        cannot be told to stop (its bus already shut down, which stops its tasks) is noted."""
+        if self._stopped:
+            return
+        self._stopped = True
+        try:
+            self._task.stop()
+        except can.CanError as exc:
+            log.info("cyclic frame's task not stopped by its interface: %s (its bus already shut down?)", exc)
         thread = getattr(self._task, "thread", None)  # the thread sleeps out its period, then ends
         if thread is not None and thread is not threading.current_thread():
             thread.join(self.period + STOP_JOIN)

@@ -107,6 +107,38 @@ def test_master_heartbeats_keep_their_schedule_however_long_each_send_takes():
         rx.shutdown()
 
 
+def test_an_interface_with_its_own_cyclic_sender_sends_the_heartbeat_itself():
+    """As SocketCAN's broadcast manager: the interface's task, not python-can's thread, and
+    stopping it twice (close() after the bus's own shutdown) is one stop."""
+
+    class Native(can.BusABC):
+        def __init__(self):
+            self.tasks = []
+            super().__init__(channel="native")
+
+        def send(self, msg, timeout=None):
+            raise AssertionError("the interface's own task sends, not send()")
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+        def _send_periodic_internal(self, msgs, period, duration=None, autostart=True, modifier_callback=None):
+            task = type("Task", (), {"stops": 0, "msgs": msgs, "period": period})()
+            task.stop = lambda: setattr(task, "stops", task.stops + 1)
+            self.tasks.append(task)
+            return task
+
+    bus = Native()
+    hb = HeartbeatProducer(bus, HEARTBEAT_BASE + 127, PERIOD, [].append, FrameClock())
+    assert hb._task.native and len(bus.tasks) == 1
+    (task,) = bus.tasks
+    assert task.period == PERIOD and [(m.arbitration_id, bytes(m.data)) for m in task.msgs] == [(0x77F, b"\x05")]
+    hb.stop()
+    hb.stop()
+    assert task.stops == 1
+    bus.shutdown()
+
+
 def test_the_simulations_periodic_actions_keep_their_schedule_however_long_each_takes():
     """Periodic (the virtual drives' timers and heartbeats on the wall clock) runs an action
     that takes half its period once per period. It skips the slots a held-up thread missed
