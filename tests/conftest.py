@@ -50,14 +50,13 @@ def raw_offset_task() -> dict:
 @pytest.fixture(scope="session")
 def default_plan_file(tmp_path_factory) -> Path:
     """The embedded default demonstrations fitted and denoised, as `pbd run` does: plan.json."""
-    from pbd.cli import default_demos_dir, denoise_demos, fit_demos, validate_paths
+    from pbd import pipeline
 
     out = tmp_path_factory.mktemp("default_plan")
     task = load_task(REFERENCE_TASK_FILE)
-    demos, bad = validate_paths([default_demos_dir()], task)
-    assert not bad
-    fit_demos(task, demos, "refined", True, out / "model.json", None)
-    denoise_demos(task, demos, out / "model.json", out / "plan.json")
+    demos = pipeline.load_demos([pipeline.default_demos_dir()], task)
+    pipeline.fit(task, demos, out=out / "model.json")
+    pipeline.denoise(task, demos, out / "model.json", out / "plan.json")
     return out / "plan.json"
 
 
@@ -73,10 +72,10 @@ def panda():
 @pytest.fixture(scope="session")
 def default_trajectory_file(default_plan_file, tmp_path_factory) -> Path:
     """The default plan retargeted onto the default robot (pbd retarget): trajectory.csv."""
-    from pbd.cli import main
+    from pbd import pipeline
 
     out = tmp_path_factory.mktemp("default_trajectory") / "trajectory.csv"
-    assert main(["retarget", str(default_plan_file), "--out", str(out)]) == 0
+    pipeline.retarget(load_task(REFERENCE_TASK_FILE), default_plan_file, out=out, report=out.with_suffix(".md"))
     return out
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from conftest import quiet_learn
 
 from pbd.background import Background
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.io.demo import read_demo
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 
 
 def pbd(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -208,22 +208,3 @@ def test_simulate_second_geometry_writes_valid_files(tmp_path):
     res = pbd("validate", str(out), "--task", str(task))
     assert res.returncode == 0, res.stderr
     assert res.stdout.count("ok  ") == 2
-
-
-def test_dry_run_watchdog_widened_only_for_drives_in_this_process():
-    """The simulated drives share the interpreter with the streamer (a stall looks like a silent
-    drive); on hardware the shipped watchdogs stand."""
-    from dataclasses import replace
-
-    from drivers.config import default_drives_path, load_drives_config
-    from drivers.virtual import IN_PROCESS_COMMAND_TIMEOUT, IN_PROCESS_FEEDBACK_CYCLES, IN_PROCESS_HEARTBEAT_TIMEOUT
-    from pbd.cli import _dry_run_watchdog
-
-    shipped = load_drives_config(default_drives_path("cia402"))
-    assert shipped.bus.interface == "virtual" and shipped.stream.feedback_timeout_cycles < IN_PROCESS_FEEDBACK_CYCLES
-    dry = _dry_run_watchdog(shipped)
-    assert dry.stream.feedback_timeout_cycles == IN_PROCESS_FEEDBACK_CYCLES
-    assert dry.protocol.command_timeout == IN_PROCESS_COMMAND_TIMEOUT > shipped.protocol.command_timeout
-    assert dry.protocol.heartbeat_timeout == IN_PROCESS_HEARTBEAT_TIMEOUT > shipped.protocol.heartbeat_timeout
-    hardware = replace(shipped, bus=replace(shipped.bus, interface="socketcan", channel="can0"))
-    assert _dry_run_watchdog(hardware) == hardware

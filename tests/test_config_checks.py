@@ -14,7 +14,7 @@ import pytest
 
 from drivers.config import load_drives_config
 from drivers.protocol import UnknownFamilyError, device_factory, protocol_class
-from pbd.cli import main
+from command import main
 from pbd.errors import ConfigError
 from pbd.tomlconfig import ConfigValueError
 from robot.config import load_robot_config

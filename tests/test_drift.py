@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.io.demo import read_demo
 from pbd.learn.drift import DriftSettings, estimate_drift
 from pbd.learn.evaluation import truth_task
@@ -66,7 +66,7 @@ def test_fit_with_drift_round_trip(tmp_path, task):
     """pbd fit --drift records the estimation in the model; pbd denoise takes the drift out
     again (the plan's demonstrated paths are not the raw recordings); a bad drift entry in
     the model is one line and exit code 2."""
-    from pbd.cli import main
+    from command import main
     from pbd.errors import InputError
     from pbd.learn.model import read_model
 

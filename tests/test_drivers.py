@@ -36,7 +36,7 @@ from drivers.mit import codec
 from drivers.preflight import check_trajectory
 from drivers.streaming import COMPLETED, Stop, StopReason
 from drivers.virtual import FaultyBus, VirtualDrives, in_process_watchdogs
-from pbd.cli import main
+from command import main
 from pbd.errors import LimitViolation
 from pbd.io.trajectory import JointTrajectory, write_trajectory
 

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.errors import DemoFormatError, FileFormatError, PlanFormatError
 from pbd.io.demo import read_demo, write_demo
 from pbd.learn.model import ModelFormatError, read_model

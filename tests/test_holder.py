@@ -13,7 +13,7 @@ import pytest
 from conftest import quiet_learn
 from scipy.optimize import approx_fprime
 
-from pbd.cli import demo_set
+from pbd.pipeline import demo_set
 from pbd.errors import ConfigError
 from pbd.learn.holder import (
     HolderModel,

@@ -15,7 +15,7 @@ from conftest import quiet_learn
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.errors import InputError
 from pbd.io.demo import read_demo
 from pbd.learn.autolabel import auto_label_set, calibrate, move_support

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbd.cli import default_demos_dir, main
+from pbd.pipeline import default_demos_dir
+from command import main
 from pbd.io.atomic import replacing, write_text
 from pbd.io.demo import read_demo, write_demo, write_new_demo
 from teaching_session import teach
@@ -403,7 +404,7 @@ def test_an_interrupt_before_any_work_is_one_line_and_exit_code_130(tmp_path, ca
     def interrupted(*args):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("pbd.cli.validate_paths", interrupted)
+    monkeypatch.setattr("pbd.pipeline.validate_paths", interrupted)
     assert main(["fit", str(default_demos_dir()), "--out", str(tmp_path / "model.json")]) == 130
     assert _one_line(capsys) == "pbd fit: interrupted (Ctrl-C)"
     assert not list(tmp_path.iterdir())
@@ -466,7 +467,7 @@ def test_sigterm_before_any_work_is_one_line_that_says_terminated_and_exit_code_
         time.sleep(5)  # the handler raises at once
         raise AssertionError("SIGTERM was not handled")
 
-    monkeypatch.setattr("pbd.cli.validate_paths", terminated)
+    monkeypatch.setattr("pbd.pipeline.validate_paths", terminated)
     assert main(["fit", str(default_demos_dir()), "--out", str(tmp_path / "model.json")]) == 143
     assert _one_line(capsys) == "pbd fit: terminated (SIGTERM)"
     assert not list(tmp_path.iterdir())

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import quiet_learn
 
-from pbd.cli import simulate_set
+from pbd.pipeline import QUIET, simulate
 from pbd.learn.autolabel import auto_label_set, mounted_wrong
 from pbd.learn.evaluation import truth_task
 from pbd.learn.model import read_model, write_model
@@ -28,7 +28,7 @@ from pbd.task.clearance import clearance
 def recordings():
     cfg = SimulatorConfig(rate_hz=97.0)
     cfg = replace(cfg, sensors=replace(cfg.sensors, outlier_rate=0.002))
-    return simulate_set(None, 6, 7, cfg, 2, progress=lambda *a: None)
+    return simulate(None, 6, 7, cfg, 2, progress=QUIET)
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def test_drifting_tracker_with_and_without_the_drift_estimation(task):
 
     cfg = SimulatorConfig()
     cfg = replace(cfg, sensors=replace(cfg.sensors, drift=0.002))
-    demos = simulate_set(None, 6, 0, cfg, 2, progress=lambda *a: None)
+    demos = simulate(None, 6, 0, cfg, 2, progress=QUIET)
     truth = truth_task(task, demos[0])
     free, deep = [], []
     for drift in (None, DriftSettings()):

@@ -11,7 +11,7 @@ from conftest import quiet_learn
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.io.demo import read_demo
 from pbd.learn.datasets import Segment, segments_of
 from pbd.plan.baselines import (
@@ -238,7 +238,7 @@ def test_roadmap_shortens_a_detour(task):
 
 
 def test_denoise_default_demonstrations(tmp_path, task):
-    from pbd.cli import main
+    from command import main
     from pbd.learn.model import read_model
 
     model = tmp_path / "model.json"

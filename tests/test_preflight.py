@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from drivers.config import load_drives_config
 from drivers.execute import prepare
 from drivers.preflight import TrajectoryCheckError
-from pbd.cli import main
+from command import main
 from pbd.errors import InputError, TrajectoryFormatError
 from pbd.io.trajectory import JointTrajectory, read_trajectory, write_trajectory
 

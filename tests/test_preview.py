@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from pbd.cli import main
+from command import main
 from robot.preview import HOLDER_COLOR, prism_mesh
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.io.demo import read_demo
 from pbd.plan.report import _free, _free_each
 

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pbd.cli import main
+from command import main
 from pbd.errors import ConfigError, RetargetError, TrajectoryFormatError
 from pbd.io.trajectory import JointTrajectory, read_trajectory, write_trajectory
 from robot.collision import CollisionChecker, prisms, triangulate

@@ -17,7 +17,7 @@ import pytest
 
 from conftest import ROOT
 
-from pbd.cli import main
+from command import main
 from pbd.io.demo import read_demo, write_demo
 from pbd.learn.evaluation import truth_task
 from pbd.sim.checks import seated_formation

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pbd.cli import default_demos_dir, simulate_set
+from pbd.pipeline import default_demos_dir, QUIET, simulate
 from pbd.io.demo import read_demo
 from pbd.sim.checks import check_set
 from pbd.sim.features import task_features
@@ -29,7 +29,7 @@ from conftest import OFFSET_TASK_FILE, REFERENCE_TASK_FILE
 def demo_set(request, task, offset_task):
     """Six simulated demonstrations (seed 0) of each geometry, and the geometry."""
     path, geo = (REFERENCE_TASK_FILE, task) if request.param == "reference" else (OFFSET_TASK_FILE, offset_task)
-    demos = simulate_set(str(path), 6, 0, SimulatorConfig(), jobs=2, progress=lambda *a: None)
+    demos = simulate(str(path), 6, 0, SimulatorConfig(), jobs=2, progress=QUIET)
     return geo, demos
 
 
@@ -115,7 +115,7 @@ def test_embedded_default_is_what_seed_0_makes_to_within_a_micrometre(task):
     every sample within 1 um / 1 urad / 1e-4 N (pbd.sim.reproduction), labels and states exact."""
     stored = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
     assert len(stored) == 6
-    fresh = simulate_set(None, 6, 0, SimulatorConfig(), jobs=2, progress=lambda *a: None)
+    fresh = simulate(None, 6, 0, SimulatorConfig(), jobs=2, progress=QUIET)
     agreement = compare_sets(fresh, stored)
     assert agreement.agrees, agreement.describe()
     assert agreement.samples == sum(len(d) for d in stored)

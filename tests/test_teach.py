@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from drivers.errors import LockstepTimeout
-from pbd.cli import default_demos_dir, main
+from pbd.pipeline import default_demos_dir
+from command import main
 from pbd.io.demo import read_demo
 from teaching_session import teach
 from tracker_export import write_export

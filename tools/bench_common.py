@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from pbd.cli import default_demos_dir, main
+from pbd.pipeline import default_demos_dir
 
 TOOLS = Path(__file__).resolve().parent
 
@@ -82,8 +82,19 @@ def cold(argv: list[str], repeat: int) -> list[float]:
     return times
 
 
+def installed_main() -> Callable[[list[str]], int]:
+    """The installed `pbd` command's function (pyproject's console script, found by name), to
+    run it in this process as the shell would run it."""
+    from importlib.metadata import entry_points
+
+    (script,) = entry_points(group="console_scripts", name="pbd")
+    return script.load()
+
+
 def warm(argv: list[str], repeat: int) -> list[float]:
-    """Wall times [s] of pbd.cli.main(ARGV) in this process (imports paid by a first, untimed run)."""
+    """Wall times [s] of `pbd ARGV` run in this process (the installed command's function,
+    installed_main; imports paid by a first, untimed run)."""
+    main = installed_main()
     logging.disable(logging.WARNING)
     times = []
     for i in range(repeat + 1):  # run 0 untimed: imports, caches

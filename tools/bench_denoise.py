@@ -1,5 +1,5 @@
 """Benchmark: `pbd denoise` on the six embedded demonstrations and on one simulator variant,
-each with its model fitted once beforehand: warm (pbd.cli.main in this process, imports paid;
+each with its model fitted once beforehand: warm (the installed command run in this process, imports paid;
 report included) and the denoising alone (roadmaps, paths, command: no reading, writing or
 report), and cold (a fresh `pbd denoise` process per run, wall time with interpreter start-up
 and imports: what a user waits for), with the time per 1000 samples and per segment of each

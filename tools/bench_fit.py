@@ -1,5 +1,5 @@
 """Benchmark: `pbd fit` on the six embedded demonstrations and on one simulator variant, warm
-(pbd.cli.main in this process, imports paid) and cold (a fresh `pbd fit` process per run,
+(the installed command run in this process, imports paid) and cold (a fresh `pbd fit` process per run,
 wall time with interpreter start-up and imports: what a user waits for), with the time per
 1000 samples and per segment of each set, so that a set that costs more than its size
 explains shows. Also the automatic segmentation (--segmentation auto) warm on the default.

@@ -18,7 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from pbd.cli import default_demos_dir
+from pbd.pipeline import default_demos_dir
 from pbd.io.demo import read_demo, write_demo
 from pbd.task.geometry import load_default_task
 

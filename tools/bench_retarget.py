@@ -22,14 +22,12 @@ import numpy as np
 
 def default_plan(out: Path) -> Path:
     """Fit and denoise the embedded demonstrations (as `pbd run` does) into out/plan.json."""
-    from pbd.cli import default_demos_dir, denoise_demos, fit_demos, validate_paths
-    from pbd.task.geometry import load_default_task
+    from pbd import pipeline
 
-    task = load_default_task()
-    demos, bad = validate_paths([default_demos_dir()], task)
-    assert not bad, bad
-    fit_demos(task, demos, "refined", True, out / "model.json", None)
-    denoise_demos(task, demos, out / "model.json", out / "plan.json")
+    task = pipeline.load_task()
+    demos = pipeline.load_demos([pipeline.default_demos_dir()], task)
+    pipeline.fit(task, demos, out=out / "model.json")
+    pipeline.denoise(task, demos, out / "model.json", out / "plan.json")
     return out / "plan.json"
 
 

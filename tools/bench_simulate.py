@@ -1,4 +1,5 @@
-"""Benchmark: wall time of `pbd simulate --demos 6 --seed 0` (acceptance: <= 10 s here).
+"""Benchmark: wall time of simulating six demonstrations (pbd.pipeline.simulate, one process per
+core as `pbd simulate --demos 6 --seed 0` does, files written) (acceptance: <= 10 s here).
 
     python tools/bench_simulate.py [--repeat 3] [--task config/tasks/spindle.toml]
 """
@@ -6,24 +7,22 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
 
-from pbd.cli import main
+from pbd.pipeline import QUIET, simulate
 
 
 def run(task: str | None, repeat: int) -> None:
     times = []
     for _ in range(repeat):
         with tempfile.TemporaryDirectory() as out:
-            argv = ["simulate", "--demos", "6", "--seed", "0", "--out", out]
-            if task:
-                argv += ["--task", task]
             t0 = time.perf_counter()
-            rc = main(argv)
+            demos = simulate(task, 6, 0, None, min(6, os.cpu_count() or 1), QUIET, out)
             times.append(time.perf_counter() - t0)
-            assert rc == 0
+            assert len(demos) == 6
     print(f"pbd simulate --demos 6 --seed 0: median {statistics.median(times):.2f} s, "
           f"min {min(times):.2f} s, max {max(times):.2f} s over {repeat} runs")
 

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbd.cli import demo_set
+from pbd.pipeline import demo_set
 from pbd.learn.model import read_model, write_model
 from pbd.learn.pipeline import learn
 from pbd.plan.baselines import straight_line

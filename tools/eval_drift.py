@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbd.cli import simulate_set
+from pbd.pipeline import QUIET, simulate
 from pbd.learn.drift import DriftSettings
 from pbd.learn.evaluation import truth_task
 from pbd.learn.model import read_model, write_model
@@ -39,7 +39,7 @@ def main() -> None:
     task = load_default_task()
     cfg = SimulatorConfig()
     cfg = replace(cfg, sensors=replace(cfg.sensors, drift=a.drift))
-    demos = simulate_set(None, 6, a.seed, cfg, 2, progress=lambda *x: None)
+    demos = simulate(None, 6, a.seed, cfg, 2, progress=QUIET)
     truth = truth_task(task, demos[0])
     for drift in (None, DriftSettings()):
         res = learn(task, demos, "refined", drift=drift)

@@ -19,7 +19,7 @@ import logging
 
 import numpy as np
 
-from pbd.cli import demo_set
+from pbd.pipeline import demo_set
 from pbd.learn.autolabel import auto_label_set, mounted_wrong
 from pbd.learn.pipeline import learn
 from pbd.learn.report import placement_line, within_tolerance

@@ -16,14 +16,14 @@ import argparse
 import os
 from dataclasses import replace
 
-from pbd.cli import demo_set, simulate_set
+from pbd.pipeline import demo_set, QUIET, simulate
 from pbd.sim.reproduction import compare_sets
 from pbd.sim.simulator import SimulatorConfig
 from pbd.task.geometry import load_default_task
 
 
 def _set(seed: int, config: SimulatorConfig) -> list:
-    return simulate_set(None, 6, seed, config, min(6, os.cpu_count() or 1), progress=lambda *a: None)
+    return simulate(None, 6, seed, config, min(6, os.cpu_count() or 1), progress=QUIET)
 
 
 def main() -> None:

@@ -231,6 +231,12 @@ def read_model(path: str | Path, task: TaskGeometry | None = None) -> CSpaceMode
     file, the line (for text that is not JSON) and the field concerned (``surfaces[i]...``)."""
     path = Path(path)
     data = read_json(path, lambda reason, line=None: ModelFormatError(path, reason, line), "model file")
+    return model_from_data(data, path, task)
+
+
+def model_from_data(data, path: Path, task: TaskGeometry | None = None) -> CSpaceModel:
+    """A CSpaceModel from a pbd-model/1 file's parsed JSON (:func:`model_dict`'s layout), checked
+    as :func:`read_model` checks it; path names the source in a ModelFormatError."""
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         found = data.get("format") if isinstance(data, dict) else None
         raise ModelFormatError(path, f"format is {found!r}, expected {FORMAT!r}")

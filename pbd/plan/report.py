@@ -309,3 +309,22 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
                 if (ex := [r.excess_removed for r in rs if r.excess_removed is not None]) else []),
               ""]
     return "\n".join(lines)
+
+
+def summary_lines(task: TaskGeometry, plan: Plan) -> list[str]:
+    """``pbd denoise``'s table: per segment its method and lengths [mm] (C-space metric) as
+    shown and derived, the refused ones, the sequence, the goal and the command's length and
+    deepest penetration of the nominal geometry [mm]."""
+    from pbd.plan.planner import goal_line
+
+    lines = [f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}"]
+    for s in plan.segments:
+        ld, lv = task.path_length(s.shown), task.path_length(s.derived)
+        lines.append(f"{s.demo:6s} {s.index:2d} {s.state[:60]:60s} {s.method:12s} {1e3 * ld:8.1f} {1e3 * lv:11.1f} "
+                     f"{lv / ld if ld > 0 else float('nan'):5.2f}")
+    lines += [f"{r.demo:6s} {r.index:2d} {r.state[:60]:60s} REFUSED: {r.reason}" for r in plan.refused]
+    pen = float(max_penetration(task, plan.command).max())  # clearance().max_depth, to the bit
+    return lines + [f"sequence: {' -> '.join(plan.sequence)}", goal_line(plan),
+                    f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space "
+                    f"metric), methods {', '.join(plan.command_methods)}; deepest penetration of the nominal "
+                    f"geometry {1e3 * pen:.2f} mm"]
