@@ -12,7 +12,7 @@ Two ways to run them:
   setpoints reach the drives and their answers come back before the next cycle, whatever the
   host's load, and every watchdog about time counts virtual time. The master side needs
   ``master_bus(bus)`` and ``master_clock()`` (drivers.execute.execute(...,
-  lockstep=drives.lockstep) does it; so does pbd.cli's teaching);
+  lockstep=drives.lockstep) does it; so does pbd.pipeline's teaching);
 - timing (the default; in a process of its own for benchmarks, ``python -m drivers.virtual``):
   the wall clock, so the host's scheduling shows, as jitter and late replies. In the streamer's
   own process a stall of the process looks like a silent drive: in_process_watchdogs() widens

@@ -154,7 +154,7 @@ def cmd_execute(args) -> int:
         _say("\n".join(pipeline.execution_lines(exc.run, cfg, log_dir)))
         raise
     _say("\n".join(pipeline.execution_lines(run, cfg, log_dir)))
-    return 0 if run.result.summary()["stop_reason"] == "completed" else 1
+    return 0 if pipeline.completed(run.result.stop) else 1
 
 
 def cmd_drives(args) -> int:

@@ -562,7 +562,7 @@ class RunResult:
     ok: bool
     out: Path
     report: Path
-    stop_reason: str
+    stop: object  # the motion's drivers.streaming.Stop (its .reason a StopReason)
 
     def lines(self, seconds: float) -> list[str]:
         """Where everything is, after seconds [s] of work."""
@@ -600,10 +600,17 @@ def run(out: PathLike = "pbd-run", progress: Progress | None = None) -> RunResul
     for line in lines:
         say(line)
     _run_fit_and_denoise(task, embedded, out, progress)
-    stop_reason = _run_on_the_robot(task, out, say)
+    stop = _run_on_the_robot(task, out, say)
     page, md = report(out, task)
     say(f"9. report: {page} (and {md})")
-    return RunResult(ok and stop_reason == "completed", out, page, stop_reason)
+    return RunResult(ok and completed(stop), out, page, stop)
+
+
+def completed(stop) -> bool:
+    """Whether a motion's Stop (drivers.streaming) is the trajectory run to its end."""
+    from drivers.streaming import StopReason
+
+    return stop.reason is StopReason.COMPLETED
 
 
 def _run_fit_and_denoise(task, demos, out: Path, progress: Progress) -> None:
@@ -627,7 +634,7 @@ def _run_fit_and_denoise(task, demos, out: Path, progress: Progress) -> None:
 
 
 def _run_on_the_robot(task, out: Path, say: Callable[[str], None]) -> str:
-    """pbd run's steps 6 to 8: retarget, execute on virtual CiA 402 drives, preview; the stop reason."""
+    """pbd run's steps 6 to 8: retarget, execute on virtual CiA 402 drives, preview; the motion's Stop."""
     rep = retarget(task, out / "plan.json", out=out / "trajectory.csv", report=out / "trajectory.md").report
     say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
         f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
@@ -642,7 +649,7 @@ def _run_on_the_robot(task, out: Path, say: Callable[[str], None]) -> str:
     say(_execute_step_line(run, drives, out))
     _, frames = preview(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
     say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
-    return run.result.summary()["stop_reason"]
+    return run.result.stop
 
 
 def _execute_step_line(run, drives, out: Path) -> str:

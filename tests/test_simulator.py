@@ -1,6 +1,6 @@
-"""The demonstration simulator: quasi-static contact model, strategies, sensors, acceptance.
+"""The demonstration simulator: quasi-static contact model, strategies, sensors, requirements.
 
-The acceptance checks run on both geometries in config/tasks/: the simulator must produce
+The requirement checks run on both geometries in config/tasks/: the simulator must produce
 valid demonstrations from config alone.
 """
 
@@ -33,7 +33,7 @@ def demo_set(request, task, offset_task):
     return geo, demos
 
 
-# --- acceptance -------------------------------------------------------------------------------
+# --- requirements -------------------------------------------------------------------------------
 
 
 def test_truth_never_penetrates_and_ends_assembled(demo_set):

@@ -1,9 +1,9 @@
 """Benchmark: retargeting the embedded default plan.
 
-Prints: IK of a 2,000-waypoint path (acceptance <= 0.5 s), time-parameterisation of that path
+Prints: IK of a 2,000-waypoint path (requirement <= 0.5 s), time-parameterisation of that path
 (<= 1 s), and the trajectory's duration against a toppra time-optimal parameterisation of the
 same joint path under the same velocity and acceleration limits (and the same contact speed
-caps) in the same run (acceptance <= 1.25 x). toppra is a benchmark-only dependency:
+caps) in the same run (requirement <= 1.25 x). toppra is a benchmark-only dependency:
 
     pip install toppra && python tools/bench_retarget.py [--plan plan.json] [--repeat 3]
 """
@@ -100,7 +100,7 @@ def run(plan_path: Path | None, repeat: int) -> None:
     ref = toppra_duration(s, Q, limits, cap)
     t_toppra = time.perf_counter() - t0
     print(f"duration {timed.duration:.3f} s vs toppra (velocity + acceleration limits, same caps) {ref:.3f} s "
-          f"(toppra took {t_toppra:.2f} s): ratio {timed.duration / ref:.3f} (acceptance <= 1.25)")
+          f"(toppra took {t_toppra:.2f} s): ratio {timed.duration / ref:.3f} (requirement <= 1.25)")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Benchmark: wall time of simulating six demonstrations (pbd.pipeline.simulate, one process per
-core as `pbd simulate --demos 6 --seed 0` does, files written) (acceptance: <= 10 s here).
+core as `pbd simulate --demos 6 --seed 0` does, files written) (requirement: <= 10 s here).
 
     python tools/bench_simulate.py [--repeat 3] [--task config/tasks/spindle.toml]
 """

@@ -1,4 +1,4 @@
-"""Acceptance figures of the learning stage, against ground truth.
+"""The learning stage's figures, against ground truth.
 
     python tools/eval_learning.py                          # the embedded default (seed 0)
     python tools/eval_learning.py --seed 1                 # a fresh set simulated with another seed
