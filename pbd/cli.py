@@ -10,6 +10,7 @@ import logging
 import os
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 # One BLAS thread unless the user says otherwise (before numpy loads OpenBLAS): the matrices are
@@ -42,10 +43,7 @@ EXAMPLES = {
 }
 
 
-def _say(msg: str = "") -> None:
-    print(msg, flush=True)
-
-
+_say = partial(print, flush=True)  # a line on stdout
 # a stage's summary lines on stdout, each item done on stderr
 SAY = pipeline.Progress(step=_say, item=lambda i, n, what: print(f"  [{i}/{n}] {what}", file=sys.stderr, flush=True))
 
@@ -57,13 +55,10 @@ def _rejected(bad: list[str], exit_code: int = 2) -> int:
 
 
 def _demos_and_report(args):
-    """The task, the demonstrations named on the command line (None if any is rejected: the
-    rejections are printed) and the report path (default: next to --out, .md)."""
+    """The task, the demonstrations named (RejectedDemos if any is refused), the report path."""
     task = pipeline.load_task(args.task)
-    demos, bad = pipeline.validate_paths(args.demos, task)
-    _rejected(bad)
     report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
-    return task, (None if bad else demos), report
+    return task, pipeline.load_demos(args.demos, task), report
 
 
 def cmd_simulate(args) -> int:
@@ -87,9 +82,8 @@ def cmd_simulate(args) -> int:
 def cmd_validate(args) -> int:
     good, bad = pipeline.validate_paths(args.paths, pipeline.load_task(args.task))
     for d in good:
-        labelled = len({s for s in (d.label or []) if s})
         _say(f"ok  {d.name}: {len(d.t)} samples, {d.t[-1] - d.t[0]:.2f} s at {d.rate_hz:g} Hz, "
-             f"{labelled} labelled states")
+             f"{len({s for s in (d.label or []) if s})} labelled states")
     if bad:
         _rejected(bad)
         _say(f"{len(bad)} of {len(good) + len(bad)} files rejected")
@@ -101,8 +95,6 @@ def cmd_fit(args) -> int:
     from pbd.learn.report import terminal_table
 
     task, demos, report = _demos_and_report(args)
-    if demos is None:
-        return 2
     t0 = time.perf_counter()
     res = pipeline.fit(task, demos, args.segmentation, not args.independent, args.drift, args.out, report, SAY)
     _say(terminal_table(res))
@@ -116,8 +108,6 @@ def cmd_fit(args) -> int:
 
 def cmd_denoise(args) -> int:
     task, demos, report = _demos_and_report(args)
-    if demos is None:
-        return 2
     t0 = time.perf_counter()
     plan = pipeline.denoise(task, demos, Path(args.model), Path(args.out), report, args.config)
     from pbd.plan.report import summary_lines  # loaded by the denoising
@@ -211,17 +201,13 @@ def cmd_report(args) -> int:
 
 def cmd_run(args) -> int:
     t0 = time.perf_counter()
-    try:
-        res = pipeline.run(args.out, SAY)
-    except pipeline.RejectedDemos as exc:
-        return _rejected(exc.lines, exc.exit_code)
+    res = pipeline.run(args.out, SAY)
     _say("\n".join(res.lines(time.perf_counter() - t0)))
     return 0 if res.ok else 1
 
 
 def _shared_options() -> dict[str, argparse.ArgumentParser]:
-    """Options several subcommands take (argparse parents): --task; the drives' --drives,
-    --bus, --channel."""
+    """Options several subcommands take (argparse parents): --task; --drives, --bus, --channel."""
     task = argparse.ArgumentParser(add_help=False)
     task.add_argument("--task", help="task TOML (default: the embedded reference task)")
     drives = argparse.ArgumentParser(add_help=False)
@@ -334,6 +320,8 @@ def _main(argv: list[str] | None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
+    except pipeline.RejectedDemos as exc:  # one line per file, as pbd validate gives them
+        return _rejected(exc.lines, exc.exit_code)
     except KeyboardInterrupt as exc:
         text, code = one_line(exc)
     except Exception as exc:  # a PbdError is one line; an unexpected failure too, not a traceback
