@@ -14,18 +14,28 @@ tolerances; see COMMAND_TIMEOUT_MAX and the comment above it), the family agains
 registry (drivers.protocol), and what the family itself needs (FAMILY_CHECKS: CiA 402 millisecond fields and 32-bit counts, MIT packing ranges).
 A value outside its range is a ConfigValueError naming the file, the line and column, the key
 and why.
+
+A CiA 402 joint may name its drive's EDS file (``eds`` in its [[joints]] table, or in [protocol]
+for every joint; a relative path is taken from the config file's directory): loading reads and
+checks it (drivers.cia402.eds; a break is an EdsError naming the object, the file and the key's
+file:line:col), and takes the joint's scale from the file's factor group where it gives one
+(position units per shaft revolution over the joint's units_per_revolution). A scale in the
+config that disagrees with the file's (beyond SCALE_AGREEMENT) is a ConfigValueError; with no
+scaling in the file the config's scale stands.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from drivers.bus import BusConfig
+from drivers.errors import EdsError
 from pbd.errors import ConfigError
-from pbd.tomlconfig import RangeCheck, load_config, typed_table
+from pbd.tomlconfig import RangeCheck, load_config, read_text, typed_table, value_position
 
 
 @dataclass(frozen=True)
@@ -33,7 +43,10 @@ class JointDrive:
     """One joint's drive: node_id on the bus; direction +1/-1; scale [motor units per joint
     unit]; offset [motor units]; lower/upper [joint units]; velocity, acceleration, jerk limits
     [joint units / s^n]; following_error_window [joint units]: the drive faults beyond it for
-    longer than ProtocolConfig.following_error_time."""
+    longer than ProtocolConfig.following_error_time; eds: the drive's EDS file ("" for the
+    built-in CiA 402 dictionary; absolute once loaded); units_per_revolution [joint units per
+    revolution of the drive's driving shaft]: turns an EDS's factor group into scale (2 pi rad
+    for a revolute joint, a screw's lead in m for a linear one)."""
 
     name: str
     node_id: int
@@ -46,6 +59,8 @@ class JointDrive:
     acceleration: float = 10.0
     jerk: float = 1000.0
     following_error_window: float = 0.02
+    eds: str = ""
+    units_per_revolution: float = 2 * math.pi
 
     def to_motor(self, joint: np.ndarray | float) -> np.ndarray | float:
         return self.direction * self.scale * np.asarray(joint) + self.offset
@@ -76,7 +91,8 @@ class ProtocolConfig:
     within which a drive's answer to a cycle's frames is on the bus, counted from when they
     were handed to the bus (so it covers their time on the wire too): the streamer pairs an
     answer with a setpoint by its time on that ground (StreamResult.answered), and the virtual
-    drives do not answer later; MIT: model (a name for logs), kp, kd (free motion),
+    drives do not answer later; eds: the EDS file of every joint's drive that names none of its
+    own ("": the built-in dictionary; CiA 402 only); MIT: model (a name for logs), kp, kd (free motion),
     contact_kp, contact_kd (lower stiffness in contact segments), stop_kd (damping of a quick stop)."""
 
     family: str = "cia402"
@@ -94,6 +110,7 @@ class ProtocolConfig:
     contact_kd: float = 1.0
     stop_kd: float = 3.0
     mit: MITRanges = field(default_factory=MITRanges)
+    eds: str = ""
 
 
 @dataclass(frozen=True)
@@ -324,6 +341,62 @@ def check_drives_config(cfg: DrivesConfig) -> DrivesConfig:
     return cfg
 
 
+# A joint's scale in the config and the one its EDS's factor group gives agree when they differ by
+# at most this share (the config's is written to ten digits: 166886.0536 for 2**20 / (2 pi)).
+SCALE_AGREEMENT = 1e-6
+
+
+def _eds_base(source: str) -> Path:
+    """The directory relative eds paths are taken from: the config file's (else the working one)."""
+    path = Path(source)
+    return path.parent if path.is_file() else Path.cwd()
+
+
+def _located(exc: EdsError, source: str, table: str, index: int | None, label: str) -> EdsError:
+    """exc saying which key of which table named the file, with its file:line:col if found."""
+    pos = None
+    if Path(source).is_file():
+        pos = value_position(read_text(source, "drives config"), table, "eds", index)
+    section = f"[[{table}]] #{index + 1} ({label})" if index is not None else f"[{table}]"
+    where = source + (f":{pos[0]}:{pos[1]}" if pos else "")
+    return exc.named_by(f"{where} {section}")
+
+
+def _joint_eds(jd: JointDrive, i: int, table: dict, proto: ProtocolConfig, source: str) -> JointDrive:
+    """jd with its EDS file resolved, checked, and its scale from the file's factor group."""
+    from drivers.cia402.eds import load_drive_eds  # drivers.cia402 imports drivers.errors, not this
+
+    own = bool(jd.eds)
+    key_table, index = ("joints", i) if own else ("protocol", None)
+    path = _eds_base(source) / (jd.eds or proto.eds)
+    check = RangeCheck(source, key_table, index, jd.name)
+    check.require("eds", jd.eds or proto.eds, proto.family == "cia402",
+                  f"an EDS describes a CANopen drive: family {proto.family!r} has none (CiA 402 only)")
+    try:
+        loaded = load_drive_eds(path, jd.node_id)
+    except EdsError as exc:
+        raise _located(exc, source, key_table, index, jd.name) from None
+    per_rev = loaded.scaling.units_per_revolution()
+    jd = replace(jd, eds=str(path))
+    if per_rev is None:
+        return jd
+    RangeCheck(source, "joints", i, jd.name).positive(jd, "units_per_revolution")
+    scale = per_rev / jd.units_per_revolution
+    if "scale" not in table:
+        return replace(jd, scale=scale)
+    RangeCheck(source, "joints", i, jd.name).require(
+        "scale", jd.scale, abs(jd.scale - scale) <= SCALE_AGREEMENT * scale,
+        f"disagrees with {path}: {loaded.scaling.describe()} give {per_rev:.10g} position units per revolution, "
+        f"{scale:.10g} per joint unit (units_per_revolution {jd.units_per_revolution:.10g}); give one of the two")
+    return jd
+
+
+def _with_eds(joints: list[JointDrive], tables: list[dict], proto: ProtocolConfig, source: str) -> list[JointDrive]:
+    """The joints, each naming an EDS (its own or [protocol]'s) loaded and checked (_joint_eds)."""
+    return [_joint_eds(jd, i, t, proto, source) if (jd.eds or proto.eds) else jd
+            for i, (jd, t) in enumerate(zip(joints, tables))]
+
+
 def drives_config_from_dict(data: dict, source: str = "<memory>") -> DrivesConfig:
     unknown = set(data) - {"bus", "protocol", "stream", "joints"}
     if unknown:
@@ -341,6 +414,7 @@ def drives_config_from_dict(data: dict, source: str = "<memory>") -> DrivesConfi
         if not isinstance(j, dict) or "name" not in j or "node_id" not in j:
             raise ConfigError(f"{where}: needs name and node_id")
         joints.append(typed_table(JointDrive, j, where))
+    joints = _with_eds(joints, table, proto, source)
     return check_drives_config(DrivesConfig(source, bus, proto, stream, tuple(joints)))
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from pbd.errors import InputError, PbdError
+from pbd.errors import ConfigError, InputError, PbdError
 
 
 class DriverError(PbdError):
@@ -63,6 +63,25 @@ class TimingModeRefused(InputError):
         self.interface, self.allowed = interface, tuple(allowed)
         super().__init__(f"measure_timing turns the feedback and deadline watchdogs into counters: it is for "
                          f"benchmarks on {' or '.join(self.allowed)} buses only, not on {interface}")
+
+
+class EdsError(ConfigError):
+    """A drive's EDS file (CiA 306) that the CiA 402 master or the virtual drive cannot use.
+
+    path: the file; reason: why; index, sub: the object concerned (None: the whole file); name:
+    the object's name (the file's, else the standard's); where: who named the file (a drives
+    config's file:line:col and key), "" if none."""
+
+    def __init__(self, path: str, reason: str, index: int | None = None, sub: int | None = None,
+                 name: str = "", where: str = ""):
+        self.path, self.reason, self.index, self.sub, self.name, self.where = str(path), reason, index, sub, name, where
+        what = "" if index is None else f" 0x{index:04X}:{sub or 0:02X} {name}".rstrip() + ":"
+        named = f" (the eds of {where})" if where else ""
+        super().__init__(f"{self.path}:{what} {reason}{named}")
+
+    def named_by(self, where: str) -> EdsError:
+        """The same error, saying who named the file (where: e.g. "cfg.toml:12:7 [[joints]] #1 eds")."""
+        return EdsError(self.path, self.reason, self.index, self.sub, self.name, where)
 
 
 class DriveFault(DriverError):

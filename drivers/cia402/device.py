@@ -7,7 +7,9 @@ than the protocol's reply_window: drivers.virtual_drive), produces heartbeats ev
 time (0x1017, on the drive's clock: the wall clock or lockstep's virtual time), and
 watches what a real drive watches: the master's heartbeat (consumer time, 0x1016), the
 setpoint stream (a command timeout) and the following error (0x6065/0x6066); each of those
-faults it with an EMCY and a quick stop.
+faults it with an EMCY and a quick stop. Its dictionary is the built-in one (drivers.cia402.od)
+or, where the joint names one, the same EDS file as the master's (drivers.cia402.eds, checked
+for what the device side uses: DEVICE_NEEDS); it serves the file's DefaultValues.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import canopen
 from canopen.nmt import NMT_STATES
 
 from drivers.cia402 import od
+from drivers.cia402.eds import DEVICE_NEEDS, drive_dictionary
 from drivers.cia402.statemachine import (
     FAULT,
     OPERATION_ENABLED,
@@ -39,7 +42,7 @@ class VirtualCiA402Drive(VirtualDriveBase):
     def __init__(self, network: canopen.Network, spec, protocol, position: float, rng, clock=None):
         super().__init__(spec, protocol, position, rng, clock)
         self.network = network
-        self.node = canopen.LocalNode(spec.node_id, od.cia402_dictionary(spec.node_id))
+        self.node = canopen.LocalNode(spec.node_id, drive_dictionary(spec.eds, spec.node_id, DEVICE_NEEDS))
         # The heartbeat producer runs on the drive's clock, not on canopen's send_periodic
         # thread (which only knows the wall clock): the NmtSlave starts and stops it, on a write
         # of 0x1017 and on its state changes, through these.

@@ -5,7 +5,9 @@ communication cycle, the following-error window and time, the drive's heartbeat 
 and its consumer time for the master's heartbeat; PDO mapping: RPDO1 = controlword + target
 position, TPDO1 = statusword + position actual, both synchronous (every SYNC). Then NMT start,
 the master's heartbeat producer, and per cycle: every RPDO, then one SYNC; the drives answer the
-SYNC with their TPDO. EMCY messages and the drives' heartbeats are watched. Times [s] are the
+SYNC with their TPDO; the other PDOs the drive's dictionary has are disabled. Each drive's
+dictionary is the built-in one (drivers.cia402.od) or, where the joint names one, its EDS file
+(drivers.cia402.eds, checked for what this master uses). EMCY messages and the drives' heartbeats are watched. Times [s] are the
 protocol's clock's (drivers.frame_clock): the wall clock on hardware, virtual time in lockstep.
 
 The master's heartbeat (COB-ID 0x700 + master_node_id, data [0x05]: NMT operational) goes out
@@ -34,6 +36,7 @@ import canopen
 import numpy as np
 
 from drivers.cia402 import od
+from drivers.cia402.eds import drive_dictionary
 from drivers.cia402.statemachine import (
     CW_DISABLE_VOLTAGE,
     CW_ENABLE_OPERATION,
@@ -110,7 +113,7 @@ class CiA402Protocol(DriveProtocol):
         self.network = canopen.Network(self.bus)
         self.network.connect()
         for i, jd in enumerate(cfg.joints):
-            node = canopen.RemoteNode(jd.node_id, od.cia402_dictionary(jd.node_id))
+            node = canopen.RemoteNode(jd.node_id, drive_dictionary(jd.eds, jd.node_id))
             node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT
             self.network.add_node(node)
             self.nodes.append(node)
@@ -131,9 +134,10 @@ class CiA402Protocol(DriveProtocol):
                 sdo[od.PRODUCER_HEARTBEAT].raw = int(round(1e3 * proto.heartbeat_period))
                 node.rpdo.read()
                 node.tpdo.read()
-                for n in range(2, 5):
-                    node.rpdo[n].enabled = False
-                    node.tpdo[n].enabled = False
+                for pdos in (node.rpdo, node.tpdo):  # the dictionary's own PDOs, e.g. RPDO2..4
+                    for n in pdos.map:
+                        if n != 1:
+                            pdos[n].enabled = False
                 rp, tp = node.rpdo[1], node.tpdo[1]
                 rp.clear()
                 rp.add_variable(od.CONTROLWORD)
