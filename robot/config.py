@@ -54,6 +54,46 @@ class GripperConfig:
 
 
 @dataclass(frozen=True)
+class ToolBody:
+    """A collision body of a tool mounted by [tool] (the URDF does not know it).
+
+    name: the geometry's name; shape: "box" (size = full x, y, z lengths [m]), "cylinder" or
+    "capsule" (size = radius, length along its z axis [m]) or "sphere" (size = radius [m]);
+    placement: T_flange_body (4x4, [m]), the body's centre and axes in the flange frame.
+    """
+
+    name: str
+    shape: str
+    size: tuple[float, ...]
+    placement: np.ndarray
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    """A tool the robot's model lacks (an arm with a bare flange): a prismatic gripper joint,
+    a TCP frame and collision bodies, added to the model by robot.tool. Empty flange: no tool.
+
+    flange: the model's frame the tool is bolted to; tcp_frame: the name of the added TCP frame,
+    tcp: T_flange_tcp (4x4, [m]); joint: the name of the added prismatic joint (the gripper jaw,
+    sliding along `axis` (3,) of the TCP frame), lower / upper [m] and velocity [m/s] its
+    limits; body: the name of the body frame the collision bodies hang from (name it in
+    [collision].grasp_links); bodies: the tool's collision bodies (ToolBody), each also drawn
+    in the preview.
+    """
+
+    flange: str = ""
+    tcp_frame: str = ""
+    tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    joint: str = ""
+    axis: tuple[float, ...] = (0.0, 1.0, 0.0)
+    lower: float = 0.0
+    upper: float = 0.0
+    velocity: float = 0.0
+    body: str = ""
+    bodies: tuple[ToolBody, ...] = ()
+
+
+@dataclass(frozen=True)
 class PlacementConfig:
     """Where the task is: task_frame = T_world_task (4x4, [m]); grasp = T_body_tcp (4x4, [m])."""
 
@@ -154,6 +194,7 @@ class RobotConfig:
     collision: CollisionConfig
     timing: TimingConfig
     base_dir: Path = Path(".")
+    tool: ToolConfig = field(default_factory=ToolConfig)
 
     def resolve(self, path: str) -> Path:
         """A path from the config, relative to the config file's directory."""
@@ -175,8 +216,33 @@ def _matrix(value, where: str) -> np.ndarray:
     return m
 
 
+TOOL_SHAPES = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}  # shape -> how many sizes [m]
+
+
+def _tool_bodies(value, where: str) -> tuple[ToolBody, ...]:
+    """[[tool.bodies]]: a list of tables, each a ToolBody."""
+    if not isinstance(value, list):
+        raise ConfigError(f"{where}: expected a list of tables ([[tool.bodies]])")
+    out = []
+    for i, item in enumerate(value):
+        here = f"{where}[{i}]"
+        if not isinstance(item, dict) or set(item) != {"name", "shape", "size", "placement"}:
+            raise ConfigError(f"{here}: a tool body needs exactly name, shape, size and placement")
+        shape, size = item["shape"], item["size"]
+        if shape not in TOOL_SHAPES:
+            raise ConfigError(f"{here}.shape: {shape!r} is none of {', '.join(TOOL_SHAPES)}")
+        ok = isinstance(size, list) and len(size) == TOOL_SHAPES[shape] and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > 0 for v in size)
+        if not ok:
+            raise ConfigError(f"{here}.size: a {shape} needs {TOOL_SHAPES[shape]} positive length(s) [m], got {size!r}")
+        if not isinstance(item["name"], str) or not item["name"].strip():
+            raise ConfigError(f"{here}.name: a tool body needs a name (a string)")
+        out.append(ToolBody(item["name"], shape, tuple(float(v) for v in size), _matrix(item["placement"], f"{here}.placement")))
+    return tuple(out)
+
+
 def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path = Path(".")) -> RobotConfig:
-    known = {"robot", "gripper", "placement", "limits", "ik", "collision", "timing"}
+    known = {"robot", "gripper", "placement", "limits", "ik", "collision", "timing", "tool"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"{source}: unknown table(s) {', '.join(sorted(unknown))}")
@@ -191,6 +257,7 @@ def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path 
         collision=typed_table(CollisionConfig, data.get("collision", {}), f"{source}: [collision]"),
         timing=typed_table(TimingConfig, data.get("timing", {}), f"{source}: [timing]"),
         base_dir=base_dir,
+        tool=typed_table(ToolConfig, data.get("tool", {}), f"{source}: [tool]", {"tcp": _matrix, "bodies": _tool_bodies}),
     )
     return check_robot_config(cfg)
 
@@ -206,6 +273,21 @@ def _names(c: RangeCheck, obj, *keys: str) -> None:
     for key in keys:
         values = getattr(obj, key)
         c.require(key, list(values), all(isinstance(v, str) and v for v in values), "must list names (strings)")
+
+
+def _check_tool(c: RangeCheck, cfg: RobotConfig) -> None:
+    """A [tool] with a flange names its frames and joint, and its jaw has a range and a speed."""
+    tool = cfg.tool
+    if not tool.flange:
+        return
+    for key in ("tcp_frame", "joint", "body"):
+        c.require(key, getattr(tool, key), bool(getattr(tool, key).strip()), "a tool on a flange needs it named")
+    _numbers(c, "axis", tool.axis, None, "must be a direction (3 finite numbers)")
+    c.require("axis", list(tool.axis), len(tool.axis) == 3 and float(np.linalg.norm(tool.axis)) > 0,
+              "must be a nonzero direction of 3 numbers")
+    c.require("upper", tool.upper, tool.upper > tool.lower, f"must be above lower = {tool.lower:g} m")
+    c.positive(tool, "velocity", unit="m/s")
+    c.require("joint", tool.joint, tool.joint == cfg.gripper.joint, "must be the [gripper] joint (the jaw that follows delta)")
 
 
 def check_robot_config(cfg: RobotConfig) -> RobotConfig:
@@ -242,6 +324,7 @@ def check_robot_config(cfg: RobotConfig) -> RobotConfig:
     col.at_least(cfg.collision, 0.0, "margin", "self_margin")
     col.at_least(cfg.collision, 1, "check_stride")
     _names(col, cfg.collision, "grasp_links")
+    _check_tool(RangeCheck(src, "tool"), cfg)
     t = RangeCheck(src, "timing")
     t.positive(cfg.timing, "rate_hz", unit="Hz")
     t.positive(cfg.timing, "knot_interval", unit="s")

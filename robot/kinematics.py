@@ -1,7 +1,8 @@
 """The manipulator's Pinocchio model: joints, limits, TCP forward kinematics and Jacobians.
 
 The model comes from example-robot-data (default: the Franka Panda) or from any URDF with its
-package directories. Trajectory joints are the arm joints followed by the gripper joint; the
+package directories; an arm with a bare flange gets its gripper jaw, TCP frame and tool bodies
+from the config's [tool] table (robot.tool). Trajectory joints are the arm joints followed by the gripper joint; the
 gripper's mimic joints (the Panda's second finger) copy it in every full configuration.
 """
 
@@ -16,6 +17,7 @@ import pinocchio as pin
 from pbd.errors import ConfigError
 from robot.config import RobotConfig
 from robot.placement import TaskPlacement
+from robot.tool import mount_tool
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +70,7 @@ class RobotModel:
     def __init__(self, config: RobotConfig):
         self.config = config
         loaded = load_pinocchio(config)
+        mount_tool(loaded.model, loaded.collision_model, loaded.visual_model, config)
         self.model, self.collision_model, self.visual_model = loaded.model, loaded.collision_model, loaded.visual_model
         self.urdf, self.srdf = loaded.urdf, loaded.srdf
         self.data = self.model.createData()

@@ -5,7 +5,9 @@ Prints: IK of a 2,000-waypoint path (requirement <= 0.5 s), time-parameterisatio
 same joint path under the same velocity and acceleration limits (and the same contact speed
 caps) in the same run (requirement <= 1.25 x). toppra is a benchmark-only dependency:
 
-    pip install toppra && python tools/bench_retarget.py [--plan plan.json] [--repeat 3]
+    pip install toppra && python tools/bench_retarget.py [--plan plan.json] [--repeat 3] [--robot ROBOT.toml]
+
+--robot measures another arm (e.g. config/robots/ur5.toml; default: the embedded Panda).
 """
 
 from __future__ import annotations
@@ -57,11 +59,11 @@ def toppra_duration(s, Q, limits, cap) -> float:
     return float(traj.duration)
 
 
-def run(plan_path: Path | None, repeat: int) -> None:
+def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> None:
     logging.disable(logging.WARNING)
     from pbd.plan.planner import read_plan
     from pbd.task.geometry import load_default_task
-    from robot.config import load_default_robot
+    from robot.config import load_default_robot, load_robot_config
     from robot.kinematics import RobotModel
     from robot.retarget import smooth_path, solve_waypoints, speed_caps, tcp_speed_check
     from robot.timing import JointLimits, JointPath, time_parameterise
@@ -69,8 +71,9 @@ def run(plan_path: Path | None, repeat: int) -> None:
     task = load_default_task()
     with tempfile.TemporaryDirectory() as tmp:
         plan = read_plan(plan_path or default_plan(Path(tmp)))
-    robot = RobotModel(load_default_robot())
+    robot = RobotModel(load_robot_config(robot_path) if robot_path else load_default_robot())
     cfg = robot.config
+    print(f"robot: {cfg.model.name} ({cfg.source})")
     w = task.metric_weights
     _, s = smooth_path(plan["command"], cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, w)
     # The same smoothing, with the spacing that gives 2,000 waypoints.
@@ -107,5 +110,6 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--plan", type=Path, help="a pbd-plan/1 file (default: fit and denoise the embedded demonstrations)")
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--robot", type=Path, help="a robot TOML (default: the embedded config/robots/panda.toml)")
     a = p.parse_args()
-    run(a.plan, a.repeat)
+    run(a.plan, a.repeat, a.robot)
