@@ -7,6 +7,9 @@ Reply (8 bytes, to id = reply_base + node id): ``state<<4 | id`` then position 1
 torque 12, MOSFET temperature and rotor temperature [deg C] (the layout of the widespread
 Damiao-style firmware). Special frames: FF x7 then FC enable, FD disable, FE set zero, FB clear
 error. State nibble: 0 disabled, 1 enabled, 8 and above a fault (ERROR_TEXT).
+
+drivers/data/mit.dbc describes these frames for cantools and other CAN tools (written from a
+drives config by drivers.mit.dbc; tests/test_dbc.py holds it to this codec).
 """
 
 from __future__ import annotations

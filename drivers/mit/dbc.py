@@ -39,6 +39,7 @@ from drivers.config import DrivesConfig, JointDrive, default_drives_path, load_d
 from drivers.mit import codec
 from pbd.errors import ConfigError, PbdError
 
+SHIPPED = Path(__file__).resolve().parent.parent / "data" / "mit.dbc"  # for the shipped MIT config
 MASTER = "pbd_master"  # the DBC node that sends the commands
 FRAME_BYTES = 8
 
