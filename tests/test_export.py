@@ -169,7 +169,8 @@ def test_each_plan_segment_is_one_marker_with_its_paths_points(topics, default_p
         assert len(markers) == len(plan["segments"]) == len(listed["segments"])
         assert len({(m.ns, m.id) for m in markers}) == len(markers)
         for m, seg, item in zip(markers, plan["segments"], listed["segments"]):
-            assert (m.ns, m.id, m.type) == (seg["demo"], seg["index"], 4) and item["state"] == seg["state"]
+            assert (m.ns, m.id, m.type, m.text) == (seg["demo"], seg["index"], 4, seg["state"])
+            assert (item["demo"], item["index"], item["state"]) == (seg["demo"], seg["index"], seg["state"])
             pts = np.array([[p.x, p.y, p.z] for p in m.points])
             q = np.array(seg[key])
             assert np.max(np.abs(pts - np.column_stack([np.zeros(len(q)), q[:, :2]]))) <= FLOAT
@@ -299,3 +300,19 @@ def test_a_bad_plan_is_refused(default_trajectory_file, default_plan_file, tmp_p
     bad = tmp_path / "plan.json"
     bad.write_text(json.dumps(plan))
     assert "segments[2].derived" in refused(tmp_path, FileFormatError, default_trajectory_file, plan_path=bad)
+
+
+def test_a_stopped_run_with_an_unmeasured_figure_is_an_error_diagnostic_with_null(default_trajectory_file,
+                                                                                  execution_log, tmp_path):
+    log_dir = tmp_path / "log"
+    shutil.copytree(execution_log, log_dir)
+    summary = json.loads((log_dir / "summary.json").read_text())
+    summary["stop_reason"] = "fault: panda_joint4 following error"
+    summary["stop"] = {**summary["stop"], "reason": "fault", "joint": "panda_joint4"}
+    summary["max_following_error"][3] = float("nan")  # as drivers.execute writes a joint never answered
+    (log_dir / "summary.json").write_text(json.dumps(summary))
+    topics = read_bag(write_bag(default_trajectory_file, tmp_path / "out.mcap", log_dir=log_dir).path)
+    (status,) = topics["/diagnostics"][0][2].status
+    assert status.level == 2 and status.message == summary["stop_reason"]
+    shown = json.loads(topics["/pbd/execution/summary"][0][2].data)
+    assert shown["max_following_error"][3] is None and shown["max_following_error"][0] > 0

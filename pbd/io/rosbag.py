@@ -4,10 +4,13 @@ for ``ros2 bag play``, Foxglove, PlotJuggler and ros2_control's tools, with no R
 Method: the files are read with the project's readers (pbd-trajectory/1, pbd-plan/1; an
 execution log directory of ``pbd execute --log``: ``joints.csv`` and ``summary.json``, see
 drivers/execute.py), turned into ROS 2 messages, serialised as CDR and written by ``rosbags``
-(rosbag2 format version 9, MCAP storage; message definitions of ROS 2 Humble's typestore, the
-same as Jazzy's for these messages). An output named ``*.mcap`` is one MCAP file (it holds the
+(rosbag2 format version 9, MCAP storage; message definitions of ROS 2 Humble's typestore,
+whose fields and RIHS01 type hashes are Jazzy's too for these messages: Jazzy's Marker only adds
+the constant ARROW_STRIP). An output named ``*.mcap`` is one MCAP file (it holds the
 rosbag2 metadata record too); any other name is a rosbag2 directory (``metadata.yaml`` and
-``NAME.mcap``). The bag is written in a hidden temporary directory beside the output and moved
+``NAME.mcap``). Format version 9 is what Jazzy writes; rosbag2 reads older versions, not newer
+ones, so on Humble a directory bag is opened after ``ros2 bag reindex`` (without its
+metadata.yaml). The bag is written in a hidden temporary directory beside the output and moved
 into place when complete; an existing output is never replaced.
 
 Topics (frame ids are REP 105-style names; ``task`` is the task frame of the spec):
@@ -26,7 +29,7 @@ Topics (frame ids are REP 105-style names; ``task`` is the task frame of the spe
   rotation of theta about the task x axis; delta is no pose and is left out);
   ``/pbd/plan/demonstrated`` and ``/pbd/plan/derived`` (visualization_msgs/msg/MarkerArray in
   ``task``, once): one LINE_STRIP per plan segment (namespace the demonstration, id the segment's
-  index), points (0, y, z); ``/pbd/plan`` (std_msgs/msg/String, once): the sequence and each
+  index, text its state), points (0, y, z); ``/pbd/plan`` (std_msgs/msg/String, once): the sequence and each
   segment's state, demo, index and method as JSON, marker by marker.
 - with a log: ``/pbd/joint_states/measured`` (sensor_msgs/msg/JointState, one per cycle; a
   position the drives did not report is NaN); ``/pbd/execution/summary`` (std_msgs/msg/String:
@@ -106,6 +109,13 @@ class BagSummary:
     topics: dict = field(default_factory=dict)
     duration: float = 0.0
 
+    def lines(self) -> list[str]:
+        """What ``pbd export`` prints: the bag, then one line per topic (type, messages)."""
+        total = sum(n for _, n in self.topics.values())
+        width = max((len(t) for t in self.topics), default=0)
+        return [f"wrote {self.path}: {len(self.topics)} topics, {total} messages over {self.duration:.3f} s",
+                *(f"  {t:{width}s}  {kind}  {n}" for t, (kind, n) in self.topics.items())]
+
 
 @dataclass
 class ExecutionLog:
@@ -132,9 +142,16 @@ def read_execution_log(log_dir: str | Path, joints: list[str]) -> ExecutionLog:
 
 
 def _read_summary(path: Path) -> dict:
-    from pbd.io.jsonio import read_json
-
-    data = read_json(path, lambda reason, line=None: FileFormatError(path, reason, line), "execution summary")
+    """summary.json as written by drivers.execute (Python's json: a figure not measured can be
+    NaN there, so this is not the strict pbd.io.jsonio reader)."""
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8-sig"))
+    except FileNotFoundError:
+        raise FileFormatError(path, "execution summary not found (no such file)") from None
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(path, f"not JSON: {exc.msg} (column {exc.colno})", exc.lineno) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FileFormatError(path, f"cannot read the execution summary ({exc})") from None
     if not isinstance(data, dict) or not isinstance(data.get("stop_reason"), str):
         raise FileFormatError(path, "not an execution summary (no 'stop_reason' text)")
     return data
@@ -193,13 +210,26 @@ def _read_plan(path: str | Path) -> dict:
         raise PlanFormatError(path, "'segments' must be a list")
     for i, seg in enumerate(segments):
         for key in ("demonstrated", "derived"):
-            pts = seg.get(key) if isinstance(seg, dict) else None
-            arr = np.asarray(pts if isinstance(pts, list) else [], dtype=object)
-            ok = arr.ndim == 2 and arr.shape[1] == 4 and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in arr.ravel())
-            if not ok:
+            if not _cspace_points(seg.get(key) if isinstance(seg, dict) else None):
                 raise PlanFormatError(path, f"segments[{i}].{key} must be a list of [y, z, theta, delta]")
     return plan
+
+
+def _cspace_points(pts) -> bool:
+    """Whether pts is a list of [y, z, theta, delta] lists of finite numbers."""
+    number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+    return isinstance(pts, list) and all(isinstance(p, list) and len(p) == 4 and all(map(number, p)) for p in pts)
+
+
+def _strict(data):
+    """data with every non-finite float as None (null), so that its JSON text is JSON."""
+    if isinstance(data, dict):
+        return {k: _strict(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_strict(v) for v in data]
+    if isinstance(data, float) and not math.isfinite(data):
+        return None
+    return data
 
 
 # --- messages ----------------------------------------------------------------------------------
@@ -229,7 +259,8 @@ class _Messages:
         return self.T["std_msgs/msg/Header"](stamp=self.time(ns), frame_id=frame)
 
     def string(self, data) -> object:
-        return self.T["std_msgs/msg/String"](data=json.dumps(data, sort_keys=True, default=float))
+        """data as strict JSON text (keys sorted; NaN and infinities as null)."""
+        return self.T["std_msgs/msg/String"](data=json.dumps(_strict(data), sort_keys=True, allow_nan=False))
 
     def tf_static(self, task_frame: np.ndarray, ns: int):
         """world -> task from T_world_task (4, 4) [m]."""
@@ -277,33 +308,34 @@ class _Messages:
 
     def segment_markers(self, segments: list[dict], key: str, ns: int):
         """One LINE_STRIP per segment's `key` path ("demonstrated" or "derived"), points
-        (0, y, z) [m] in the task frame; namespace the demo, id the segment's index."""
+        (0, y, z) [m] in the task frame; namespace the demo, id the segment's index, text its
+        state."""
+        return self.T["visualization_msgs/msg/MarkerArray"](markers=[self.line_strip(
+            np.asarray(seg[key], dtype=float).reshape(-1, 4), str(seg.get("demo", "")), int(seg.get("index", 0)),
+            str(seg.get("state", "")), _COLOURS[key], ns) for seg in segments])
+
+    def line_strip(self, q: np.ndarray, namespace: str, ident: int, text: str, rgba: tuple, ns: int):
+        """A LINE_STRIP marker through C-space points q (n, 4) at (0, y, z) [m] in the task frame."""
         P = self.T
-        r, g, b, a = _COLOURS[key]
-        markers = []
-        for seg in segments:
-            q = np.asarray(seg[key], dtype=float)
-            markers.append(P["visualization_msgs/msg/Marker"](
-                header=self.header(ns, TASK_FRAME), ns=str(seg.get("demo", "")), id=int(seg.get("index", 0)),
-                type=4, action=0,
-                pose=P["geometry_msgs/msg/Pose"](position=P["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
-                                                 orientation=P["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
-                                                                                              w=1.0)),
-                scale=P["geometry_msgs/msg/Vector3"](x=_LINE_WIDTH, y=0.0, z=0.0),
-                color=P["std_msgs/msg/ColorRGBA"](r=r, g=g, b=b, a=a), lifetime=self.duration(0), frame_locked=False,
-                points=[P["geometry_msgs/msg/Point"](x=0.0, y=float(y), z=float(z)) for y, z in q[:, :2]],
-                colors=[], texture_resource="",
-                texture=P["sensor_msgs/msg/CompressedImage"](header=self.header(ns), format="", data=np.zeros(0, np.uint8)),
-                uv_coordinates=[], text=str(seg.get("state", "")), mesh_resource="",
-                mesh_file=P["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, np.uint8)),
-                mesh_use_embedded_materials=False))
-        return P["visualization_msgs/msg/MarkerArray"](markers=markers)
+        point, nothing = P["geometry_msgs/msg/Point"], np.zeros(0, np.uint8)
+        r, g, b, a = rgba
+        return P["visualization_msgs/msg/Marker"](
+            header=self.header(ns, TASK_FRAME), ns=namespace, id=ident, type=4, action=0,  # LINE_STRIP, ADD
+            pose=P["geometry_msgs/msg/Pose"](position=point(x=0.0, y=0.0, z=0.0),
+                                             orientation=P["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)),
+            scale=P["geometry_msgs/msg/Vector3"](x=_LINE_WIDTH, y=0.0, z=0.0),
+            color=P["std_msgs/msg/ColorRGBA"](r=r, g=g, b=b, a=a), lifetime=self.duration(0), frame_locked=False,
+            points=[point(x=0.0, y=float(y), z=float(z)) for y, z in q[:, :2]], colors=[], texture_resource="",
+            texture=P["sensor_msgs/msg/CompressedImage"](header=self.header(ns), format="", data=nothing),
+            uv_coordinates=[], text=text, mesh_resource="",
+            mesh_file=P["visualization_msgs/msg/MeshFile"](filename="", data=nothing), mesh_use_embedded_materials=False)
 
     def diagnostics(self, summary: dict, ns: int):
         """summary.json as one DiagnosticStatus: OK if the run completed, else ERROR."""
         P = self.T
         status = P["diagnostic_msgs/msg/DiagnosticStatus"]
-        completed = summary.get("stop", {}).get("reason", summary.get("stop_reason")) == "completed"
+        stop = summary.get("stop")
+        completed = (stop.get("reason") if isinstance(stop, dict) else summary.get("stop_reason")) == "completed"
         values = [P["diagnostic_msgs/msg/KeyValue"](key=k, value=v) for k, v in _flat(summary)]
         item = status(level=status.OK if completed else status.ERROR, name="pbd execute",
                       message=str(summary.get("stop_reason", "")), hardware_id="", values=values)
@@ -318,7 +350,7 @@ def _flat(data, prefix: str = "") -> list[tuple[str, str]]:
         if isinstance(v, dict):
             out += _flat(v, key + ".")
         else:
-            out.append((key, v if isinstance(v, str) else json.dumps(v, default=float)))
+            out.append((key, v if isinstance(v, str) else json.dumps(_strict(v))))
     return out
 
 
