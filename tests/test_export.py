@@ -316,3 +316,21 @@ def test_a_stopped_run_with_an_unmeasured_figure_is_an_error_diagnostic_with_nul
     assert status.level == 2 and status.message == summary["stop_reason"]
     shown = json.loads(topics["/pbd/execution/summary"][0][2].data)
     assert shown["max_following_error"][3] is None and shown["max_following_error"][0] > 0
+
+
+def test_once_only_topics_are_latched_and_the_file_carries_its_rosbag2_metadata(bag):
+    from ruamel.yaml import YAML
+
+    with bag.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        channels = summary.channels.values()
+        records = {m.name: m.metadata for m in reader.iter_metadata()}
+    for c in channels:
+        qos = YAML(typ="safe").load(c.metadata["offered_qos_profiles"])
+        if c.topic.startswith("/pbd/joint_states/") or c.topic in ("/pbd/execution/summary", "/diagnostics"):
+            assert qos == []
+        else:
+            assert [(q["durability"], q["reliability"], q["depth"]) for q in qos] == [("transient_local", "reliable", 1)]
+    info = YAML(typ="safe").load(records["rosbag2"]["serialized_metadata"])
+    assert info["storage_identifier"] == "mcap" and info["message_count"] == summary.statistics.message_count > 2000

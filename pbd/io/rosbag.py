@@ -13,7 +13,9 @@ ones, so on Humble a directory bag is opened after ``ros2 bag reindex`` (without
 metadata.yaml). The bag is written in a hidden temporary directory beside the output and moved
 into place when complete; an existing output is never replaced.
 
-Topics (frame ids are REP 105-style names; ``task`` is the task frame of the spec):
+Topics (frame ids are REP 105-style names; ``task`` is the task frame of the spec). Those with
+one message are offered as /tf_static is (reliable, transient local, depth 1: a subscriber that
+joins a replay late still gets them); the others with the player's default QoS.
 
 - ``/tf_static`` (tf2_msgs/msg/TFMessage, once, transient local): ``world`` -> ``task`` from the
   trajectory's ``task_frame`` (T_world_task). ``world`` is the robot model's world frame (the
