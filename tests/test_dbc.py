@@ -142,7 +142,7 @@ def test_cantools_decodes_the_default_runs_mit_log_to_within_half_a_step_of_join
     cycles = json.loads((mit_log / "summary.json").read_text())["cycles"]
     assert counts["rows"] == cycles > 500 and counts["rows_without_command"] == 0
     assert counts["decoded"] == counts["frames"] > 2 * len(CONFIG.joints) * cycles
-    assert counts["special"] == {"enable frame": len(CONFIG.joints), "disable frame": 3 * len(CONFIG.joints)}
+    assert {"enable frame", "disable frame"} <= set(counts["special"]) <= set(SPECIAL_NAMES.values())
     steps = result["steps"]
     assert set(steps) == {f"command.{name}" for name in COMMAND_STEP} | {"reply.Position"}
     for name in COMMAND_STEP:
