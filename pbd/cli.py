@@ -31,6 +31,8 @@ EXAMPLES = {
                 "  pbd retarget plan.json --out traj.csv --reduced-speed --rate 1000",
     "execute": "examples:\n  pbd execute traj.csv --drives config/drives/panda_cia402.toml --log run-log/   # virtual drives\n"
                "  pbd execute traj.csv --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml --approach",
+    "export": "examples:\n  pbd export pbd-run/trajectory.csv --bag run.mcap --plan pbd-run/plan.json --log pbd-run/execute/\n"
+              "  pbd export traj.csv --bag run-bag   # a rosbag2 directory (metadata.yaml + run-bag.mcap)",
     "drives": "examples:\n  pbd drives status --drives config/drives/panda_mit.toml\n"
               "  pbd drives status --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml",
     "teach": "examples:\n  pbd teach --from tracker export.csv --length-unit mm --angle-unit deg --out demos/ --name demo7\n"
@@ -145,6 +147,11 @@ def cmd_execute(args) -> int:
         raise
     _say("\n".join(pipeline.execution_lines(run, cfg, log_dir)))
     return 0 if pipeline.completed(run.result.stop) else 1
+
+
+def cmd_export(args) -> int:
+    _say("\n".join(pipeline.export(args.trajectory, args.bag, plan=args.plan, log=args.log).lines()))
+    return 0
 
 
 def cmd_drives(args) -> int:
@@ -270,6 +277,11 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--log", help="directory for bus.log (candump), joints.csv and summary.json")
     ex.add_argument("--approach", action="store_true",
                     help="if the arm is not at the first point, move there first, slowly (else: refuse)")
+    xp = command("export", cmd_export, "a run as a ROS 2 bag (MCAP): for ros2 bag play, Foxglove, PlotJuggler")
+    xp.add_argument("trajectory", help="trajectory from pbd retarget (pbd-trajectory/1)")
+    xp.add_argument("--bag", required=True, help="bag to write: NAME.mcap (one file) or a directory name; never replaced")
+    xp.add_argument("--plan", help="plan (pbd-plan/1): its command and segments' paths as task-frame paths")
+    xp.add_argument("--log", help="execution log directory (pbd execute --log): measured joints, stop reason, figures")
     dr = command("drives", cmd_drives, "scan the drives: state, position, faults", "drives")
     dr.add_argument("action", choices=["status"])
     te = command("teach", cmd_teach, "record a demonstration: from a tracker export or from the robot",

@@ -491,6 +491,23 @@ def execution_lines(run, cfg, log_dir: PathLike | None = None) -> list[str]:
             + (f"; logs in {log_dir}/" if log_dir else "")]
 
 
+def export(trajectory: PathLike, bag: PathLike, plan: PathLike | None = None, log: PathLike | None = None,
+           start_ns: int = 0):
+    """Write a run as a ROS 2 bag (pbd.io.rosbag.write_bag: rosbags, MCAP storage, no ROS
+    installation): the trajectory (pbd-trajectory/1) as one JointTrajectory and one commanded
+    JointState per sample, world -> task on /tf_static; with plan (pbd-plan/1) its command as a
+    nav_msgs Path of body poses in the task frame [m, rad] and its segments' demonstrated and
+    derived paths as MarkerArrays; with log (the directory of pbd execute --log) the measured
+    JointStates [rad or m], summary.json as JSON and a DiagnosticArray with the stop reason.
+    bag: ``*.mcap`` for one MCAP file, any other name for a rosbag2 directory; never replaced.
+    Stamps: start_ns [ns] plus t [s] (default 0: the same inputs give the same bytes). Returns
+    a pbd.io.rosbag.BagSummary (topics, message counts, duration [s]); bad input is an
+    InputError (exit code 2)."""
+    from pbd.io.rosbag import write_bag
+
+    return write_bag(trajectory, bag, plan_path=plan, log_dir=log, start_ns=start_ns)
+
+
 # --- preview and report -----------------------------------------------------------------------------
 
 

@@ -334,3 +334,15 @@ def test_once_only_topics_are_latched_and_the_file_carries_its_rosbag2_metadata(
             assert [(q["durability"], q["reliability"], q["depth"]) for q in qos] == [("transient_local", "reliable", 1)]
     info = YAML(typ="safe").load(records["rosbag2"]["serialized_metadata"])
     assert info["storage_identifier"] == "mcap" and info["message_count"] == summary.statistics.message_count > 2000
+
+
+def test_pbd_export_writes_the_bag_and_refuses_to_replace_it_in_one_line(default_trajectory_file, tmp_path, capsys):
+    from command import main
+
+    bag = tmp_path / "run.mcap"
+    assert main(["export", str(default_trajectory_file), "--bag", str(bag)]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote {bag}" in out and "/pbd/joint_states/commanded" in out and bag.is_file()
+    assert main(["export", str(default_trajectory_file), "--bag", str(bag)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pbd export: ") and "never overwritten" in err[0]
