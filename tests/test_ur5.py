@@ -203,7 +203,7 @@ def test_ur5_stays_clear_and_away_from_its_singularities(retargeted, ur5):
     assert rep.min_manipulability >= ur5.config.ik.min_manipulability
     Q = read_trajectory(retargeted[1]).positions
     # Wrist 2 at 0 or pi aligns wrists 1 and 3; the elbow at 0 is stretched out: both well away.
-    assert np.abs(np.sin(Q[:, 4])).min() >= 0.5
+    assert np.abs(np.sin(Q[:, 4])).min() >= 0.7
     assert np.abs(np.sin(Q[:, 2])).min() >= 0.5
     # The wrist centre stays away from the base's axis (shoulder singularity): over 0.2 m.
     ur5_data = ur5.model.createData()

@@ -104,6 +104,22 @@ def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> 
     t_toppra = time.perf_counter() - t0
     print(f"duration {timed.duration:.3f} s vs toppra (velocity + acceleration limits, same caps) {ref:.3f} s "
           f"(toppra took {t_toppra:.2f} s): ratio {timed.duration / ref:.3f} (requirement <= 1.25)")
+    compare_written(robot, task, plan["command"])
+
+
+def compare_written(robot, task, command) -> None:
+    """The trajectory pbd retarget writes (the config's own waypoint spacing) against toppra on
+    the same joint path and caps."""
+    from robot.retarget import retarget, smooth_path, speed_caps
+    from robot.timing import JointLimits
+
+    cfg = robot.config
+    res = retarget(command, task, robot)
+    _, s = smooth_path(command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, task.metric_weights)
+    cap, _ = speed_caps(robot, task, res.waypoints, s, False)
+    ref = toppra_duration(s, res.Q, JointLimits(robot.velocity, robot.acceleration, robot.jerk), cap)
+    print(f"written trajectory ({len(res.waypoints)} waypoints): duration {res.report.duration:.3f} s vs toppra "
+          f"{ref:.3f} s: ratio {res.report.duration / ref:.3f} (requirement <= 1.25)")
 
 
 if __name__ == "__main__":
