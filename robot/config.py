@@ -1,10 +1,12 @@
 """Robot configuration: which arm, where the task stands, how the spindle is held, the limits.
 
 One TOML file per robot under ``config/robots/`` (``panda.toml`` is the reference, and an
-embedded copy is the default). Every table is typed here; an unknown key or a value of the
-wrong shape is a ConfigError naming the file and the key, never ignored; a value outside its
-range (check_robot_config: positive tolerances, rates and thicknesses, shares in (0, 1], finite
-lists, a nonzero gripper scale) a ConfigValueError naming the file, line, column, key and why.
+embedded copy is the default; ``ur5.toml`` is a 6-DoF arm whose bare flange gets its gripper
+jaw, TCP frame and collision bodies from the ``[tool]`` table, robot.tool). Every table is
+typed here; an unknown key or a value of the wrong shape is a ConfigError naming the file and
+the key, never ignored; a value outside its range (check_robot_config: positive tolerances,
+rates and thicknesses, shares in (0, 1], finite lists, a nonzero gripper scale, a tool's named
+frames, jaw range and speed) a ConfigValueError naming the file, line, column, key and why.
 """
 
 from __future__ import annotations

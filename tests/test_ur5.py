@@ -160,6 +160,22 @@ def test_the_collision_checker_sees_the_gripper_in_a_support(ur5, task):
     assert res.converged and checker.collisions(np.r_[res.q_arm, 0.03]) == []
 
 
+def test_the_gripper_is_checked_against_the_arms_own_links(ur5, task):
+    from robot.collision import CollisionChecker
+
+    cm = ur5.collision_model
+    wrist_3 = ur5.model.getJointId("wrist_3_joint")
+    tool = {k for k, g in enumerate(cm.geometryObjects) if g.name.startswith("spindle_gripper_")}
+    assert len(tool) == 2
+    links = {k for k, g in enumerate(cm.geometryObjects) if k not in tool and g.parentJoint != wrist_3}
+    for k in tool:
+        paired = {p.first if p.second == k else p.second for p in cm.collisionPairs if k in (p.first, p.second)}
+        assert paired == links  # every link not on the flange's joint, as the URDF's ee_link is
+    # Wrist folded back onto the forearm: the gripper is inside it.
+    hits = CollisionChecker(ur5, task).collisions(np.array([0.67, 1.44, 0.14, 2.73, 1.98, -3.12, 0.03]))
+    assert any({h.first, h.second} == {"forearm_link_0", "spindle_gripper_housing"} for h in hits)
+
+
 # --- the default plan on the UR5 -------------------------------------------------------------------------
 
 
