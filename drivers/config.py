@@ -362,9 +362,10 @@ def _located(exc: EdsError, source: str, table: str, index: int | None, label: s
     return exc.named_by(f"{where} {section}")
 
 
-def _joint_eds(jd: JointDrive, i: int, table: dict, proto: ProtocolConfig, source: str) -> JointDrive:
-    """jd with its EDS file resolved, checked, and its scale from the file's factor group."""
-    from drivers.cia402.eds import load_drive_eds  # drivers.cia402 imports drivers.errors, not this
+def _joint_eds(jd: JointDrive, i: int, table: dict, proto: ProtocolConfig, source: str, others: dict[int, str]):
+    """jd with its EDS file resolved, checked, and its scale from the file's factor group;
+    others: COB-ID -> joint of the joints before (this one's are added)."""
+    from drivers.cia402.eds import load_drive_eds, shared_cob_id  # drivers.cia402 imports drivers.errors, not this
 
     own = bool(jd.eds)
     key_table, index = ("joints", i) if own else ("protocol", None)
@@ -374,8 +375,12 @@ def _joint_eds(jd: JointDrive, i: int, table: dict, proto: ProtocolConfig, sourc
                   f"an EDS describes a CANopen drive: family {proto.family!r} has none (CiA 402 only)")
     try:
         loaded = load_drive_eds(path, jd.node_id)
+        shared = shared_cob_id(loaded, others)
+        if shared is not None:
+            raise shared
     except EdsError as exc:
         raise _located(exc, source, key_table, index, jd.name) from None
+    others.update(dict.fromkeys(loaded.cob_ids, jd.name))
     per_rev = loaded.scaling.units_per_revolution()
     jd = replace(jd, eds=str(path))
     if per_rev is None:
@@ -392,8 +397,16 @@ def _joint_eds(jd: JointDrive, i: int, table: dict, proto: ProtocolConfig, sourc
 
 
 def _with_eds(joints: list[JointDrive], tables: list[dict], proto: ProtocolConfig, source: str) -> list[JointDrive]:
-    """The joints, each naming an EDS (its own or [protocol]'s) loaded and checked (_joint_eds)."""
-    return [_joint_eds(jd, i, t, proto, source) if (jd.eds or proto.eds) else jd
+    """The joints, each naming an EDS (its own or [protocol]'s) loaded and checked (_joint_eds),
+    no two drives with the same PDO1 COB-IDs (a joint on the built-in dictionary has the
+    predefined connection set's)."""
+    if not proto.eds and not any(jd.eds for jd in joints):
+        return joints
+    from drivers.cia402.eds import builtin_cob_ids
+
+    others = {cob: jd.name for jd in joints if not (jd.eds or proto.eds) and isinstance(jd.node_id, int)
+              for cob in builtin_cob_ids(jd.node_id)}
+    return [_joint_eds(jd, i, t, proto, source, others) if (jd.eds or proto.eds) else jd
             for i, (jd, t) in enumerate(zip(joints, tables))]
 
 

@@ -56,6 +56,17 @@ def vendor_variant(tmp: Path, name: str, old: str, new: str) -> Path:
     return path
 
 
+def sdo_requests(run_dir: Path) -> set[tuple[int, int, int]]:
+    """(node id, index, sub-index) of every SDO request the master put on the bus (bus.log)."""
+    out = set()
+    for line in (run_dir / "bus.log").read_text().splitlines():
+        m = re.search(r" 6([0-7][0-9A-F])#([0-9A-F]{16}) ", line)
+        if m:
+            data = bytes.fromhex(m.group(2))
+            out.add((int(m.group(1), 16), int.from_bytes(data[1:3], "little"), data[3]))
+    return out
+
+
 def joints_csv(run_dir: Path) -> dict[str, np.ndarray]:
     """joints.csv's columns by name ([s], [rad] or [m])."""
     with open(run_dir / "joints.csv") as f:
@@ -176,6 +187,16 @@ def test_a_missing_file_and_a_mit_family_with_an_eds_are_config_errors(tmp_path)
         load_drives_config(mit)
 
 
+def test_an_absolute_cob_id_in_a_file_shared_by_two_joints_is_refused(tmp_path):
+    absolute = vendor_variant(tmp_path, "absolute", "DefaultValue=$NODEID+0x180", "DefaultValue=0x181")
+    with pytest.raises(EdsError, match=r"drives\.eds: 0x1800:01 TPDO1 COB-ID: DefaultValue gives node 2 "
+                                       r"COB-ID 0x181, that of panda_joint1 too .*\[\[joints\]\] #2 \(panda_joint2\)"):
+        load_drives_config(drives_config(tmp_path, "drives", absolute))
+    with pytest.raises(EdsError, match=r"node 7 COB-ID 0x188, that of panda_finger_joint1"):  # built-in's 0x188
+        load_drives_config(drives_config(tmp_path, "drives", vendor_variant(
+            tmp_path, "eight", "DefaultValue=$NODEID+0x180", "DefaultValue=$NODEID+0x181")))
+
+
 def test_a_config_scale_that_disagrees_with_the_file_is_one_located_error(tmp_path):
     geared = vendor_variant(tmp_path, "geared", "DefaultValue=256", "DefaultValue=100")
     with pytest.raises(ConfigError, match=r"drives\.toml:\d+:\d+: \[\[joints\]\] #1 \(panda_joint1\) scale = "
@@ -209,3 +230,12 @@ def test_a_geared_vendor_drive_gives_the_same_joint_motion(default_trajectory_fi
         tol = 1e-9 if name.endswith(".cmd") else coarse + COUNT
         assert np.max(np.abs(mine[name] - ref[name])) <= tol, name
     assert np.array_equal(mine["panda_finger_joint1.meas"], ref["panda_finger_joint1.meas"])
+    # the master set up the file's two PDOs of each kind (the built-in dictionary has four), and
+    # read the TPDO's inhibit time and event timer because the drive answered with the file's
+    # transmission type 0xFF (the built-in's: 1, synchronous)
+    requests = sdo_requests(tmp_path / "run")
+    for node in REVOLUTE:
+        assert (node, od.RPDO_COMM + 1, 1) in requests and (node, od.TPDO_MAP + 1, 0) in requests
+        assert not {(node, index, 1) for index in (0x1402, 0x1403, 0x1802, 0x1803)} & requests
+        assert (node, od.TPDO_COMM, 3) in requests and (node, od.TPDO_COMM, 5) in requests
+    assert (8, 0x1403, 1) in requests and (8, od.TPDO_COMM, 3) not in requests  # the finger: built-in

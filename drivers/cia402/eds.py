@@ -43,7 +43,7 @@ TYPE_NAMES = {cod.BOOLEAN: "BOOLEAN", cod.INTEGER8: "INTEGER8", cod.INTEGER16: "
               cod.DOMAIN: "DOMAIN", cod.REAL64: "REAL64", cod.INTEGER64: "INTEGER64", cod.UNSIGNED64: "UNSIGNED64"}
 WRITABLE = {"rw", "wo", "rww", "rwr"}  # CiA 306 AccessType values an SDO download may write
 MAPPED_ENTRIES = 2  # the master maps two objects into RPDO1 and two into TPDO1
-PDO_BITS = 64  # a classic CAN PDO carries at most 8 bytes
+COB_ID_MASK = 0x7FF  # an 11-bit CAN identifier (the COB-ID's bits 0..10)
 
 
 @dataclass(frozen=True)
@@ -243,11 +243,13 @@ def check_dictionary(d: cod.ObjectDictionary, path, needs=MASTER_NEEDS) -> None:
 
 @dataclass(frozen=True)
 class DriveEds:
-    """A checked EDS: path, the node it was read for, its scaling."""
+    """A checked EDS: path, the node it was read for, its scaling, and the COB-IDs (11 bits)
+    its RPDO1 and TPDO1 default to (what a virtual drive of it uses)."""
 
     path: str
     node_id: int
     scaling: Scaling
+    cob_ids: tuple[int, int] = (0, 0)
 
 
 def load_drive_eds(path: str | Path, node_id: int) -> DriveEds:
@@ -258,7 +260,25 @@ def load_drive_eds(path: str | Path, node_id: int) -> DriveEds:
     check_device_defaults(d, path)
     scaling = read_scaling(d, path)
     log.debug("%s (node %d): %s", path, node_id, scaling.describe())
-    return DriveEds(str(path), node_id, scaling)
+    cob_ids = tuple(int(d[comm][1].default) & COB_ID_MASK for comm in (od.RPDO_COMM, od.TPDO_COMM))
+    return DriveEds(str(path), node_id, scaling, cob_ids)
+
+
+def builtin_cob_ids(node_id: int) -> tuple[int, int]:
+    """The RPDO1 and TPDO1 COB-IDs of the built-in dictionary (the predefined connection set)."""
+    return 0x200 + node_id, 0x180 + node_id
+
+
+def shared_cob_id(loaded: DriveEds, others: dict[int, str]) -> EdsError | None:
+    """An EdsError if the file's RPDO1 or TPDO1 COB-ID is one of `others` (COB-ID -> the joint
+    that has it): an absolute COB-ID in a file shared by several nodes, where CiA 306 writes
+    $NODEID+0x..."""
+    for (comm, kind), cob in zip(((od.RPDO_COMM, "RPDO1"), (od.TPDO_COMM, "TPDO1")), loaded.cob_ids):
+        if cob in others:
+            return EdsError(loaded.path, f"DefaultValue gives node {loaded.node_id} COB-ID 0x{cob:03X}, that of "
+                                         f"{others[cob]} too (write it relative: $NODEID+0x...)", comm, 1,
+                            f"{kind} COB-ID")
+    return None
 
 
 def drive_dictionary(eds_path: str, node_id: int, needs=MASTER_NEEDS) -> cod.ObjectDictionary:
