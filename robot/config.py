@@ -347,5 +347,15 @@ def default_robot_path() -> Path:
     return Path(__file__).resolve().parent / "data" / "panda.toml"
 
 
+def embedded_robot_path(name: str) -> Path | None:
+    """The embedded robot config whose file is named after the robot (robot/data/<name>.toml:
+    "panda", "ur5"), so that a trajectory's sidecar robot name finds its arm wherever the
+    command runs; None when no embedded config has that name."""
+    for path in sorted((Path(__file__).resolve().parent / "data").glob("*.toml")):
+        if path.stem == name:
+            return path
+    return None
+
+
 def load_default_robot() -> RobotConfig:
     return load_robot_config(default_robot_path())

@@ -84,6 +84,14 @@ def test_embedded_ur5_configs_are_the_repository_ones():
     assert (ROOT / "drivers" / "data" / "ur5_cia402.toml").read_text() == UR5_DRIVES.read_text()
 
 
+def test_an_embedded_robot_config_is_found_by_the_robots_name():
+    from robot.config import embedded_robot_path
+
+    for name in ("panda", "ur5"):
+        assert load_robot_config(embedded_robot_path(name)).model.name == name
+    assert embedded_robot_path("kuka_iiwa") is None and embedded_robot_path("../data/ur5") is None
+
+
 def test_the_ur5_has_six_arm_joints_and_the_added_jaw_within_the_datasheet(ur5):
     assert ur5.joints[:6] == ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
                               "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
