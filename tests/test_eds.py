@@ -99,6 +99,7 @@ def test_the_exported_builtin_dictionary_passes_every_check_of_master_and_drive(
         d = eds.read_dictionary(exported, node)
         assert d[od.TPDO_COMM][1].default == 0x180 + node and d[od.RPDO_COMM][1].default == 0x200 + node
         assert d[od.SUPPORTED_DRIVE_MODES].default >> od.CSP_SUPPORTED_BIT & 1 == 1
+        assert d[od.INTERPOLATION_PERIOD][2].default == -3  # 10**-3 s: the interpolation period is in ms
         assert all(d[n.index].pdo_mappable for n in eds.MASTER_NEEDS if n.use in ("rpdo", "tpdo"))
 
 

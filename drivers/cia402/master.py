@@ -7,8 +7,9 @@ position, TPDO1 = statusword + position actual, both synchronous (every SYNC). T
 the master's heartbeat producer, and per cycle: every RPDO, then one SYNC; the drives answer the
 SYNC with their TPDO; the other PDOs the drive's dictionary has are disabled. Each drive's
 dictionary is the built-in one (drivers.cia402.od) or, where the joint names one, its EDS file
-(drivers.cia402.eds, checked for what this master uses). EMCY messages and the drives' heartbeats are watched. Times [s] are the
-protocol's clock's (drivers.frame_clock): the wall clock on hardware, virtual time in lockstep.
+(drivers.cia402.eds, checked for what this master uses). EMCY messages and the drives'
+heartbeats are watched. Times [s] are the protocol's clock's (drivers.frame_clock): the wall
+clock on hardware, virtual time in lockstep.
 
 The master's heartbeat (COB-ID 0x700 + master_node_id, data [0x05]: NMT operational) goes out
 every heartbeat_period by the clock's send_periodic: on the wall clock python-can's cyclic

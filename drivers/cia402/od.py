@@ -47,6 +47,8 @@ def _var(name, index, sub, dtype, access="rw", default=0):
     v = od.ODVariable(name, index, sub)
     v.data_type, v.access_type, v.default = dtype, access, default
     v.pdo_mappable = sub == 0 and index in PDO_MAPPABLE
+    if default < 0:
+        v.default_raw = str(default)  # an EDS writes a negative default in decimal (canopen's hex would be "0x-3")
     return v
 
 
