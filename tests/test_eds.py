@@ -37,11 +37,11 @@ def drives_config(tmp: Path, name: str, eds_file: Path | None = None, nodes=REVO
             for n in nodes:
                 text = text.replace(f"node_id = {n}\n", f'node_id = {n}\neds = "{local.name}"\n')
         if drop_scale:
-            blocks = text.split("[[joints]]")
+            blocks = text.split("\n[[joints]]\n")  # the tables themselves, not a comment naming them
             for i, b in enumerate(blocks[1:], start=1):
-                if int(re.search(r"node_id = (\d+)", b).group(1)) in nodes:
-                    blocks[i] = re.sub(r"scale = [0-9.]+\n", "", b)
-            text = "[[joints]]".join(blocks)
+                if int(re.search(r"^node_id = (\d+)$", b, re.M).group(1)) in nodes:
+                    blocks[i] = re.sub(r"^scale = [0-9.]+\n", "", b, flags=re.M)
+            text = "\n[[joints]]\n".join(blocks)
     path = tmp / f"{name}.toml"
     path.write_text(text)
     return path
@@ -220,7 +220,7 @@ def test_a_geared_vendor_drive_gives_the_same_joint_motion(default_trajectory_fi
     # 4096 increments x 100:1 gear = 409600 counts per joint revolution (the shipped: 2**20), scale from the file
     geared = vendor_variant(tmp_path, "geared", "DefaultValue=256", "DefaultValue=100")
     cfg = load_drives_config(drives_config(tmp_path, "geared", geared, drop_scale=True))
-    assert cfg.joints[0].scale == pytest.approx(409600 / (2 * np.pi), rel=1e-12)
+    assert all(j.scale == pytest.approx(409600 / (2 * np.pi), rel=1e-12) for j in cfg.joints[:7])
     run = pipeline.execute(default_trajectory_file, cfg, log=tmp_path / "run")
     assert pipeline.completed(run.result.stop)
     mine, ref = joints_csv(tmp_path / "run"), joints_csv(builtin_run)
