@@ -27,9 +27,9 @@ EXAMPLES = {
     "fit": "examples:\n  pbd fit demos/ --out model.json --report model.md\n"
            "  pbd fit demos/demo1.csv demos/demo2.csv --out model.json --segmentation auto",
     "denoise": "example:\n  pbd denoise demos/ --model model.json --out plan.json",
-    "retarget": "examples:\n  pbd retarget plan.json --robot config/robots/panda.toml --out traj.csv\n"
+    "retarget": "examples:\n  pbd retarget plan.json --robot config/robots/ur5.toml --out ur5.csv   # another arm than the Panda\n"
                 "  pbd retarget plan.json --out traj.csv --reduced-speed --rate 1000",
-    "execute": "examples:\n  pbd execute traj.csv --drives config/drives/panda_cia402.toml --log run-log/   # virtual drives\n"
+    "execute": "examples:\n  pbd execute ur5.csv --drives config/drives/ur5_cia402.toml --log run-log/   # virtual drives\n"
                "  pbd execute traj.csv --bus socketcan --channel can0 --drives config/drives/panda_cia402.toml --approach",
     "export": "examples:\n  pbd export pbd-run/trajectory.csv --bag run.mcap --plan pbd-run/plan.json --log pbd-run/execute/\n"
               "  pbd export traj.csv --bag run-bag   # a rosbag2 directory (metadata.yaml + run-bag.mcap)",

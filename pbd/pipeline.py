@@ -357,8 +357,15 @@ def _trajectory_meta(robot, source_plan: str | None, report) -> dict:
         "task_frame": cfg.placement.task_frame.tolist(), "grasp": cfg.placement.grasp.tolist(),
         "gripper": {"joint": robot.gripper_joint, "offset": cfg.gripper.offset, "scale": cfg.gripper.scale,
                     "mimic": list(cfg.gripper.mimic)},
-        "source_plan": source_plan, "robot_config": cfg.source, "report": report.to_dict(),
+        "source_plan": source_plan, "robot_config": _resolved(cfg.source),
+        "report": report.to_dict(),
     }
+
+
+def _resolved(source: str) -> str:
+    """A config's source as an absolute path where it is a file (so that a trajectory's robot is
+    found from any directory); as given otherwise (a config made in memory)."""
+    return str(Path(source).resolve()) if Path(source).is_file() else source
 
 
 def _write_retarget_report(path: PathLike, source_plan: str | None, robot_source, report) -> None:
@@ -539,11 +546,15 @@ def preview(task, trajectory: PathLike, html: PathLike | None = None, plan: Path
 
 
 def _preview_robot(traj, robot: PathLike | None):
-    """The robot config a preview draws: robot if given, else the trajectory's, else the Panda."""
-    from robot.config import load_default_robot, load_robot_config
+    """The robot config a preview draws: robot if given, else the trajectory's file, else the
+    embedded config of the trajectory's robot model (by name), else the Panda."""
+    from robot.config import embedded_robot_path, load_default_robot, load_robot_config
 
     source = robot or traj.meta.get("robot_config")
-    return load_robot_config(source) if source and Path(source).is_file() else load_default_robot()
+    if source and Path(source).is_file():
+        return load_robot_config(source)
+    named = embedded_robot_path(str(traj.meta.get("robot", {}).get("model", "")))
+    return load_robot_config(named) if named else load_default_robot()
 
 
 def _drawn_paths(plan_file) -> dict:

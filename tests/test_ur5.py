@@ -277,3 +277,21 @@ def test_ur5_preview_and_virtual_execution_complete(retargeted, task, tmp_path):
     assert np.all(np.array(summary["max_following_error"]) <= drives.limits("following_error_window"))
     joints = (tmp_path / "exec" / "joints.csv").read_text().splitlines()[0]
     assert all(name in joints for name in traj.joints)
+
+
+def test_a_ur5_trajectory_previews_as_the_ur5_from_any_directory(retargeted, task, tmp_path, monkeypatch):
+    """The sidecar names its robot config by an absolute path, and a preview that cannot find
+    that file falls back to the embedded config of the robot's name, not to the Panda."""
+    _, path = retargeted
+    meta = read_trajectory(path).meta
+    assert Path(meta["robot_config"]).is_absolute() and Path(meta["robot_config"]).is_file()
+    monkeypatch.chdir(tmp_path)
+    _, frames = pipeline.preview(task, path)
+    assert frames > 0
+    moved = tmp_path / "moved.csv"
+    moved.write_text(path.read_text())
+    sidecar = json.loads(path.with_suffix(".json").read_text())
+    sidecar["robot_config"] = "config/robots/ur5.toml"  # relative to a directory this is not
+    moved.with_suffix(".json").write_text(json.dumps(sidecar))
+    _, again = pipeline.preview(task, moved)
+    assert again == frames
