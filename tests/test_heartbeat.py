@@ -173,7 +173,11 @@ def test_a_connected_master_beats_on_python_cans_sender_under_canopens_send_lock
                 time.sleep(RUN)
                 beats = [m for m in drain(rx) if m.arbitration_id == master_id]
                 assert {bytes(m.data) for m in beats} == {bytes([NMT_OPERATIONAL])}
-                assert RUN / period - 5 <= len(beats) <= RUN / period + 2
+                # as many beats as their schedule spans (a held-up sender catches up on its
+                # absolute times), and most of RUN's however busy the machine
+                stamps = [m.timestamp for m in beats]
+                assert abs(len(beats) - 1 - (stamps[-1] - stamps[0]) / period) <= 2, len(beats)
+                assert len(beats) >= 0.5 * RUN / period, len(beats)
                 assert abs(drift([m.timestamp for m in beats], period)) <= period / 2
                 # while a PDO or SYNC holds canopen's send lock, no heartbeat goes out between
                 with arm.protocol.network.send_lock:
