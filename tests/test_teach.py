@@ -188,3 +188,28 @@ def test_a_stuck_drive_thread_is_a_lockstep_timeout_not_an_end_of_the_session(ta
     finally:
         release.set()
     assert time.monotonic() - start < 8  # the 0.3 s timeout, not the 10 s hold
+
+
+def test_a_ctrl_c_while_a_sample_is_taken_keeps_every_column_of_the_recording_as_long(task, demo1, panda,
+                                                                                    monkeypatch, tmp_path):
+    """The interrupt lands while the 300th sample is being put together (its label looked up):
+    that sample is left out whole, and the recording's times, positions and labels stay the
+    same length, so it is written and passes the reader (before: 'label' one value short)."""
+    from pbd.io.demo import write_demo
+    from pbd.teach.robot import INTERRUPTED, Annotator
+
+    real, calls = Annotator.label_at, []
+
+    def label_at(self, t):
+        calls.append(t)
+        if len(calls) == 300:
+            raise KeyboardInterrupt
+        return real(self, t)
+
+    monkeypatch.setattr(Annotator, "label_at", label_at)
+    rec = teach(demo1, panda, task)
+    assert rec.ended == INTERRUPTED
+    d = rec.demo
+    assert len(d.t) == len(d.q) == len(d.label) == 299
+    write_demo(d, tmp_path)
+    assert len(read_demo(tmp_path / f"{d.name}.csv", task).t) == 299

@@ -123,7 +123,7 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     arm.begin_compliant()
     t0 = clock.now()
     wall0 = time.monotonic()  # t0 on the wall clock, for the pace
-    ts, Q, labels = [], [], []
+    samples = []  # (t [s], joint positions, label): one append a sample, so a Ctrl-C never splits one
     k = skipped = 0
     sent = -np.inf  # when the previous request had gone out
     last = t0  # when the last complete sample was taken
@@ -147,9 +147,7 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
                 if st is None:
                     skipped += 1
                 else:
-                    ts.append(now - t0)
-                    Q.append(st.positions[idx])
-                    labels.append(annotator.label_at(now) if annotator else "")
+                    samples.append((now - t0, st.positions[idx], annotator.label_at(now) if annotator else ""))
                     last = now
             if now - last > LOST_AFTER:
                 ended = f"bus lost: no complete sample for {now - last:.2f} s"
@@ -166,8 +164,8 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     except (can.CanError, DriverError) as exc:
         ended = f"bus lost: {exc}"
     if ended is not None:
-        log.debug("teaching ended early after %.2f s (%d samples): %s", clock.now() - t0, len(ts), ended)
-    if len(ts) < 2:
+        log.debug("teaching ended early after %.2f s (%d samples): %s", clock.now() - t0, len(samples), ended)
+    if len(samples) < 2:
         if ended == INTERRUPTED:
             raise KeyboardInterrupt
         if ended is not None:
@@ -175,7 +173,8 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
         raise InputError("nothing recorded")
     if skipped:
         log.warning("%d of %d samples left out: not every drive answered within 0.8 of a period",
-                    skipped, skipped + len(ts))
+                    skipped, skipped + len(samples))
+    ts, Q, labels = (list(column) for column in zip(*samples))
     q, off = robot.cspace(np.array(Q))
     worst = float(np.abs(off[:, 0]).max())
     if worst > max_out_of_plane:
