@@ -20,6 +20,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from pbd import pipeline  # noqa: E402
 from pbd.errors import InputError  # noqa: E402
 from pbd.exits import MotionStopped, one_line, terminate_as_interrupt  # noqa: E402
+from pbd.verify import command as verify_command  # noqa: E402
 
 EXAMPLES = {
     "simulate": "example:\n  pbd simulate --task config/tasks/spindle.toml --demos 6 --seed 0 --out demos/",
@@ -41,6 +42,7 @@ EXAMPLES = {
     "preview": "examples:\n  pbd preview traj.csv --html preview.html   # a self-contained page, works offline\n"
                "  pbd preview traj.csv                     # a live meshcat server: open the printed URL",
     "report": "example:\n  pbd report pbd-run/      # pbd-run/report/report.html and report.md",
+    "verify": verify_command.EXAMPLES,
     "run": "example:\n  pbd run            # the whole chain on the embedded default, files under ./pbd-run/",
 }
 
@@ -284,8 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--log", help="execution log directory (pbd execute --log): measured joints, stop reason, figures")
     dr = command("drives", cmd_drives, "scan the drives: state, position, faults", "drives")
     dr.add_argument("action", choices=["status"])
-    te = command("teach", cmd_teach, "record a demonstration: from a tracker export or from the robot",
-                 "task", "drives")
+    te = command("teach", cmd_teach, "record a demonstration: from a tracker export or from the robot", "task", "drives")
     te.add_argument("--from", dest="source", choices=["tracker", "robot"], required=True)
     te.add_argument("export", nargs="?", help="the tracker's CSV export (--from tracker)")
     te.add_argument("--out", required=True, help="directory for NAME.csv + NAME.json (a recording already "
@@ -309,11 +310,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp = command("report", cmd_report, "one HTML page (and Markdown) over a run: tables and pictures", "task")
     rp.add_argument("run", nargs="?", default="pbd-run", help="run directory (default ./pbd-run)")
     rp.add_argument("--out", help="output directory (default RUN/report)")
+    verify_command.add_arguments(command("verify", partial(verify_command.run, say=_say), "does the arm assemble "
+                                         "it? closed loop in simulation, under holder placement error", "task"))
     r = command("run", cmd_run, "the whole chain on the embedded default")
     r.add_argument("--out", default="pbd-run", help="working directory (default ./pbd-run)")
     return p
-
-
 
 
 def main(argv: list[str] | None = None) -> int:

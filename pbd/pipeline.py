@@ -573,6 +573,46 @@ def _drawn_paths(plan_file) -> dict:
     return paths
 
 
+def verify(task, trajectory, plan: PathLike | None = None, demos=None, model=None, log: PathLike | None = None,
+           robot: PathLike | None = None, settings=None, out: PathLike | None = None):
+    """Closed-loop execution in simulation (pbd.verify): the trajectory's motion (or, with log, the
+    measured joints of its execution) run through the quasi-static contact model with the arm's
+    compliance, against the true holder where the demonstrations carry it, else the model's fit
+    (model: a file or CSpaceModel) or the task's CAD; with settings.error, settings.trials
+    placements drawn around it. Also the two baselines (copying the teacher from demos, the
+    straight line between the plan's via points). A pbd.verify.stage.Verification; verify.json
+    written to out if given."""
+    from pbd.plan.planner import read_plan
+    from pbd.verify.stage import VerifySettings, truth_of, verify_trajectory, write_verification
+    from robot.kinematics import RobotModel
+
+    traj = _trajectory(trajectory)
+    plan_file = _source_plan(traj, plan)
+    plan_data = read_plan(plan_file) if plan_file is not None else None
+    fitted = load_model(model, task) if model is not None else None
+    settings = settings or VerifySettings()
+    result = verify_trajectory(task, traj, RobotModel(_preview_robot(traj, robot)), plan_data, demos,
+                               truth_of(task, demos), fitted, log, settings)
+    if out is not None:
+        write_verification(result, out, str(trajectory) if not hasattr(trajectory, "joints") else traj.source,
+                           settings.seed)
+    return result
+
+
+def _source_plan(traj, plan: PathLike | None) -> Path | None:
+    """The plan given, else the trajectory's source plan where it is found (as written, or
+    beside the trajectory); None if neither is there."""
+    if plan is not None:
+        return Path(plan)
+    named = traj.meta.get("source_plan")
+    if not named:
+        return None
+    for path in (Path(named), Path(traj.source).parent / Path(named).name):
+        if path.is_file():
+            return path
+    return None
+
+
 def report(run_dir: PathLike, task=None, out: PathLike | None = None) -> tuple[Path, Path]:
     """One HTML page and its Markdown over a run directory (pbd.run_report): their paths."""
     from pbd.run_report import write_report
@@ -603,7 +643,9 @@ class RunResult:
 def run(out: PathLike = "pbd-run", progress: Progress | None = None) -> RunResult:
     """The whole chain on the embedded default, files under out: validate, simulate (a
     cross-check of the simulator), truth checks, fit, denoise, retarget, execute on virtual
-    CiA 402 drives in lockstep, preview, report. Each step's line goes to progress.step."""
+    CiA 402 drives in lockstep, verify (closed loop in simulation against the true holder, with
+    the baselines and a success curve), preview, report. Each step's line goes to progress.step;
+    ok only if the checks pass, the motion completed and the spindle seated."""
     from pbd.sim.reproduction import compare_sets
 
     progress = progress or Progress()
@@ -628,10 +670,10 @@ def run(out: PathLike = "pbd-run", progress: Progress | None = None) -> RunResul
     for line in lines:
         say(line)
     _run_fit_and_denoise(task, embedded, out, progress)
-    stop = _run_on_the_robot(task, out, say)
+    stop, seated = _run_on_the_robot(task, embedded, out, say)
     page, md = report(out, task)
-    say(f"9. report: {page} (and {md})")
-    return RunResult(ok and completed(stop), out, page, stop)
+    say(f"10. report: {page} (and {md})")
+    return RunResult(ok and completed(stop) and seated, out, page, stop)
 
 
 def completed(stop) -> bool:
@@ -661,8 +703,9 @@ def _run_fit_and_denoise(task, demos, out: Path, progress: Progress) -> None:
                   f"-> {out / 'plan.json'}")
 
 
-def _run_on_the_robot(task, out: Path, say: Callable[[str], None]) -> str:
-    """pbd run's steps 6 to 8: retarget, execute on virtual CiA 402 drives, preview; the motion's Stop."""
+def _run_on_the_robot(task, demos, out: Path, say: Callable[[str], None]) -> tuple[object, bool]:
+    """pbd run's steps 6 to 9: retarget, execute on virtual CiA 402 drives, verify, preview; the
+    motion's Stop and whether the verification seated the spindle."""
     rep = retarget(task, out / "plan.json", out=out / "trajectory.csv", report=out / "trajectory.md").report
     say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
         f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
@@ -675,9 +718,30 @@ def _run_on_the_robot(task, out: Path, say: Callable[[str], None]) -> str:
         exc.what = f"{exc.what} in step 7 (execute); the files written so far are kept in {out}/"
         raise
     say(_execute_step_line(run, drives, out))
+    seated = _verify_step(task, demos, out, say)
     _, frames = preview(task, out / "trajectory.csv", out / "preview.html", out / "plan.json")
-    say(f"8. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
-    return run.result.stop
+    say(f"9. preview: {frames} animation frames -> {out / 'preview.html'} (open it in a browser; works offline)")
+    return run.result.stop, seated
+
+
+#: pbd run's success curve: placement error 0, 1, 2 and 3 mm (0 to 1.5 deg), 2 trials a level (a picture;
+#: pbd verify --curve gives it with more)
+RUN_CURVE = {"curve_levels": 4, "curve_trials": 2}
+
+
+def _verify_step(task, demos, out: Path, say: Callable[[str], None]) -> bool:
+    """pbd run's step 8: the trajectory and the baselines against the true holder, once each, and
+    the success curve -> out/verify.json; whether the trajectory seated the spindle."""
+    from pbd.verify.campaign import default_jobs
+    from pbd.verify.stage import VerifySettings
+
+    settings = VerifySettings(jobs=default_jobs(), **RUN_CURVE)
+    v = verify(task, out / "trajectory.csv", out / "plan.json", demos, settings=settings, out=out / "verify.json")
+    say(f"8. verify (closed loop in simulation, {v.geometry}): {v.command.line()} -> {out / 'verify.json'}")
+    for line in v.lines()[2:]:
+        if not line.startswith("command:"):
+            say(f"     {line}")
+    return v.command.seated == v.command.trials
 
 
 def _execute_step_line(run, drives, out: Path) -> str:

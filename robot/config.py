@@ -186,6 +186,23 @@ class TimingConfig:
 
 
 @dataclass(frozen=True)
+class ComplianceConfig:
+    """How the arm holds the spindle in contact (pbd.verify): its Cartesian stiffness at the TCP in
+    the task plane, between the commanded and the actual spindle pose, and the contact force that
+    stops it.
+
+    translation [N/m]: along y and z; rotation [N*m/rad]: about the task plane's normal;
+    force_limit [N]: a contact force beyond it is a jam (the arm's collision reflex stops there);
+    source: where the figures come from, in words (reports quote it).
+    """
+
+    translation: float = 3000.0
+    rotation: float = 100.0
+    force_limit: float = 10.0
+    source: str = "stated"
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     source: str
     model: ModelConfig
@@ -197,6 +214,7 @@ class RobotConfig:
     timing: TimingConfig
     base_dir: Path = Path(".")
     tool: ToolConfig = field(default_factory=ToolConfig)
+    compliance: ComplianceConfig = field(default_factory=ComplianceConfig)
 
     def resolve(self, path: str) -> Path:
         """A path from the config, relative to the config file's directory."""
@@ -244,7 +262,7 @@ def _tool_bodies(value, where: str) -> tuple[ToolBody, ...]:
 
 
 def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path = Path(".")) -> RobotConfig:
-    known = {"robot", "gripper", "placement", "limits", "ik", "collision", "timing", "tool"}
+    known = {"robot", "gripper", "placement", "limits", "ik", "collision", "timing", "tool", "compliance"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"{source}: unknown table(s) {', '.join(sorted(unknown))}")
@@ -260,6 +278,7 @@ def robot_config_from_dict(data: dict, source: str = "<memory>", base_dir: Path 
         timing=typed_table(TimingConfig, data.get("timing", {}), f"{source}: [timing]"),
         base_dir=base_dir,
         tool=typed_table(ToolConfig, data.get("tool", {}), f"{source}: [tool]", {"tcp": _matrix, "bodies": _tool_bodies}),
+        compliance=typed_table(ComplianceConfig, data.get("compliance", {}), f"{source}: [compliance]"),
     )
     return check_robot_config(cfg)
 
@@ -333,6 +352,10 @@ def check_robot_config(cfg: RobotConfig) -> RobotConfig:
     t.share(cfg.timing, "acceleration_margin")
     t.require("knot_interval", cfg.timing.knot_interval, cfg.timing.knot_interval * cfg.timing.rate_hz >= 1,
               f"a Ruckig piece shorter than a control cycle ({1 / cfg.timing.rate_hz:g} s)")
+    k = RangeCheck(src, "compliance")
+    for key, unit in (("translation", "N/m"), ("rotation", "N*m/rad"), ("force_limit", "N")):
+        v = getattr(cfg.compliance, key)
+        k.require(key, v, bool(np.isfinite(v) and v > 0), f"must be a finite number > 0 {unit}")
     return cfg
 
 

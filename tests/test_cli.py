@@ -15,7 +15,7 @@ from pbd.pipeline import default_demos_dir
 
 def pbd(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "pbd.cli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=120)
+                          timeout=300)
 
 
 @pytest.fixture()

@@ -485,6 +485,7 @@ def test_ctrl_c_in_the_execute_step_of_pbd_run_stops_the_run_there_in_one_line_w
                                                     "controlled stop"), err
     assert err.strip().splitlines()[-1] == lines[0]
     assert f"kept in {out}/" in lines[0]
-    assert "7. execute" in stdout and "8. preview" not in stdout and "9. report" not in stdout
+    assert "7. execute" in stdout and "8. verify" not in stdout and "9. preview" not in stdout
+    assert "10. report" not in stdout
     assert (out / "trajectory.csv").is_file() and (out / "plan.json").is_file()
     assert (out / "execute" / "summary.json").is_file() and not (out / "preview.html").exists()

@@ -1012,7 +1012,10 @@ def plan_dict(plan: Plan) -> dict:
     the model gives none); ``sequences_compared``: the sequences of states a command was chained
     along (the first is the least total state cost's), each with the command's length from its
     first contact [m, C-space metric] and its deepest penetration of the model's geometry [m]:
-    the command is the one within ``PENETRATION`` that is shortest."""
+    the command is the one within ``PENETRATION`` that is shortest; ``command_via_points``: where
+    the command's states meet (its first point, each state's first, and its last), in order."""
+    parts = plan.info.get("parts", [])
+    via = [p[0].tolist() for p in parts] + ([parts[-1][-1].tolist()] if parts else [])
     return {
         "format": FORMAT,
         "sequence": plan.sequence,
@@ -1023,6 +1026,7 @@ def plan_dict(plan: Plan) -> dict:
                       "verified": _verified(s.check)} for s in plan.segments],
         "command": plan.command.tolist(),
         "command_methods": plan.command_methods,
+        "command_via_points": via,
         "command_reasons": plan.info.get("part_reasons", []),
         "command_verified": _verified(plan.info.get("verified")),
         "command_uncertainty": {k: (v if np.isfinite(v) else None) for k, v in plan.info.get("uncertainty", {}).items()},
