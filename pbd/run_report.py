@@ -7,6 +7,13 @@ The jitter is drawn for an execution log on the wall clock (the timing mode); a 
 (summary.json's clock "lockstep": virtual time, nothing measured) gets a sentence saying so
 instead of a histogram of zeros. Logs written before summary.json said which timing it had
 (its timing figures as zeros, no not_measured) are read by their clock.
+
+Where the run directory holds ``verify.json`` (``pbd verify``'s pbd-verify/1: the trajectory
+run closed loop through the quasi-static contact model with the arm's compliance), a
+verification section: each motion's summary (seated of trials, jams, the largest support force
+[N], time to seat [s]), what was trusted (holder, goals, compliance, placement error), the
+baselines left out and why, the success rate [%] against the placement error (position [mm],
+angle [deg]) and one trial's support forces [N] over time [s]. Without it the report is as before.
 """
 
 from __future__ import annotations
@@ -133,6 +140,141 @@ def plot_jitter(lateness_us: np.ndarray, period_us: float, path: Path) -> Path:
     return _save(fig, path, dpi=110)
 
 
+#: the verification's motions in the order drawn, each with its colour and line style (lines that
+#: coincide stay visible)
+MOTION_STYLES = {"command": ("#10a010", "-", 8), "teacher": ("#d02020", "--", 6), "via_points": ("#4060c0", ":", 4),
+                 "measured": ("#806000", "-.", 6)}
+VERIFY_PICTURES = {"success curve": "verify_curve.png", "support forces": "verify_forces.png"}
+
+
+def read_verification(path: Path) -> dict | None:
+    """verify.json (pbd-verify/1) as data, None if there is none; an InputError naming the file
+    and why if it is not JSON or not that format."""
+    from pbd.verify.stage import FORMAT
+
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: not JSON ({exc}); write it again with pbd verify") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise InputError(f"{path}: format {got!r}, expected {FORMAT!r}; write it again with pbd verify")
+    missing = [k for k in ("summaries", "trace") if k not in data]
+    if missing:
+        raise InputError(f"{path}: no {', '.join(missing)} (a {FORMAT} file has them)")
+    return data
+
+
+def _curve_motions(curve: list[dict]) -> list[str]:
+    """The motions a success curve has rows for, in MOTION_STYLES' order, then any others."""
+    named = {k for row in curve for k, v in row.items() if isinstance(v, dict)}
+    return [m for m in MOTION_STYLES if m in named] + sorted(named - set(MOTION_STYLES))
+
+
+def plot_verify_curve(curve: list[dict], path: Path) -> Path:
+    """Success rate [%] of each motion against the placement error (position [mm] / angle [deg])."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = [1e3 * row["position"] for row in curve]
+    trials = max((row[m]["trials"] for row in curve for m in _curve_motions(curve) if m in row), default=0)
+    for m in _curve_motions(curve):
+        colour, style, size = MOTION_STYLES.get(m, (None, "-", 6))
+        pts = [(xi, 100 * row[m]["success_rate"]) for xi, row in zip(x, curve) if m in row]
+        ax.plot(*zip(*pts), marker="o", ms=size, ls=style, lw=1.2, color=colour, label=m)
+    ax.set_xticks(x, [f"{xi:g} mm\n{np.degrees(row['angle']):.3g} deg" for xi, row in zip(x, curve)], fontsize=7)
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel("placement error of the holder (largest: y and z [mm] / angle [deg])")
+    ax.set_ylabel("success rate [%]")
+    ax.legend(fontsize=7)
+    ax.set_title(f"seated in simulation against the holder's placement error (up to {trials} trials a level)",
+                 fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path, dpi=110)
+
+
+def plot_verify_forces(trace: dict, path: Path) -> Path:
+    """Each support's contact force [N] against t [s] over one trial (verify.json's trace)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3))
+    t = np.asarray(trace["t"], dtype=float)
+    for support, force in trace["force"].items():
+        ax.plot(t, np.asarray(force, dtype=float), lw=1.0, label=support)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("support force [N]")
+    ax.legend(fontsize=7)
+    dy, dz, angle = (list(trace.get("placement") or []) + [0.0, 0.0, 0.0])[:3]
+    ax.set_title(f"support forces, {trace.get('motion', '?')} at placement ({1e3 * dy:g} mm, {1e3 * dz:g} mm, "
+                 f"{np.degrees(angle):g} deg)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path, dpi=110)
+
+
+def _number(value, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def verification_table(summaries: list[dict]) -> list[str]:
+    """The motions' summaries as a Markdown table (forces [N], times [s])."""
+    out = ["| motion | seated / trials | success [%] | jammed | force median [N] | force p95 [N] | force max [N] "
+           "| time to seat [s] | motion duration [s] |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        out.append(f"| {s['motion']} | {s['seated']} / {s['trials']} | {100 * s['success_rate']:.0f} | {s['jammed']} "
+                   f"| {_number(s['force_median'], 2)} | {_number(s['force_p95'], 2)} | {_number(s['force_max'], 2)} "
+                   f"| {_number(s['time_to_seat'], 2)} | {_number(s['duration'], 2)} |")
+    return out
+
+
+def _holder_error_text(err: dict | None) -> str:
+    from pbd.verify.holder import HolderError
+
+    if err is None:
+        return "none (the holder as trusted)"
+    return f"{HolderError(err['position'], err['angle'], err['distribution']).describe()}, seed {err.get('seed')}"
+
+
+def verification_lines(data: dict) -> list[str]:
+    """The verification section's Markdown: what was trusted, the table, jams, baselines left out."""
+    out = ["## Verification (closed loop in simulation)", "",
+           f"Holder: {data.get('geometry', '?')}. Goal: {' or '.join(data.get('goals') or ['?'])}.", "",
+           f"Compliance: {(data.get('compliance') or '?').rstrip('.')}.", "",
+           f"Placement error: {_holder_error_text(data.get('holder_error'))}.", ""]
+    out += verification_table(data["summaries"]) + [""]
+    out += [f"Jams of {s['motion']}: {'; '.join(s['jams'])}." for s in data["summaries"] if s.get("jams")]
+    out += [f"Baseline {name} left out: {why.rstrip('.')}." for name, why in (data.get("left_out") or {}).items()]
+    if not data.get("curve"):
+        out.append("No success curve: verify.json has none (pbd verify draws one with its curve option).")
+    return out
+
+
+def verification_section(data: dict | None, out_dir: Path) -> tuple[str, dict[str, Path]]:
+    """The verification section's Markdown and its pictures for verify.json's data; ("", {})
+    without one (and a picture of an earlier verification removed: it would mislead)."""
+    if data is None:
+        for name in VERIFY_PICTURES.values():
+            (out_dir / name).unlink(missing_ok=True)
+        return "", {}
+    pics = {}
+    if data.get("curve"):
+        pics["success curve"] = plot_verify_curve(data["curve"], out_dir / VERIFY_PICTURES["success curve"])
+    else:
+        (out_dir / VERIFY_PICTURES["success curve"]).unlink(missing_ok=True)
+    pics["support forces"] = plot_verify_forces(data["trace"], out_dir / VERIFY_PICTURES["support forces"])
+    return "\n".join(verification_lines(data)), pics
+
+
+def _md_images(pics: dict[str, Path]) -> str:
+    """Markdown links to the pictures (beside report.md), one a line."""
+    return "\n".join(f"![{k}]({p.name})" for k, p in pics.items())
+
+
+def _html_images(pics: dict[str, Path]) -> str:
+    """The pictures inline (base64 PNG), each under its name."""
+    return "".join(f'<h3>{k}</h3><img alt="{k}" src="data:image/png;base64,'
+                   f'{base64.b64encode(p.read_bytes()).decode()}" style="max-width:100%">' for k, p in pics.items())
+
+
 def timing_measured(summary: dict) -> bool:
     """Whether an execution's summary.json has measured timing: not in lockstep (its clock; a
     log from before the clock was recorded ran on the wall clock)."""
@@ -181,6 +323,7 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
     missing = [n for n in need if not (run_dir / n).exists()]
     if missing:
         raise InputError(f"{run_dir}: not a run directory (missing {', '.join(missing)}); run pbd run first")
+    checks = read_verification(run_dir / "verify.json")
     out_dir.mkdir(parents=True, exist_ok=True)
     plan = read_plan(run_dir / "plan.json")
     traj = read_trajectory(run_dir / "trajectory.csv")
@@ -223,17 +366,18 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
         lines += [f"Execution on virtual drives: {summary['stop_reason']}, {summary['cycles']} cycles, max following "
                   f"error {np.nanmax(summary['max_following_error']):.4f}, {timing}", ""]
     body = [(run_dir / "model.md").read_text(), (run_dir / "plan.md").read_text()]
-    md = "\n".join(lines) + "\n" + "\n\n".join(body) + "\n\n## Pictures\n\n" + "\n".join(
-        f"![{k}]({p.name})" for k, p in pics.items()) + "\n" + "".join(
-        f"\n### {k}\n\n{text}\n" for k, text in notes.items())
+    checked, checked_pics = verification_section(checks, out_dir)
+    checked_md = f"\n\n{checked}\n\n{_md_images(checked_pics)}" if checked else ""
+    md = "\n".join(lines) + "\n" + "\n\n".join(body) + checked_md + "\n\n## Pictures\n\n" + _md_images(
+        pics) + "\n" + "".join(f"\n### {k}\n\n{text}\n" for k, text in notes.items())
     write_text(out_dir / "report.md", md)
-    imgs = "".join(f'<h3>{k}</h3><img alt="{k}" src="data:image/png;base64,'
-                   f'{base64.b64encode(p.read_bytes()).decode()}" style="max-width:100%">' for k, p in pics.items())
+    checked_html = _md_tables_to_html(checked) + _html_images(checked_pics) if checked else ""
+    imgs = _html_images(pics)
     imgs += "".join(f"<h3>{k}</h3><p>{html.escape(text)}</p>" for k, text in notes.items())
     page = ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>pbd run report</title><style>"
             "body{font-family:sans-serif;margin:2em;max-width:1400px} table{border-collapse:collapse;font-size:11px}"
             "td,th{border:1px solid #ccc;padding:2px 4px} code{font-size:10px}</style></head><body>"
             + _md_tables_to_html("\n".join(lines)) + "".join(_md_tables_to_html(b) for b in body)
-            + "<h2>Pictures</h2>" + imgs + "</body></html>")
+            + checked_html + "<h2>Pictures</h2>" + imgs + "</body></html>")
     write_text(out_dir / "report.html", page)
     return out_dir / "report.html", out_dir / "report.md"
