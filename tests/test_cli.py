@@ -133,10 +133,11 @@ def test_run_on_the_embedded_default(tmp_path):
     step7 = next(line for line in res.stdout.splitlines() if line.startswith("7. execute"))
     assert "lockstep (virtual time): no timing measured" in step7 and "jitter" not in step7
     page = (work / "report" / "report.html").read_text()
-    assert page.count("<table>") >= 2 and page.count("data:image/png;base64,") == 3
+    assert page.count("<table>") >= 3 and page.count("data:image/png;base64,") == 5  # with verify's two
+    assert "Verification" in page and "8. verify" in res.stdout
     assert "No jitter histogram (lockstep (virtual time): no timing measured)" in page
     md = (work / "report" / "report.md").read_text()
-    for name in ("segments", "configurations", "joints"):
+    for name in ("segments", "configurations", "joints", "verify_curve", "verify_forces"):
         assert f"]({name}.png)" in md and (work / "report" / f"{name}.png").stat().st_size > 10_000
     assert "](jitter.png)" not in md and not (work / "report" / "jitter.png").exists()
     assert (work / "preview.html").stat().st_size > 100_000

@@ -138,7 +138,7 @@ def test_a_contact_gap_is_the_distance_from_the_vertex_to_the_edge_segment(task,
 def test_the_baselines_are_the_median_teacher_and_the_line_through_the_via_points(task, demos, default_plan_file):
     plan = json.loads(default_plan_file.read_text())
     path, name = teacher_path(task, demos)
-    smoothed = {d.name: task.path_length(smooth_track(d.q)) for d in demos}
+    smoothed = {d.name: task.path_length(smooth_track(d.q, keep_ends=False)) for d in demos}
     shorter = sum(v < smoothed[name] for v in smoothed.values())
     assert shorter == (len(demos) - 1) // 2  # the (lower) median
     raw = task.path_length(next(d for d in demos if d.name == name).q)

@@ -86,7 +86,7 @@ def teacher_path(task, demos) -> tuple[np.ndarray, str]:
     count) with its tracker noise smoothed out, (n, 4), and its name."""
     from pbd.plan.smoothing import smooth_track
 
-    smooth = [smooth_track(d.q) for d in demos]
+    smooth = [smooth_track(d.q, keep_ends=False) for d in demos]  # its ends are tracker readings too
     lengths = [task.path_length(p) for p in smooth]
     k = int(np.argsort(lengths, kind="stable")[(len(lengths) - 1) // 2])
     return smooth[k], demos[k].name
