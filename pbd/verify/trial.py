@@ -26,9 +26,9 @@ Outcome (:class:`Trial`):
   commanded configuration at the end.
 
 Free space is not projected: where the commanded configuration (head extended) clears every
-support by more than twice the model's activation distance plus the way from the last actual
-configuration, the spindle is where the arm puts it (the projection's answer there, without its
-iterations).
+support by more than 1.5 times the model's activation distance plus the way from the last actual
+configuration, no contact can enter the model's linearisation on the way, and the spindle is
+where the arm puts it (the projection's answer there, without its iterations).
 """
 
 from __future__ import annotations
@@ -123,9 +123,8 @@ class TrialRunner:
         self.goals = [sorted(parse_formation(g, task)) for g in goals]
         self.supports = list(task.support_names)
 
-    def _free(self, motion: Motion) -> np.ndarray:
-        """(n,) commanded configurations, head extended, that clear every support by more than
-        twice the activation distance [m] (the rest of the test is in :meth:`run`)."""
+    def _room(self, motion: Motion) -> np.ndarray:
+        """(n,) clearance [m] of each commanded configuration, head extended, from the supports."""
         q = motion.q.copy()
         q[:, 3] = 0.0
         return clearance(self.task, q).min_signed
@@ -142,7 +141,7 @@ class TrialRunner:
     def _step(self, current: np.ndarray, command: np.ndarray, room: float):
         """The actual configuration for one command and its support forces [N]."""
         travel = self.model._travel(command - current)
-        if room > 2 * self.model.activation + travel:
+        if room > 1.5 * self.model.activation + travel:
             q = command.copy()
             q[3] = 0.0
             return q, np.zeros(len(self.supports)), 0.0
@@ -151,11 +150,10 @@ class TrialRunner:
 
     def run(self, motion: Motion, placement=(0.0, 0.0, 0.0)) -> Trial:
         """The trial of one motion (its first configuration taken as free, the head extended)."""
-        room = self._free(motion)
+        room = self._room(motion)
         n = len(motion.t)
         q = np.zeros((n, 4))
         force = np.zeros((n, len(self.supports)))
-        seated = np.zeros(n, dtype=bool)
         current = motion.q[0].copy()
         current[3] = 0.0
         jam, done = "", n
@@ -167,20 +165,25 @@ class TrialRunner:
                 jam, done = f"wedged at t = {motion.t[k]:.3f} s ({exc})", k + 1
                 break
             q[k] = current
-            seated[k] = self._seated(current)
             if largest > self.force_limit:
                 jam, done = (f"a contact force of {largest:.1f} N at t = {motion.t[k]:.3f} s, beyond the limit "
                              f"{self.force_limit:g} N"), k + 1
                 break
-        return self._outcome(motion, placement, q[:done], force[:done], seated[:done], jam)
+        return self._outcome(motion, placement, q[:done], force[:done], jam)
 
-    def _outcome(self, motion: Motion, placement, q, force, seated, jam: str) -> Trial:
+    def _seated_since(self, q: np.ndarray) -> int | None:
+        """The first sample of the seated stretch that ends the motion (None: not seated at the end)."""
+        k = len(q)
+        while k > 0 and self._seated(q[k - 1]):
+            k -= 1
+        return k if k < len(q) else None
+
+    def _outcome(self, motion: Motion, placement, q, force, jam: str) -> Trial:
         t = motion.t[: len(q)]
         time_to_seat = None
-        if not jam and len(q) and seated[-1]:
-            start = int(len(seated) - np.argmin(seated[::-1])) if not seated.all() else 0
-            if t[-1] - t[start] >= self.rule.hold:
-                time_to_seat = float(t[start])
+        start = None if jam else self._seated_since(q)
+        if start is not None and t[-1] - t[start] >= self.rule.hold:
+            time_to_seat = float(t[start])
         peak = {s: float(force[:, i].max(initial=0.0)) for i, s in enumerate(self.supports)}
         k = len(q) - 1
         error = float(np.linalg.norm((q[k] - motion.q[k])[:3] * self.task.metric_weights[:3]))
