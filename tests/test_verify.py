@@ -202,3 +202,22 @@ def test_pbd_verify_refuses_bad_options_in_one_line_with_exit_code_2(default_tra
     assert main(["verify", str(default_trajectory_file), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("pbd verify: ") and what in err[0]
+
+
+def test_the_measured_joints_of_a_virtual_execution_seat_the_spindle_too(task, demos, default_trajectory_file, tmp_path):
+    pipeline.execute(default_trajectory_file, log=tmp_path / "log", progress=pipeline.QUIET)
+    v = pipeline.verify(task, default_trajectory_file, demos=demos, log=tmp_path / "log", settings=ONE)
+    s = v.summaries["measured"]
+    assert (s.trials, s.seated, s.jammed) == (1, 1, 0) and s.force_max < 10.0
+    with pytest.raises(InputError, match="joints.csv"):
+        pipeline.verify(task, default_trajectory_file, demos=demos, log=tmp_path / "nowhere", settings=ONE)
+
+
+def test_without_the_truth_the_model_holder_fit_is_verified_with_its_uncertainty_as_the_placement_error(
+        task, default_trajectory_file, default_plan_file):
+    model = default_plan_file.parent / "model.json"
+    v = pipeline.verify(task, default_trajectory_file, model=model, settings=replace(ONE, trials=2))
+    sd = json.loads(model.read_text())["holder"]["placement_sd"]
+    assert v.geometry.startswith("the model's holder fit") and v.error.distribution == "gaussian"
+    assert v.error.position == pytest.approx(max(sd["y"], sd["z"])) and v.error.angle == pytest.approx(sd["angle_rad"])
+    assert v.command.trials == 2 and v.placements.shape == (2, 3)
