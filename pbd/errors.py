@@ -64,6 +64,10 @@ class SimulationError(PbdError):
     """The demonstration simulator could not carry out a strategy (e.g. it jammed)."""
 
 
+class WedgedError(SimulationError):
+    """No configuration satisfies the contacts: the spindle is wedged between the supports."""
+
+
 class RetargetError(InputError):
     """The plan cannot be carried out by the robot as configured (placement, grasp, limits).
 

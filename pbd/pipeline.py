@@ -550,6 +550,8 @@ def _preview_robot(traj, robot: PathLike | None):
     embedded config of the trajectory's robot model (by name), else the Panda."""
     from robot.config import embedded_robot_path, load_default_robot, load_robot_config
 
+    if robot is not None and not Path(robot).is_file():
+        raise InputError(f"{robot}: robot config not found (no such file)")
     source = robot or traj.meta.get("robot_config")
     if source and Path(source).is_file():
         return load_robot_config(source)
@@ -591,12 +593,24 @@ def verify(task, trajectory, plan: PathLike | None = None, demos=None, model=Non
     plan_data = read_plan(plan_file) if plan_file is not None else None
     fitted = load_model(model, task) if model is not None else None
     settings = settings or VerifySettings()
-    result = verify_trajectory(task, traj, RobotModel(_preview_robot(traj, robot)), plan_data, demos,
-                               truth_of(task, demos), fitted, log, settings)
+    arm = RobotModel(_preview_robot(traj, robot))
+    _same_placement(traj, arm.config)
+    result = verify_trajectory(task, traj, arm, plan_data, demos, truth_of(task, demos), fitted, log, settings)
     if out is not None:
         write_verification(result, out, str(trajectory) if not hasattr(trajectory, "joints") else traj.source,
                            settings.seed)
     return result
+
+
+def _same_placement(traj, cfg) -> None:
+    """Warn where the robot config puts the task or holds the spindle elsewhere than the
+    trajectory was made for (its sidecar's task_frame and grasp): forward kinematics uses the
+    config's, so the motion verified is shifted by the difference."""
+    for key, mine in (("task_frame", cfg.placement.task_frame), ("grasp", cfg.placement.grasp)):
+        theirs = np.asarray(traj.meta.get(key, mine), dtype=float)
+        if theirs.shape == (4, 4) and not np.allclose(theirs, mine, atol=1e-9):
+            log.warning("the robot config's %s differs from the trajectory's (by up to %.2f mm): verifying with "
+                        "the config's", key, 1e3 * float(np.abs(theirs[:3, 3] - mine[:3, 3]).max()))
 
 
 def _source_plan(traj, plan: PathLike | None) -> Path | None:

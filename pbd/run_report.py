@@ -164,7 +164,26 @@ def read_verification(path: Path) -> dict | None:
     missing = [k for k in ("summaries", "trace") if k not in data]
     if missing:
         raise InputError(f"{path}: no {', '.join(missing)} (a {FORMAT} file has them)")
+    _check_parts(data, path)
     return data
+
+
+#: what each part of verify.json must hold for the report
+SUMMARY_KEYS = ("motion", "trials", "seated", "jammed", "success_rate", "force_median", "force_p95", "force_max",
+                "time_to_seat", "duration")
+
+
+def _check_parts(data: dict, path: Path) -> None:
+    """The summaries, the trace and the curve rows hold what the report reads; else InputError."""
+    for i, row in enumerate(data["summaries"] if isinstance(data["summaries"], list) else [None]):
+        if not isinstance(row, dict) or any(k not in row for k in SUMMARY_KEYS):
+            raise InputError(f"{path}: summaries[{i}] must hold {', '.join(SUMMARY_KEYS)}")
+    trace = data["trace"]
+    if not isinstance(trace, dict) or not isinstance(trace.get("t"), list) or not isinstance(trace.get("force"), dict):
+        raise InputError(f"{path}: trace must hold t (a list) and force (per support)")
+    for i, row in enumerate(data.get("curve") or []):
+        if not isinstance(row, dict) or "position" not in row or "angle" not in row:
+            raise InputError(f"{path}: curve[{i}] must hold position and angle")
 
 
 def _curve_motions(curve: list[dict]) -> list[str]:

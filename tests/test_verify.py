@@ -116,6 +116,9 @@ def test_a_placed_holder_is_the_same_rigid_supports_turned_about_the_seat_and_mo
         got = ShapelyPolygon(after.polygon.vertices)
         assert got.symmetric_difference(oracle).area < 1e-12
         assert got.area == pytest.approx(ShapelyPolygon(before.polygon.vertices).area, rel=1e-12)
+        origin = affinity.translate(affinity.rotate(Point(before.sensor_origin), angle, origin=tuple(pivot),
+                                                    use_radians=True), dy, dz)
+        assert Point(after.sensor_origin).distance(origin) < 1e-12
     assert moved.body is task.body and moved.head is task.head
 
 
@@ -220,4 +223,47 @@ def test_without_the_truth_the_model_holder_fit_is_verified_with_its_uncertainty
     sd = json.loads(model.read_text())["holder"]["placement_sd"]
     assert v.geometry.startswith("the model's holder fit") and v.error.distribution == "gaussian"
     assert v.error.position == pytest.approx(max(sd["y"], sd["z"])) and v.error.angle == pytest.approx(sd["angle_rad"])
+    about = json.loads(model.read_text())["holder"]["about"]
+    assert v.error.pivot == pytest.approx(tuple(about))  # the fit's placement is about its own reference point
     assert v.command.trials == 2 and v.placements.shape == (2, 3)
+
+
+def test_free_space_left_unprojected_gives_what_the_projection_gives(setup, command_motion):
+    runner = TrialRunner(setup.task, list(setup.goals), setup.grip, setup.force_limit)
+    fast = runner.run(command_motion)
+    every = np.full(len(command_motion.t), -1.0)  # no clearance anywhere: every sample projected
+    runner._room = lambda motion: every
+    slow = runner.run(command_motion)
+    assert np.abs(fast.q - slow.q).max() < 1e-9 and np.abs(fast.force - slow.force).max() < 1e-6
+    assert (fast.seated, fast.time_to_seat) == (slow.seated, slow.time_to_seat)
+
+
+def _log(tmp_path: Path, text: bytes) -> Path:
+    (tmp_path / "log").mkdir()
+    (tmp_path / "log" / "joints.csv").write_bytes(text)
+    return tmp_path / "log"
+
+
+@pytest.mark.parametrize("body, why", [(b"\n0.004,0\n0.004,0\n", "t does not increase"), (b"\xff\xfe\n", "UTF-8"),
+                                       (b"\n0.004,x\n0.008,0\n", "not a number")])
+def test_a_bad_execution_log_is_one_input_error_naming_the_file(task, panda, tmp_path, body, why):
+    from pbd.verify.motions import log_motion
+
+    header = ",".join(["t"] + [f"{j}.meas" for j in panda.joints]).encode()
+    cols = len(panda.joints)
+    rows = body if why == "UTF-8" else header + b"\n" + b"".join(
+        line + b",0" * (cols - 1) + b"\n" for line in body.strip().split(b"\n"))
+    with pytest.raises(InputError, match=f"joints.csv.*{why}"):
+        log_motion(_log(tmp_path, rows), panda, 100.0)
+
+
+def test_via_points_that_are_not_four_finite_numbers_are_refused():
+    for bad in ([[0, 0, 0, 0], [1, 2, 3]], [[0, 0, 0, 0], ["a", 0, 0, 0]], [[0, 0, 0, 0], [float("nan"), 0, 0, 0]]):
+        with pytest.raises(InputError, match="four finite numbers"):
+            via_point_path({"command_via_points": bad})
+
+
+def test_a_robot_config_that_is_not_there_is_refused_not_replaced(default_trajectory_file, tmp_path, capsys):
+    assert main(["verify", str(default_trajectory_file), "--robot", str(tmp_path / "none.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none.toml" in err[0] and "not found" in err[0]

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import nnls
 
-from pbd.errors import SimulationError
+from pbd.errors import SimulationError, WedgedError
 from pbd.task.contacts import ContactCatalogue, PrimitiveContact
 from pbd.task.geometry import PARTS, TaskGeometry
 from pbd.task.planar import points_in_polygon
@@ -316,12 +316,12 @@ class QuasiStaticContact:
         u, _ = nnls(m, target, maxiter=200)
         resid = m @ u - target
         if resid[4] > -1e-12:
-            raise SimulationError("contact constraints are infeasible (the spindle is wedged)")
+            raise WedgedError("contact constraints are infeasible (the spindle is wedged)")
         x = -resid[:4] / resid[4]
         lam = u / (-resid[4])
         return x / self.sqrt_k - (q - q_cmd), lam[: len(phi)]
 
-    def _travel(self, dq: np.ndarray) -> float:
+    def travel(self, dq: np.ndarray) -> float:
         """Upper bound [m] on how far any point of the spindle moves for a change dq."""
         return float(np.hypot(dq[0], dq[1]) + self.reach * abs(dq[2]) + abs(dq[3]))
 
@@ -336,18 +336,18 @@ class QuasiStaticContact:
         for _ in range(self.max_iterations):
             phi, grad = self.evaluate(idx, q)
             dq, lam = self._ldp_step(q, q_cmd, phi, grad)
-            size = self._travel(dq)
+            size = self.travel(dq)
             if size < 1e-10:
                 return q, phi, lam, True
             step = min(1.0, self.max_step / size)
             q_next = q + step * dq
             q_next[3] = min(max(q_next[3], 0.0), self.task.head.delta_max)
-            if self._travel(q_next - q0) > budget:
+            if self.travel(q_next - q0) > budget:
                 # go no further than the budget along this step, then re-select
                 lo, hi = 0.0, 1.0
                 for _ in range(30):
                     mid = 0.5 * (lo + hi)
-                    if self._travel(q + mid * step * dq - q0) > budget:
+                    if self.travel(q + mid * step * dq - q0) > budget:
                         hi = mid
                     else:
                         lo = mid

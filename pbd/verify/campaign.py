@@ -26,25 +26,28 @@ from pbd.verify.trial import Motion, SeatRule, Trial, TrialRunner
 @dataclass(frozen=True)
 class Setup:
     """What every trial shares: the holder trusted (truth, or the model's), the goal formations,
-    the arm's grip (stiffnesses) and force limit [N], the seat rule."""
+    the arm's grip (stiffnesses) and force limit [N], the seat rule, and the point [m]
+    placements turn about (None: the seat rebate floor's centre)."""
 
     task: TaskGeometry
     goals: tuple[str, ...]
     grip: GripModel
     force_limit: float
     rule: SeatRule = SeatRule()
+    pivot: tuple[float, float] | None = None
 
 
 def grip_of(compliance, head: GripModel | None = None) -> GripModel:
     """The quasi-static model's stiffnesses for an arm's compliance (robot.config.ComplianceConfig);
-    the head spring and its preload stay the task's (head: default GripModel's)."""
+    the head spring and its preload are the spindle's, those of ``head`` (default: GripModel's,
+    the simulator's)."""
     head = head or GripModel()
     return GripModel(translation=compliance.translation, rotation=compliance.rotation, spring=head.spring,
                      preload=head.preload)
 
 
 def _one(setup: Setup, motion: Motion, placement, keep_trace: bool) -> Trial:
-    trial = TrialRunner(placed(setup.task, placement), list(setup.goals), setup.grip, setup.force_limit,
+    trial = TrialRunner(placed(setup.task, placement, setup.pivot), list(setup.goals), setup.grip, setup.force_limit,
                         setup.rule).run(motion, placement)
     if not keep_trace:
         trial.t, trial.force, trial.q = trial.t[:0], trial.force[:0], trial.q[:0]

@@ -7,6 +7,7 @@ Exit codes: 0 when the command's (or the measured motion's) success rate is at l
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from pbd.errors import InputError
@@ -32,7 +33,7 @@ def add_arguments(c: argparse.ArgumentParser) -> None:
     c.add_argument("--rate", type=float, default=100.0, help="sample rate of the verification [Hz] (default 100)")
     c.add_argument("--jobs", type=int, default=0, help="parallel processes (default: up to 4, one per core)")
     c.add_argument("--curve", type=int, default=0, metavar="LEVELS",
-                   help="also the success curve over 0-3 mm / 0-1.5 deg in LEVELS steps")
+                   help="also the success curve over 0-3 mm / 0-1.5 deg in LEVELS steps, --trials at each")
     c.add_argument("--no-baselines", action="store_true", help="verify the trajectory only")
     c.add_argument("--min-success", type=float, default=1.0, help="success rate for exit code 0 (default 1)")
     c.add_argument("--out", help="verify.json to write (pbd-verify/1)")
@@ -46,8 +47,10 @@ def settings_from(args):
 
     if args.trials < 1:
         raise InputError(f"--trials {args.trials}: at least one trial")
-    if not args.rate > 0:
-        raise InputError(f"--rate {args.rate}: must be > 0 Hz")
+    if not (math.isfinite(args.rate) and args.rate > 0):
+        raise InputError(f"--rate {args.rate}: must be a finite number > 0 Hz")
+    if args.seed < 0 or args.jobs < 0:
+        raise InputError(f"--seed {args.seed} / --jobs {args.jobs}: must be >= 0")
     if not 0.0 <= args.min_success <= 1.0:
         raise InputError(f"--min-success {args.min_success}: a fraction in [0, 1]")
     if args.curve < 0 or args.curve == 1:
@@ -55,7 +58,7 @@ def settings_from(args):
     error = parse_holder_error(args.holder_error, args.distribution) if args.holder_error else None
     return VerifySettings(trials=args.trials, error=error, seed=args.seed, rate_hz=args.rate,
                           jobs=args.jobs or default_jobs(), baselines=not args.no_baselines,
-                          curve_levels=args.curve, curve_trials=min(args.trials, 10))
+                          curve_levels=args.curve, curve_trials=args.trials)
 
 
 def run(args, say) -> int:

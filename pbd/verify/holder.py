@@ -1,8 +1,9 @@
 """Where the holder really is: placement errors drawn around the holder a verification trusts.
 
 A placement (dy [m], dz [m], angle [rad]) turns every support (its polygon and sensor origin)
-by ``angle`` counter-clockwise about the centre of the seat rebate's floor and then moves it by
-(dy, dz): how a holder mounted off its CAD differs (as pbd.sim.variants.Placement misplaces a
+by ``angle`` counter-clockwise about a pivot (the centre of the seat rebate's floor unless the
+error says otherwise: a holder fit's uncertainty is about its own reference point) and then
+moves it by (dy, dz): how a holder mounted off its CAD differs (as pbd.sim.variants.Placement misplaces a
 CAD). The spindle is not moved. Draws are seeded: the same seed gives the same placements.
 """
 
@@ -21,11 +22,13 @@ DISTRIBUTIONS = ("uniform", "gaussian")
 @dataclass(frozen=True)
 class HolderError:
     """How far the holder may be from where it is trusted to be: position [m] (y and z each) and
-    angle [rad]; uniform: within +-position and +-angle; gaussian: one sigma each."""
+    angle [rad]; uniform: within +-position and +-angle; gaussian: one sigma each; pivot: the
+    point [m] the angle turns about (None: the centre of the seat rebate's floor)."""
 
     position: float
     angle: float
     distribution: str = "uniform"
+    pivot: tuple[float, float] | None = None
 
     def __post_init__(self):
         if self.distribution not in DISTRIBUTIONS:
@@ -60,17 +63,21 @@ def parse_holder_error(text: str, distribution: str = "uniform") -> HolderError:
 def seat_floor_centre(task: TaskGeometry) -> np.ndarray:
     """The centre of the seat rebate's floor edge [m]: the point placements turn about."""
     sup = task.support(task.body.seat)
+    if sup.rebate_floor is None:
+        raise InputError(f"{task.source}: the seat support '{sup.name}' names no rebate_floor edge to place it about")
     poly = sup.polygon.vertices
-    k = sup.rebate_floor if sup.rebate_floor is not None else 0
+    k = sup.rebate_floor
     return 0.5 * (poly[k] + poly[(k + 1) % len(poly)])
 
 
-def placed(task: TaskGeometry, placement) -> TaskGeometry:
-    """The task with its supports at a placement (dy, dz, angle) from where they are."""
+def placed(task: TaskGeometry, placement, pivot=None) -> TaskGeometry:
+    """The task with its supports at a placement (dy, dz, angle) from where they are, turned
+    about pivot [m] (None: :func:`seat_floor_centre`)."""
     dy, dz, angle = (float(v) for v in placement)
     if dy == dz == angle == 0.0:
         return task
-    pivot, r, shift = seat_floor_centre(task), rotation(angle), np.array([dy, dz])
+    pivot = seat_floor_centre(task) if pivot is None else np.asarray(pivot, dtype=float)
+    r, shift = rotation(angle), np.array([dy, dz])
 
     def move(points: np.ndarray) -> np.ndarray:
         return (np.asarray(points, dtype=float) - pivot) @ r.T + pivot + shift

@@ -24,10 +24,11 @@ from pbd.verify.trial import Motion
 
 
 def resampled(t: np.ndarray, positions: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """Samples of (t, positions) at about rate_hz [Hz]: every k-th (k from the ratio of the
-    rates, at least 1), the last sample always kept."""
+    """Samples of (t, positions) at about rate_hz [Hz], or faster: every k-th, k the ratio of the
+    rates rounded down (a ratio within 1e-6 of a whole number is that number, so that the last
+    bit of a time step cannot change k), at least 1; the last sample always kept."""
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    k = max(1, int(round(1.0 / (rate_hz * dt))))
+    k = max(1, int(np.floor(1.0 / (rate_hz * dt) + 1e-6)))
     keep = np.unique(np.r_[np.arange(0, len(t), k), len(t) - 1])
     return t[keep] - t[0], positions[keep]
 
@@ -52,8 +53,11 @@ def read_measured_joints(log_dir: str | Path, joints: list[str]) -> tuple[np.nda
     path = Path(log_dir) / "joints.csv"
     if not path.is_file():
         raise InputError(f"{path}: no execution log here (joints.csv, written by pbd execute --log)")
-    with path.open(newline="", encoding="utf-8") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     want = ["t"] + [f"{j}.meas" for j in joints]
     header = rows[0] if rows else []
     missing = [c for c in want if c not in header]
@@ -72,6 +76,10 @@ def read_measured_joints(log_dir: str | Path, joints: list[str]) -> tuple[np.nda
     if len(data) < 2:
         raise InputError(f"{path}: fewer than two samples")
     arr = np.asarray(data)
+    back = np.flatnonzero(np.diff(arr[:, 0]) <= 0)
+    if len(back):
+        raise InputError(f"{path}:{int(back[0]) + 3}: t does not increase ({arr[back[0] + 1, 0]:g} s after "
+                         f"{arr[back[0], 0]:g} s)")
     return arr[:, 0], arr[:, 1:]
 
 
@@ -98,6 +106,10 @@ def via_point_path(plan: dict) -> np.ndarray:
     via = plan.get("command_via_points")
     if not isinstance(via, list) or len(via) < 2:
         raise InputError("the plan lists no command_via_points (denoise it again to verify the via-point baseline)")
+    ok = all(isinstance(p, list) and len(p) == 4 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                          and np.isfinite(v) for v in p) for p in via)
+    if not ok:
+        raise InputError("the plan's command_via_points must be [y, z, theta, delta] points of four finite numbers")
     return np.asarray(via, dtype=float)
 
 

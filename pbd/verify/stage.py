@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -97,8 +97,11 @@ def trusted_holder(task, truth=None, model=None) -> tuple[object, str, HolderErr
     if truth is not None:
         return truth, "the true holder (the recordings' sidecars)", None
     if model is not None and model.holder is not None:
-        sd = model.holder["placement_sd"]
-        err = HolderError(float(max(sd["y"], sd["z"])), float(sd["angle_rad"]), "gaussian")
+        # the fit's one-sigma placement, about its own reference point; the larger of the y and z
+        # sigmas for both, their correlations left out
+        sd, about = model.holder["placement_sd"], model.holder["about"]
+        err = HolderError(float(max(sd["y"], sd["z"])), float(sd["angle_rad"]), "gaussian",
+                          (float(about[0]), float(about[1])))
         return model.geometry(task), "the model's holder fit, its uncertainty as the placement error", err
     return task, "the task file's CAD", None
 
@@ -122,7 +125,7 @@ def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> t
         left["teacher"] = "no demonstrations given"
     try:
         if plan is None:
-            raise InputError("no plan (the trajectory names none)")
+            raise InputError("no plan (none given, and the trajectory's source plan is not found)")
         paths["via_points"] = via_point_path(plan)
     except InputError as exc:
         left["via_points"] = str(exc)
@@ -145,10 +148,12 @@ def verify_trajectory(task, traj, robot, plan: dict | None = None, demos=None, t
         extra, left = baseline_motions(task, robot, plan, demos, settings.rate_hz)
         motions += extra
     comp = robot.config.compliance
-    setup = Setup(geometry, goals_of(task, plan), grip_of(comp), comp.force_limit, settings.rule)
+    setup = Setup(geometry, goals_of(task, plan), grip_of(comp), comp.force_limit, settings.rule,
+                  error.pivot if error is not None else None)
     trials = settings.trials if error is not None else 1
     placements, done = campaign(setup, motions, error, trials, settings.seed, settings.jobs)
-    curve = (success_curve(setup, motions, CURVE_FULL, settings.curve_levels, settings.curve_trials,
+    full = replace(CURVE_FULL, distribution=error.distribution) if error is not None else CURVE_FULL
+    curve = (success_curve(setup, motions, full, settings.curve_levels, settings.curve_trials,
                            settings.seed, settings.jobs) if settings.curve_levels else [])
     return Verification(where, setup.goals, error, {m.name: summarise(m, done[m.name]) for m in motions}, done,
                         placements, curve, left, comp.source)

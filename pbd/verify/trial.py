@@ -18,10 +18,12 @@ Outcome (:class:`Trial`):
   (default 0: at the end; the model is quasi-static, so the arm holding its last pose keeps the
   spindle where the motion left it);
 - time to seat [s]: the start of that last seated stretch;
-- jam: a contact force beyond the robot's ``force_limit`` [N] (its collision reflex stops the
-  arm there: the trial ends, not seated), or a spindle wedged so that no configuration satisfies
-  the contacts;
-- peak force per support [N]: the largest sum of the normal forces of its touching contacts;
+- jam: a support force beyond the robot's ``force_limit`` [N] (the sum of the normal forces of
+  the support's touching contacts: what the arm's collision reflex feels pushing on that part;
+  it stops the arm there, the trial ends, not seated), or a spindle wedged so that no
+  configuration satisfies the contacts (:class:`pbd.errors.WedgedError`); a contact model that
+  fails otherwise (no convergence) ends the trial not seated, not jammed, and says so;
+- peak force per support [N]: the largest of that sum over the motion;
 - final error [m]: the C-space distance (the task's metric) between the actual and the
   commanded configuration at the end.
 
@@ -37,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pbd.errors import SimulationError
+from pbd.errors import SimulationError, WedgedError
 from pbd.sim.quasistatic import GripModel, QuasiStaticContact
 from pbd.task.clearance import clearance
 from pbd.task.contacts import PrimitiveContact, parse_formation
@@ -71,8 +73,8 @@ class Motion:
 @dataclass
 class Trial:
     """What one trial gave (see the module): motion name, the holder's placement (dy [m], dz [m],
-    angle [rad]) against the one verified, seated, time_to_seat [s] (None: not seated), jammed and
-    why, peak force [N] per support, final_error [m], and the trace: t [s], per-support force [N]
+    angle [rad]) against the one verified, seated, time_to_seat [s] (None: not seated), jammed, and
+    why it jammed or the model failed (else ""), peak force [N] per support, final_error [m], and the trace: t [s], per-support force [N]
     (n, supports), actual q (n, 4)."""
 
     motion: str
@@ -140,13 +142,12 @@ class TrialRunner:
 
     def _step(self, current: np.ndarray, command: np.ndarray, room: float):
         """The actual configuration for one command and its support forces [N]."""
-        travel = self.model._travel(command - current)
-        if room > 1.5 * self.model.activation + travel:
-            q = command.copy()
-            q[3] = 0.0
-            return q, np.zeros(len(self.supports)), 0.0
+        target = command.copy()
+        target[3] = 0.0  # in free space the head spring holds the head extended
+        if room > 1.5 * self.model.activation + self.model.travel(target - current):
+            return target, np.zeros(len(self.supports))
         st = self.model.project(current, command)
-        return st.q, self._support_forces(st.contacts, st.forces), float(np.max(st.forces, initial=0.0))
+        return st.q, self._support_forces(st.contacts, st.forces)
 
     def run(self, motion: Motion, placement=(0.0, 0.0, 0.0)) -> Trial:
         """The trial of one motion (its first configuration taken as free, the head extended)."""
@@ -159,15 +160,20 @@ class TrialRunner:
         jam, done = "", n
         for k in range(n):
             try:
-                current, force[k], largest = self._step(current, motion.q[k], room[k])
-            except SimulationError as exc:
+                current, force[k] = self._step(current, motion.q[k], room[k])
+            except WedgedError as exc:
                 q[k] = current  # where it stuck
                 jam, done = f"wedged at t = {motion.t[k]:.3f} s ({exc})", k + 1
                 break
+            except SimulationError as exc:
+                q[k] = current
+                return self._outcome(motion, placement, q[:k + 1], force[:k + 1], "",
+                                     f"the contact model failed at t = {motion.t[k]:.3f} s ({exc})")
             q[k] = current
-            if largest > self.force_limit:
-                jam, done = (f"a contact force of {largest:.1f} N at t = {motion.t[k]:.3f} s, beyond the limit "
-                             f"{self.force_limit:g} N"), k + 1
+            if force[k].max() > self.force_limit:
+                s = int(np.argmax(force[k]))
+                jam, done = (f"{force[k, s]:.1f} N on {self.supports[s]} at t = {motion.t[k]:.3f} s, beyond the "
+                             f"limit {self.force_limit:g} N"), k + 1
                 break
         return self._outcome(motion, placement, q[:done], force[:done], jam)
 
@@ -178,14 +184,14 @@ class TrialRunner:
             k -= 1
         return k if k < len(q) else None
 
-    def _outcome(self, motion: Motion, placement, q, force, jam: str) -> Trial:
+    def _outcome(self, motion: Motion, placement, q, force, jam: str, failed: str = "") -> Trial:
         t = motion.t[: len(q)]
         time_to_seat = None
-        start = None if jam else self._seated_since(q)
+        start = None if jam or failed else self._seated_since(q)
         if start is not None and t[-1] - t[start] >= self.rule.hold:
             time_to_seat = float(t[start])
         peak = {s: float(force[:, i].max(initial=0.0)) for i, s in enumerate(self.supports)}
         k = len(q) - 1
         error = float(np.linalg.norm((q[k] - motion.q[k])[:3] * self.task.metric_weights[:3]))
         return Trial(motion.name, tuple(float(v) for v in placement), time_to_seat is not None, time_to_seat,
-                     bool(jam), jam, peak, error, t, force, q)
+                     bool(jam), jam or failed, peak, error, t, force, q)
