@@ -322,14 +322,16 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
 
     plan: a plan file or a Plan; robot: a robot config (None: the embedded Panda); out: the
     trajectory to write (pbd-trajectory/1, .csv + .json), written only if every waypoint
-    passed; reduced_speed: the TCP at the reduced speed (0.25 m/s) everywhere."""
+    passed; reduced_speed: the TCP at the reduced speed (0.25 m/s) everywhere. The trajectory
+    ends pressed into the plan's goal formation by the robot's ``[compliance] seat_press``
+    (pbd.plan.seating)."""
     from pbd.io.trajectory import JointTrajectory, write_trajectory
     from robot.kinematics import RobotModel
     from robot.retarget import retarget as solve
 
-    command, source = _command(plan)
+    command, goal, source = _command(plan)
     model = RobotModel(robot or robot_config())
-    res = solve(command, task, model, reduced_speed=reduced_speed)
+    res = solve(command, task, model, reduced_speed=reduced_speed, goal=goal)
     traj = JointTrajectory(res.joints, model.config.timing.rate_hz, res.timed.t, res.timed.positions,
                            res.timed.velocities, _trajectory_meta(model, source, res.report))
     if out is not None:
@@ -339,13 +341,15 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
     return Retargeting(traj, res.report)
 
 
-def _command(plan) -> tuple[np.ndarray, str | None]:
-    """A plan's command (n, 4) and the file it came from (None for a Plan in memory)."""
+def _command(plan) -> tuple[np.ndarray, str | None, str | None]:
+    """A plan's command (n, 4), its goal formation (the label it ends pressed into; None if the
+    plan names none) and the file it came from (None for a Plan in memory)."""
     if isinstance(plan, (str, os.PathLike)):
         from pbd.plan.planner import read_plan
 
-        return read_plan(plan)["command"], str(plan)
-    return np.asarray(plan.command, dtype=float), None
+        data = read_plan(plan)
+        return data["command"], data.get("goal") or None, str(plan)
+    return np.asarray(plan.command, dtype=float), plan.goal or plan.sequence[-1], None
 
 
 def _trajectory_meta(robot, source_plan: str | None, report) -> dict:

@@ -4,22 +4,28 @@ Steps: resample the C-space command path (at most ``ik.waypoint_spacing`` apart 
 C-space metric, every corner kept), map every waypoint through the kinematic contract to a TCP
 pose and a gripper position, solve IK warm-started along the path, reject the first waypoint
 that is unreachable, jumps branch, comes too near a singularity or collides, then
-time-parameterise (robot.timing) and measure what came out (deviation from the plan by forward
-kinematics, peaks against limits by finite differences, clearance, manipulability). The
+time-parameterise (robot.timing) and measure what came out (deviation from the commanded path by
+forward kinematics, peaks against limits by finite differences, clearance, manipulability). The
 resampling and smoothing of the command path is :mod:`pbd.plan.path_smoothing`.
+
+Given the goal formation, the command ends pressed into it (:mod:`pbd.plan.seating`, by the
+robot config's ``[compliance] seat_press``): one more point past the plan's last, so that the
+arm's stiffness presses the spindle home on a holder mounted off its model. The commanded path
+is then the plan and that press; the deviation is measured against it.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pinocchio as pin
 
 from pbd.errors import RetargetError
 from pbd.plan.path_smoothing import path_deviation, smooth_path
+from pbd.plan.seating import with_press
 from pbd.task.clearance import clearance
 from pbd.task.geometry import TaskGeometry
 from robot.collision import CollisionChecker
@@ -36,11 +42,14 @@ class RetargetReport:
 
     duration [s]; peak_velocity / peak_acceleration / peak_jerk: per joint, the largest
     finite-difference value at the control rate as a fraction of its limit; max_position_deviation
-    [m] and max_angle_deviation [rad]: sampled trajectory (forward kinematics) vs the plan;
+    [m] and max_angle_deviation [rad]: sampled trajectory (forward kinematics) vs the commanded path
+    (the plan and its seating press);
     max_out_of_plane [m]: the body origin's distance from the task plane; min_clearance [m] and
     clearance_pair; min_manipulability [-]; ik_position_error [m] and ik_angle_error [rad]: the
     worst waypoint; max_joint_step [rad] between successive waypoints; waypoints; samples;
-    in_contact: the fraction of waypoints under the contact speed limit; rounds: profile rounds.
+    in_contact: the fraction of waypoints under the contact speed limit; rounds: profile rounds;
+    seat_press [m]: how far the end presses past the plan's (0: not pressed), seat_press_offset:
+    that press in C-space (dy, dz [m], dtheta [rad], 0).
     """
 
     duration: float
@@ -63,6 +72,8 @@ class RetargetReport:
     in_contact: float
     mode: str
     rounds: int
+    seat_press: float = 0.0
+    seat_press_offset: list = field(default_factory=lambda: [0.0] * 4)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,7 +94,9 @@ class RetargetReport:
             f"largest joint step {self.max_joint_step:.4f} rad",
             f"min clearance {1e3 * self.min_clearance:.1f} mm ({self.clearance_pair}); "
             f"min manipulability {self.min_manipulability:.4f}",
-        ]
+        ] + ([f"ends pressed {1e3 * self.seat_press:.2f} mm past the plan's end into its goal formation "
+              f"(dy {1e3 * self.seat_press_offset[0]:.2f} mm, dz {1e3 * self.seat_press_offset[1]:.2f} mm, "
+              f"dtheta {math.degrees(self.seat_press_offset[2]):.3f} deg)"] if self.seat_press else [])
 
 
 @dataclass
@@ -214,11 +227,13 @@ def tcp_speed_check(robot: RobotModel, task: TaskGeometry, s: np.ndarray, contac
 
 
 def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, reduced_speed: bool = False,
-             checker: CollisionChecker | None = None, progress=None) -> Retargeted:
-    """Map a C-space command path (n, 4) onto the robot; raises RetargetError at the first bad waypoint."""
+             checker: CollisionChecker | None = None, progress=None, goal: str | None = None) -> Retargeted:
+    """Map a C-space command path (n, 4) onto the robot, pressed at its end into the goal
+    formation ``goal`` (a label; None: not pressed); raises RetargetError at the first bad waypoint."""
     cfg = robot.config
     weights = task.metric_weights
-    waypoints, s = smooth_path(plan_command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, weights)
+    command, press = with_press(plan_command, task, goal, cfg.compliance.seat_press if goal else 0.0)
+    waypoints, s = smooth_path(command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, weights)
     if len(waypoints) < 2:
         raise RetargetError(0, waypoints[0], "the command path has no length: nothing to retarget")
     Q, ik_fig = solve_waypoints(robot, waypoints, progress)
@@ -230,7 +245,7 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
     timed = time_parameterise(path, limits, cap, cfg.timing.rate_hz, cfg.timing.acceleration_margin,
                               cfg.timing.knot_interval, check=tcp_speed_check(robot, task, s, contact, reduced_speed))
     q_back, off_plane = robot.cspace(timed.positions)
-    dpos, dang = path_deviation(np.asarray(plan_command, dtype=float), q_back, weights)
+    dpos, dang = path_deviation(command, q_back, weights)
     fv, fa, fj = finite_difference_peaks(timed.positions, cfg.timing.rate_hz)
     report = RetargetReport(
         duration=timed.duration, rate_hz=cfg.timing.rate_hz, samples=len(timed.t), waypoints=len(waypoints),
@@ -243,5 +258,6 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
         min_clearance=float(min_clear), clearance_pair=pair,
         min_manipulability=ik_fig["min_manipulability"], ik_position_error=ik_fig["position_error"],
         ik_angle_error=ik_fig["angle_error"], max_joint_step=ik_fig["max_joint_step"],
-        in_contact=float(contact.mean()), mode="reduced-speed" if reduced_speed else "normal", rounds=timed.rounds)
+        in_contact=float(contact.mean()), mode="reduced-speed" if reduced_speed else "normal", rounds=timed.rounds,
+        seat_press=cfg.compliance.seat_press if press.any() else 0.0, seat_press_offset=press.tolist())
     return Retargeted(list(robot.joints), timed, waypoints, Q, report)

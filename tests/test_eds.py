@@ -224,7 +224,11 @@ def test_a_geared_vendor_drive_gives_the_same_joint_motion(default_trajectory_fi
     run = pipeline.execute(default_trajectory_file, cfg, log=tmp_path / "run")
     assert pipeline.completed(run.result.stop)
     mine, ref = joints_csv(tmp_path / "run"), joints_csv(builtin_run)
-    assert len(mine) == len(ref) and np.array_equal(mine["t"], ref["t"])
+    # the arm holds the last setpoint until at rest as its encoder sees it: a coarser count can
+    # see rest a few cycles apart; up to there the cycles are the same
+    n = min(len(mine["t"]), len(ref["t"]))
+    assert abs(len(mine["t"]) - len(ref["t"])) <= 3 and np.array_equal(mine["t"][:n], ref["t"][:n])
+    mine, ref = {k: v[:n] for k, v in mine.items()}, {k: v[:n] for k, v in ref.items()}
     coarse = 2 * np.pi / 409600  # [rad] one count of the geared drive
     for name in [c for c in ref if c.endswith((".cmd", ".meas")) and "finger" not in c]:
         # the commands are the same; each measurement lies within a count of the coarser encoder

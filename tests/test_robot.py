@@ -296,6 +296,16 @@ def retargeted(default_plan_file, tmp_path_factory):
     return out
 
 
+def commanded_path(plan_file: Path, task, robot_toml: Path) -> np.ndarray:
+    """What retargeting is to follow (n, 4): the plan's command and its seating press into the
+    plan's goal (pbd.plan.seating, by the robot config's [compliance] seat_press)."""
+    from pbd.plan.seating import with_press
+
+    plan = json.loads(Path(plan_file).read_text())
+    depth = load_robot_config(robot_toml).compliance.seat_press
+    return with_press(np.array(plan["command"]), task, plan["goal"], depth)[0]
+
+
 def _fk_cspace(meta, traj):
     """Forward kinematics back to (y, z, theta, delta) with a model built here from the
     trajectory's own sidecar (robot name, TCP frame, task frame, grasp, gripper map)."""
@@ -335,10 +345,10 @@ def _distance_to_polyline(points, poly):
     return np.hypot(*(points[:, :2] - best[:, :2]).T), np.abs(points[:, 2] - best[:, 2])
 
 
-def test_retargeted_trajectory_follows_the_plan(retargeted, default_plan_file):
+def test_retargeted_trajectory_follows_the_plan_and_its_seating_press(retargeted, default_plan_file, task):
     traj = read_trajectory(retargeted)
     meta = traj.meta
-    plan = np.array(json.loads(default_plan_file.read_text())["command"])
+    plan = commanded_path(default_plan_file, task, PANDA_TOML)
     # Resample the written trajectory between its samples (cubic, from the written positions
     # and velocities) as an executor would, then FK back to C-space.
     from scipy.interpolate import CubicHermiteSpline

@@ -27,7 +27,7 @@ from pbd.io.trajectory import read_trajectory
 from robot.config import load_robot_config, robot_config_from_dict
 from robot.kinematics import RobotModel
 from robot.timing import finite_difference_peaks, max_velocity_curve, profile_times, topp
-from test_robot import _distance_to_polyline  # the Panda's measure of the deviation from the plan
+from test_robot import _distance_to_polyline, commanded_path  # the Panda's measure of the deviation from the plan
 
 ROOT = Path(__file__).resolve().parent.parent
 UR5_TOML = ROOT / "config" / "robots" / "ur5.toml"
@@ -187,11 +187,11 @@ def test_the_gripper_is_checked_against_the_arms_own_links(ur5, task):
 # --- the default plan on the UR5 -------------------------------------------------------------------------
 
 
-def test_ur5_trajectory_follows_the_plan(retargeted, default_plan_file):
+def test_ur5_trajectory_follows_the_plan_and_its_seating_press(retargeted, default_plan_file, task):
     _, path = retargeted
     traj = read_trajectory(path)
     assert traj.meta["robot"]["model"] == "ur5" and traj.joints[-1] == "spindle_gripper_jaw"
-    plan = np.array(json.loads(default_plan_file.read_text())["command"])
+    plan = commanded_path(default_plan_file, task, UR5_TOML)
     q, off = _independent_cspace(traj)
     dpos, dang = _distance_to_polyline(q, plan)
     assert dpos.max() <= 0.5e-3, dpos.max()
@@ -248,7 +248,7 @@ def test_ur5_duration_near_the_time_optimal_bound(retargeted, ur5, task, default
     from robot.timing import JointLimits, JointPath
 
     res = retargeted[0]
-    plan = np.array(json.loads(default_plan_file.read_text())["command"])
+    plan = commanded_path(default_plan_file, task, UR5_TOML)
     ik = ur5.config.ik
     # The joint path retargeting timed: the same smoothing, the same IK.
     waypoints, s = smooth_path(plan, ik.path_tolerance, ik.waypoint_spacing, task.metric_weights)

@@ -68,7 +68,9 @@ def test_the_default_command_seats_on_the_true_holder_under_the_force_limit(defa
     trial = v.trials["command"][0]
     assert 0.5 < trial.max_force < panda.config.compliance.force_limit  # it touches, and gently
     assert 0.0 < trial.time_to_seat <= s.duration
-    assert trial.final_error < 1e-3  # the spindle ends within a millimetre of where the arm puts it
+    # the supports stop the spindle short of where the arm presses it, by about the press
+    press = panda.config.compliance.seat_press
+    assert 0.5 * press < trial.final_error < press + 1e-3
 
 
 def test_a_motion_pushed_5_mm_into_the_bottom_support_jams(setup, command_motion):

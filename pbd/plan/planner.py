@@ -883,14 +883,15 @@ def command_part(pl: Planner, state: str, start: np.ndarray, goal: np.ndarray, u
 
 def chain_command(pl: Planner, seq: list[str]) -> Command:
     """The command along a sequence of states: via points where the followed segments
-    (:func:`followed_segments`) change state, each state's path between them planned
+    (:func:`followed_segments`) change state and, last, where the demonstrations end in the
+    goal (:func:`assembled_end`), each state's path between them planned
     (:meth:`Planner.plan_on`) and refined and verified (:meth:`Planner.finish`), and the
     whole checked against the planner's geometry at ``SPACING``."""
     used = followed_segments(pl, seq)
     ends = [pl.via_point(pl.ends(used[0])[0], seq[0], None)]
     for k in range(len(seq) - 1):
         ends.append(pl.via_point(pl.ends(used[k + 1])[0], seq[k + 1], seq[k]))
-    ends.append(pl.via_point(pl.ends(used[-1])[1], seq[-1], None))
+    ends.append(pl.via_point(assembled_end(pl, seq[-1], used[-1]), seq[-1], None))
     parts, methods, reasons = [], [], []
     for k, state in enumerate(seq):
         around = (seq[k - 1] if k > 0 else None, seq[k + 1] if k + 1 < len(seq) else None)
@@ -925,17 +926,32 @@ def final_formations(pl: Planner) -> dict[str, list[str]]:
     last segment of each, unless that segment is refused (what happened there is not known)
     or free space (the demonstration let go)."""
     out: dict[str, list[str]] = {}
-    last: dict[str, Segment] = {}
-    for seg in pl.segments:
-        if seg.demo not in last or seg.start > last[seg.demo].start:
-            last[seg.demo] = seg
-    for demo, seg in sorted(last.items()):
+    for demo, seg in sorted(last_segments(pl).items()):
         if seg in pl.refused or seg.state == FREE:
             log.info("%s ends in %s (%s): not taken as a goal", demo, seg.state,
                      "refused" if seg in pl.refused else "no contact")
             continue
         out.setdefault(seg.state, []).append(demo)
     return out
+
+
+def last_segments(pl: Planner) -> dict[str, Segment]:
+    """Each demonstration's last segment, demonstration -> segment."""
+    last: dict[str, Segment] = {}
+    for seg in pl.segments:
+        if seg.demo not in last or seg.start > last[seg.demo].start:
+            last[seg.demo] = seg
+    return last
+
+
+def assembled_end(pl: Planner, goal: str, used: Segment) -> np.ndarray:
+    """Where the command ends in the goal formation (y, z [m], theta [rad], delta [m]): the
+    per-coordinate median of where the demonstrations that end in it end (their last smoothed
+    configuration), so that the assembled pose is what the teachers agreed on, not one
+    reading; the end of ``used``, the goal's followed segment, when no demonstration ends in
+    the goal (a refused or let-go ending)."""
+    ends = [pl.ends(seg)[1] for seg in last_segments(pl).values() if seg.state == goal and seg not in pl.refused]
+    return np.median(np.vstack(ends), axis=0) if ends else pl.ends(used)[1]
 
 
 def _hint(task: TaskGeometry) -> str | None:

@@ -113,10 +113,12 @@ def via_point_path(plan: dict) -> np.ndarray:
     return np.asarray(via, dtype=float)
 
 
-def retargeted_motion(name: str, path: np.ndarray, task, robot, rate_hz: float) -> tuple[Motion, float]:
+def retargeted_motion(name: str, path: np.ndarray, task, robot, rate_hz: float, goal: str | None = None
+                      ) -> tuple[Motion, float]:
     """A C-space path retargeted onto the robot as the command is (robot.retarget.retarget: IK,
-    checks, Ruckig time law), its motion and its duration [s]."""
+    checks, Ruckig time law, the end pressed into the goal formation ``goal``), its motion and its
+    duration [s]."""
     from robot.retarget import retarget
 
-    res = retarget(np.asarray(path, dtype=float), task, robot)
+    res = retarget(np.asarray(path, dtype=float), task, robot, goal=goal)
     return joint_motion(name, res.timed.t, res.timed.positions, robot, rate_hz), float(res.timed.duration)

@@ -116,7 +116,8 @@ def goals_of(task, plan: dict | None) -> tuple[str, ...]:
 
 
 def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> tuple[list[Motion], dict[str, str]]:
-    """The two baselines' motions, and why one was left out (name -> reason)."""
+    """The two baselines' motions (retargeted and pressed into the goal as the command is), and why
+    one was left out (name -> reason)."""
     out, left = [], {}
     paths = {}
     if demos:
@@ -131,7 +132,7 @@ def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> t
         left["via_points"] = str(exc)
     for name, path in paths.items():
         try:
-            out.append(retargeted_motion(name, path, task, robot, rate_hz)[0])
+            out.append(retargeted_motion(name, path, task, robot, rate_hz, goals_of(task, plan)[0])[0])
         except RetargetError as exc:
             left[name] = f"not retargeted: {exc}"
     return out, left

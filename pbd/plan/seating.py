@@ -1,0 +1,75 @@
+"""The seating press: how far past the seated pose the arm commands the spindle at the end of
+the assembly, so that its compliance presses the spindle home.
+
+Method. A commanded pose exactly on the seated configuration seats the spindle only on a holder
+that is exactly where it was modelled. On one mounted a little off, the arm's spring pushes only
+where a support is in the way: a contact on the other side stays open by the misplacement. An
+impedance-controlled arm seats a part by commanding it past the seat, by more than the placement
+tolerance, and letting the supports stop it; the contact forces are then the spring's (about the
+translational stiffness [N/m] times the press depth [m]).
+
+The press is the C-space offset (dy, dz [m], dtheta [rad], 0) of least norm in the task's metric
+that closes every contact of the goal formation by ``depth`` [m] to first order: at the end
+configuration q, with G the contacts' closed-form gradients d phi / d q
+(:meth:`pbd.task.contacts.PrimitiveContact.gradient`), G[:, :3] d + G[:, 3] d_delta = -depth for
+every contact, the spring-loaded head free to take up what it can along its axis (d_delta is not
+commanded: the press leaves delta as it is). The equations along the head's column are taken out
+(its projector), and the rest solved by least squares (numpy's lstsq, minimum norm). Computed on the
+task's geometry as given; the direction does not hinge on millimetres of misplacement.
+
+Sources: impedance-controlled insertion as in Hogan, "Impedance control: an approach to
+manipulation" (1985); the contacts' C-surfaces as in Chen & Zelinsky.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from pbd.task.contacts import parse_formation
+from pbd.task.geometry import TaskGeometry
+
+log = logging.getLogger(__name__)
+
+
+def press_offset(task: TaskGeometry, formation: str, q: np.ndarray, depth: float) -> np.ndarray:
+    """The press at configuration q (4,) into a formation (its label) by depth [m]: the C-space
+    offset (4,) [m, m, rad, 0]; zeros for no contact or no depth."""
+    contacts = sorted(parse_formation(formation, task)) if formation else []
+    q = np.asarray(q, dtype=float)
+    if not contacts or depth <= 0.0:
+        return np.zeros(4)
+    grad = np.array([c.gradient(task, q) for c in contacts])
+    w = np.asarray(task.metric_weights[:3], dtype=float)
+    head = grad[:, 3]
+    keep = np.eye(len(contacts))
+    if np.linalg.norm(head) > 0.0:
+        keep -= np.outer(head, head) / float(head @ head)
+    scaled = np.linalg.lstsq(keep @ (grad[:, :3] / w), keep @ np.full(len(contacts), -depth), rcond=1e-9)[0]
+    offset = np.r_[scaled / w, 0.0]
+    closed = closing(grad, offset, depth)
+    if closed.min() < 0.5 * depth:
+        log.warning("the seating press into %s closes %s by %.2f mm only (of %.2f mm): its contacts oppose",
+                    formation, contacts[int(np.argmin(closed))].label, 1e3 * closed.min(), 1e3 * depth)
+    return offset
+
+
+def closing(grad: np.ndarray, offset: np.ndarray, depth: float) -> np.ndarray:
+    """How far [m] a press offset (4,) closes each contact (m,) to first order, gradients grad
+    (m, 4), the head taking up along its axis the least-squares share of the aim ``depth`` [m]."""
+    move = grad[:, :3] @ offset[:3]
+    head = grad[:, 3]
+    d_delta = float(head @ (-depth - move)) / float(head @ head) if np.linalg.norm(head) > 0.0 else 0.0
+    return -(move + head * d_delta)
+
+
+def with_press(command: np.ndarray, task: TaskGeometry, formation: str | None, depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """A C-space command (n, 4) that ends pressed into its goal formation: the command and one
+    more point, its end plus the press (:func:`press_offset`); and the press (4,). Unchanged
+    (and a zero press) without a formation or a depth."""
+    command = np.asarray(command, dtype=float)
+    if not formation or depth <= 0.0:
+        return command, np.zeros(4)
+    offset = press_offset(task, formation, command[-1], depth)
+    return np.vstack([command, command[-1] + offset]), offset
