@@ -727,7 +727,9 @@ def _run_on_the_robot(task, demos, out: Path, say: Callable[[str], None]) -> tup
     rep = retarget(task, out / "plan.json", out=out / "trajectory.csv", report=out / "trajectory.md").report
     say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
         f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
-        f"min clearance {1e3 * rep.min_clearance:.1f} mm -> {out / 'trajectory.csv'}")
+        f"min clearance {1e3 * rep.min_clearance:.1f} mm"
+        + (f", ends pressed {1e3 * rep.seat_press:.1f} mm into the goal" if rep.seat_press else "")
+        + f" -> {out / 'trajectory.csv'}")
     drives = drives_config()
     try:
         run = execute(out / "trajectory.csv", drives, log=out / "execute", progress=QUIET)

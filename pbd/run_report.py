@@ -53,7 +53,9 @@ def _save(fig, path: Path, dpi: int) -> Path:
 
 
 def plot_segments(plan: dict, path: Path, limit: int = 48) -> Path:
-    """Small multiples: each segment's demonstrated (red) and derived (green) body-origin path."""
+    """Small multiples: each segment's demonstrated (red) and derived (green) body-origin path,
+    each at its own scale, titled with the width of the window it shows [mm] (no tick labels:
+    measuring every axes' tick labels took most of the report's time)."""
     plt = _plt()
     segs = plan["segments"][:limit]
     n = len(segs)
@@ -68,11 +70,15 @@ def plot_segments(plan: dict, path: Path, limit: int = 48) -> Path:
         ax.plot(1e3 * d[:, 0], 1e3 * d[:, 1], color="#d02020", lw=0.8)
         if len(v):
             ax.plot(1e3 * v[:, 0], 1e3 * v[:, 1], color="#10a010", lw=1.2)
-        ax.set_title(f"{s['demo']} #{s['index']} ({s['method'][0]})", fontsize=7)
-        ax.tick_params(labelsize=5)
+        pts = np.vstack([d[:, :2]] + ([v[:, :2]] if len(v) else []))
+        width = 1e3 * float(np.ptp(pts, axis=0).max())
+        ax.set_title(f"{s['demo']} #{s['index']} ({s['method'][0]}), {width:.1f} mm", fontsize=7)
+        ax.set_xticks([])
+        ax.set_yticks([])
         ax.set_aspect("equal", adjustable="datalim")
-    fig.suptitle("demonstrated (red) and derived (green) paths of the body origin, y-z [mm]", fontsize=9)
-    fig.tight_layout()
+    fig.suptitle("demonstrated (red) and derived (green) paths of the body origin in y-z, each at its own "
+                 "scale (its window's width in the title)", fontsize=9)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=1.0 - 0.6 / (2.0 * rows), wspace=0.1, hspace=0.3)
     return _save(fig, path, dpi=110)
 
 
@@ -122,7 +128,8 @@ def plot_joints(traj, path: Path, lower: np.ndarray, upper: np.ndarray) -> Path:
     axes[0, 1].set_title("velocity (limits dashed)", fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
     axes[-1, 1].set_xlabel("t [s]")
-    fig.tight_layout()
+    # fixed margins: tight_layout measures every tick label of every axes
+    fig.subplots_adjust(left=0.08, right=0.99, bottom=0.6 / (1.4 * n), top=1.0 - 0.3 / (1.4 * n), wspace=0.18, hspace=0.12)
     return _save(fig, path, dpi=100)
 
 

@@ -25,12 +25,19 @@ from pbd.task.contacts import assembled_formation, formation_label, parse_format
 from conftest import OFFSET_TASK_FILE, REFERENCE_TASK_FILE
 
 
+@pytest.fixture(scope="module")
+def reference_set():
+    """Six simulated demonstrations (seed 0) of the reference geometry, as `pbd simulate --seed 0`
+    makes them (the embedded task is a copy of the reference task file)."""
+    return simulate(str(REFERENCE_TASK_FILE), 6, 0, SimulatorConfig(), jobs=2, progress=QUIET)
+
+
 @pytest.fixture(scope="module", params=["reference", "offset"])
 def demo_set(request, task, offset_task):
     """Six simulated demonstrations (seed 0) of each geometry, and the geometry."""
-    path, geo = (REFERENCE_TASK_FILE, task) if request.param == "reference" else (OFFSET_TASK_FILE, offset_task)
-    demos = simulate(str(path), 6, 0, SimulatorConfig(), jobs=2, progress=QUIET)
-    return geo, demos
+    if request.param == "reference":
+        return task, request.getfixturevalue("reference_set")
+    return offset_task, simulate(str(OFFSET_TASK_FILE), 6, 0, SimulatorConfig(), jobs=2, progress=QUIET)
 
 
 # --- requirements -------------------------------------------------------------------------------
@@ -110,12 +117,15 @@ def test_force_spikes_at_contact_changes(demo_set):
     assert after > before + 1.0
 
 
-def test_embedded_default_is_what_seed_0_makes_to_within_a_micrometre(task):
+def test_embedded_default_is_what_seed_0_makes_to_within_a_micrometre(task, reference_set):
     """The committed default set is what `pbd simulate --seed 0` makes now, on this CPU and BLAS:
     every sample within 1 um / 1 urad / 1e-4 N (pbd.sim.reproduction), labels and states exact."""
+    from pbd.task.geometry import default_task_path
+
+    assert default_task_path().read_bytes() == REFERENCE_TASK_FILE.read_bytes()  # what `--task` defaults to
     stored = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
     assert len(stored) == 6
-    fresh = simulate(None, 6, 0, SimulatorConfig(), jobs=2, progress=QUIET)
+    fresh = reference_set
     agreement = compare_sets(fresh, stored)
     assert agreement.agrees, agreement.describe()
     assert agreement.samples == sum(len(d) for d in stored)
@@ -150,9 +160,9 @@ def test_sets_that_differ_by_a_millimetre_are_told_apart(task):
     assert not relabelled.agrees and "labels differ at 1 samples (first 10)" in relabelled.describe()
 
 
-def test_deterministic_per_seed(task):
-    a = simulate_demo(task, 2, 7)
-    b = simulate_demo(task, 2, 7)
+def test_deterministic_per_seed(task, reference_set):
+    a = reference_set[2]  # seed 0, index 2, made in a worker process
+    b = simulate_demo(task, 2, 0)
     c = simulate_demo(task, 2, 8)
     assert np.array_equal(a.q, b.q) and a.label == b.label
     assert not np.array_equal(a.q, c.q)
