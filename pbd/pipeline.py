@@ -342,14 +342,14 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
 
 
 def _command(plan) -> tuple[np.ndarray, str | None, str | None]:
-    """A plan's command (n, 4), its goal formation (the label it ends pressed into; None if the
-    plan names none) and the file it came from (None for a Plan in memory)."""
-    if isinstance(plan, (str, os.PathLike)):
-        from pbd.plan.planner import read_plan
+    """A plan's command (n, 4), the formation it ends in (pbd.plan.planner.plan_goal: the label
+    it ends pressed into) and the file it came from (None for a Plan in memory)."""
+    from pbd.plan.planner import plan_goal, read_plan
 
+    if isinstance(plan, (str, os.PathLike)):
         data = read_plan(plan)
-        return data["command"], data.get("goal") or None, str(plan)
-    return np.asarray(plan.command, dtype=float), plan.goal or plan.sequence[-1], None
+        return data["command"], plan_goal(data), str(plan)
+    return np.asarray(plan.command, dtype=float), plan_goal(plan), None
 
 
 def _trajectory_meta(robot, source_plan: str | None, report) -> dict:

@@ -54,7 +54,7 @@ def _save(fig, path: Path, dpi: int) -> Path:
 
 def plot_segments(plan: dict, path: Path, limit: int = 48) -> Path:
     """Small multiples: each segment's demonstrated (red) and derived (green) body-origin path,
-    each at its own scale, titled with the width of the window it shows [mm] (no tick labels:
+    each at its own scale, titled with the larger extent of its paths [mm] (no tick labels:
     measuring every axes' tick labels took most of the report's time)."""
     plt = _plt()
     segs = plan["segments"][:limit]
@@ -77,7 +77,7 @@ def plot_segments(plan: dict, path: Path, limit: int = 48) -> Path:
         ax.set_yticks([])
         ax.set_aspect("equal", adjustable="datalim")
     fig.suptitle("demonstrated (red) and derived (green) paths of the body origin in y-z, each at its own "
-                 "scale (its window's width in the title)", fontsize=9)
+                 "scale (the paths' larger extent in the title)", fontsize=9)
     fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=1.0 - 0.6 / (2.0 * rows), wspace=0.1, hspace=0.3)
     return _save(fig, path, dpi=110)
 
@@ -371,8 +371,10 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
     rep = traj.meta.get("report", {})
     lines = [f"# pbd run: {task.name}", ""]
     if rep:
-        lines += [f"Trajectory: {rep['duration']:.2f} s at {rep['rate_hz']:g} Hz, deviation from the plan "
-                  f"{1e3 * rep['max_position_deviation']:.3f} mm / {np.degrees(rep['max_angle_deviation']):.3f} deg, "
+        press = rep.get("seat_press", 0.0)
+        lines += [f"Trajectory: {rep['duration']:.2f} s at {rep['rate_hz']:g} Hz, deviation from the plan"
+                  + (f" and its seating press ({1e3 * press:.2f} mm into the goal)" if press else "")
+                  + f" {1e3 * rep['max_position_deviation']:.3f} mm / {np.degrees(rep['max_angle_deviation']):.3f} deg, "
                   f"min clearance {1e3 * rep['min_clearance']:.1f} mm, min manipulability "
                   f"{rep['min_manipulability']:.3f}.", ""]
     notes = {}  # pictures not drawn: name -> the sentence in their place

@@ -194,14 +194,15 @@ class ComplianceConfig:
     translation [N/m]: along y and z; rotation [N*m/rad]: about the task plane's normal;
     force_limit [N]: a contact force beyond it is a jam (the arm's collision reflex stops there);
     seat_press [m]: how far past the seated pose the trajectory ends, so that the stiffness
-    presses the spindle home on a holder mounted off its model (pbd.plan.seating; 0: no press);
+    presses the spindle home on a holder mounted off its model (pbd.plan.seating; 0, the
+    default for a config that does not say: no press);
     source: where the figures come from, in words (reports quote it).
     """
 
     translation: float = 3000.0
     rotation: float = 100.0
     force_limit: float = 10.0
-    seat_press: float = 0.0015
+    seat_press: float = 0.0
     source: str = "stated"
 
 
@@ -362,7 +363,8 @@ def check_robot_config(cfg: RobotConfig) -> RobotConfig:
     press = cfg.compliance.seat_press
     k.require("seat_press", press, bool(np.isfinite(press) and press >= 0), "must be a finite number >= 0 m")
     k.require("seat_press", press, bool(press * cfg.compliance.translation < cfg.compliance.force_limit),
-              f"its spring force alone ({press * cfg.compliance.translation:g} N) reaches force_limit")
+              f"its spring force alone ({press * cfg.compliance.translation:g} N) reaches force_limit "
+              f"(a stiff arm: set seat_press = 0)")
     return cfg
 
 

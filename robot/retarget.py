@@ -48,8 +48,9 @@ class RetargetReport:
     clearance_pair; min_manipulability [-]; ik_position_error [m] and ik_angle_error [rad]: the
     worst waypoint; max_joint_step [rad] between successive waypoints; waypoints; samples;
     in_contact: the fraction of waypoints under the contact speed limit; rounds: profile rounds;
-    seat_press [m]: how far the end presses past the plan's (0: not pressed), seat_press_offset:
-    that press in C-space (dy, dz [m], dtheta [rad], 0).
+    seat_press [m]: how far the press past the plan's end closes the goal's contacts (the least
+    of them, to first order; 0: not pressed), seat_press_offset: that press in C-space (dy, dz
+    [m], dtheta [rad], 0).
     """
 
     duration: float
@@ -88,13 +89,13 @@ class RetargetReport:
             f"{self.waypoints} waypoints ({100 * self.in_contact:.0f} % under the contact speed limit), mode {self.mode}",
             f"peaks as fractions of the limits: velocity {worst(self.peak_velocity)}, acceleration "
             f"{worst(self.peak_acceleration)}, jerk {worst(self.peak_jerk)}",
-            f"deviation from the plan: {1e3 * self.max_position_deviation:.3f} mm, "
+            f"deviation from the plan and its seating press: {1e3 * self.max_position_deviation:.3f} mm, "
             f"{math.degrees(self.max_angle_deviation):.3f} deg (out of plane {1e3 * self.max_out_of_plane:.4f} mm)",
             f"IK worst waypoint {1e3 * self.ik_position_error:.5f} mm, {math.degrees(self.ik_angle_error):.5f} deg; "
             f"largest joint step {self.max_joint_step:.4f} rad",
             f"min clearance {1e3 * self.min_clearance:.1f} mm ({self.clearance_pair}); "
             f"min manipulability {self.min_manipulability:.4f}",
-        ] + ([f"ends pressed {1e3 * self.seat_press:.2f} mm past the plan's end into its goal formation "
+        ] + ([f"ends pressed {1e3 * self.seat_press:.2f} mm past the plan's end into its goal formation (every contact) "
               f"(dy {1e3 * self.seat_press_offset[0]:.2f} mm, dz {1e3 * self.seat_press_offset[1]:.2f} mm, "
               f"dtheta {math.degrees(self.seat_press_offset[2]):.3f} deg)"] if self.seat_press else [])
 
@@ -226,6 +227,18 @@ def tcp_speed_check(robot: RobotModel, task: TaskGeometry, s: np.ndarray, contac
     return check
 
 
+def check_press(press, compliance, plan_command: np.ndarray) -> None:
+    """A RetargetError (at the plan's last point) if the seating press's translation alone
+    would spring the arm to its jam limit: ``compliance.translation`` [N/m] times the press's
+    length in y and z [m] against ``compliance.force_limit`` [N]."""
+    force = compliance.translation * float(np.linalg.norm(press.offset[:2]))
+    if force >= compliance.force_limit:
+        raise RetargetError(len(plan_command) - 1, plan_command[-1],
+                            f"the seating press into {press.formation} moves the end {1e3 * np.linalg.norm(press.offset[:2]):.2f} mm: "
+                            f"{force:.1f} N of spring at {compliance.translation:g} N/m, not under the jam limit "
+                            f"{compliance.force_limit:g} N (lower [compliance] seat_press)")
+
+
 def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, reduced_speed: bool = False,
              checker: CollisionChecker | None = None, progress=None, goal: str | None = None) -> Retargeted:
     """Map a C-space command path (n, 4) onto the robot, pressed at its end into the goal
@@ -233,6 +246,7 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
     cfg = robot.config
     weights = task.metric_weights
     command, press = with_press(plan_command, task, goal, cfg.compliance.seat_press if goal else 0.0)
+    check_press(press, cfg.compliance, plan_command)
     waypoints, s = smooth_path(command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, weights)
     if len(waypoints) < 2:
         raise RetargetError(0, waypoints[0], "the command path has no length: nothing to retarget")
@@ -259,5 +273,5 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
         min_manipulability=ik_fig["min_manipulability"], ik_position_error=ik_fig["position_error"],
         ik_angle_error=ik_fig["angle_error"], max_joint_step=ik_fig["max_joint_step"],
         in_contact=float(contact.mean()), mode="reduced-speed" if reduced_speed else "normal", rounds=timed.rounds,
-        seat_press=cfg.compliance.seat_press if press.any() else 0.0, seat_press_offset=press.tolist())
+        seat_press=press.achieved, seat_press_offset=press.offset.tolist())
     return Retargeted(list(robot.joints), timed, waypoints, Q, report)

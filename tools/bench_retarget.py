@@ -61,7 +61,8 @@ def toppra_duration(s, Q, limits, cap) -> float:
 
 def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> None:
     logging.disable(logging.WARNING)
-    from pbd.plan.planner import read_plan
+    from pbd.plan.planner import plan_goal, read_plan
+    from pbd.plan.seating import with_press
     from pbd.task.geometry import load_default_task
     from robot.config import load_default_robot, load_robot_config
     from robot.kinematics import RobotModel
@@ -75,9 +76,11 @@ def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> 
     cfg = robot.config
     print(f"robot: {cfg.model.name} ({cfg.source})")
     w = task.metric_weights
-    _, s = smooth_path(plan["command"], cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, w)
+    # what pbd retarget follows: the plan's command and its seating press into the plan's goal
+    command = with_press(plan["command"], task, plan_goal(plan), cfg.compliance.seat_press)[0]
+    _, s = smooth_path(command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, w)
     # The same smoothing, with the spacing that gives 2,000 waypoints.
-    waypoints, s = smooth_path(plan["command"], cfg.ik.path_tolerance, s[-1] / 1999, w)
+    waypoints, s = smooth_path(command, cfg.ik.path_tolerance, s[-1] / 1999, w)
     print(f"path: {len(waypoints)} waypoints over {1e3 * s[-1]:.1f} mm (C-space metric)")
     ik_times = []
     for _ in range(repeat):
@@ -104,12 +107,12 @@ def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> 
     t_toppra = time.perf_counter() - t0
     print(f"duration {timed.duration:.3f} s vs toppra (velocity + acceleration limits, same caps) {ref:.3f} s "
           f"(toppra took {t_toppra:.2f} s): ratio {timed.duration / ref:.3f} (requirement <= 1.25)")
-    compare_written(robot, task, plan["command"])
+    compare_written(robot, task, command)
 
 
 def compare_written(robot, task, command) -> None:
-    """The trajectory pbd retarget writes (the config's own waypoint spacing) against toppra on
-    the same joint path and caps."""
+    """The trajectory pbd retarget writes (the config's own waypoint spacing; command: the plan's
+    command already pressed into its goal) against toppra on the same joint path and caps."""
     from robot.retarget import retarget, smooth_path, speed_caps
     from robot.timing import JointLimits
 

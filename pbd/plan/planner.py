@@ -1120,5 +1120,20 @@ def read_plan(path: str | Path) -> dict:
             isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in p)
         if not ok:
             raise PlanFormatError(path, f"command[{i}] must be four finite numbers [y, z, theta, delta], got {p!r}")
+    if not isinstance(data.get("goal", ""), str):
+        raise PlanFormatError(path, f"'goal' must be a formation's label, got {data['goal']!r}")
+    sequence = data.get("sequence", [])
+    if not isinstance(sequence, list) or not all(isinstance(st, str) for st in sequence):
+        raise PlanFormatError(path, "'sequence' must list contact states by their labels")
     data["command"] = np.asarray(command, dtype=float)
     return data
+
+
+def plan_goal(plan) -> str | None:
+    """The formation a plan ends in (a Plan or read_plan's dict): its goal, else the last state
+    of its sequence (a plan written before goals were chosen); None if it names neither."""
+    if isinstance(plan, dict):
+        goal, sequence = plan.get("goal"), plan.get("sequence") or []
+    else:
+        goal, sequence = plan.goal, plan.sequence
+    return goal or (sequence[-1] if sequence else None)

@@ -107,12 +107,13 @@ def trusted_holder(task, truth=None, model=None) -> tuple[object, str, HolderErr
 
 
 def goals_of(task, plan: dict | None) -> tuple[str, ...]:
-    """The goal formations: the plan's goal, else the task file's assembled formation."""
+    """The goal formations: the formation the plan ends in (pbd.plan.planner.plan_goal, the one
+    its trajectory is pressed into), else the task file's assembled formation."""
+    from pbd.plan.planner import plan_goal
     from pbd.task.contacts import assembled_formation, formation_label
 
-    if plan is not None and plan.get("goal"):
-        return (str(plan["goal"]),)
-    return (formation_label(assembled_formation(task)),)
+    goal = plan_goal(plan) if plan is not None else None
+    return (str(goal),) if goal else (formation_label(assembled_formation(task)),)
 
 
 def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> tuple[list[Motion], dict[str, str]]:
