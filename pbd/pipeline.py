@@ -323,8 +323,8 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
     plan: a plan file or a Plan; robot: a robot config (None: the embedded Panda); out: the
     trajectory to write (pbd-trajectory/1, .csv + .json), written only if every waypoint
     passed; reduced_speed: the TCP at the reduced speed (0.25 m/s) everywhere. The trajectory
-    ends pressed into the plan's goal formation by the robot's ``[compliance] seat_press``
-    (pbd.plan.seating)."""
+    ends pressed into the plan's goal formation through the robot's ``[compliance]`` stiffness
+    and placement tolerance (pbd.plan.seating)."""
     from pbd.io.trajectory import JointTrajectory, write_trajectory
     from robot.kinematics import RobotModel
     from robot.retarget import retarget as solve
@@ -724,11 +724,14 @@ def _run_fit_and_denoise(task, demos, out: Path, progress: Progress) -> None:
 def _run_on_the_robot(task, demos, out: Path, say: Callable[[str], None]) -> tuple[object, bool]:
     """pbd run's steps 6 to 9: retarget, execute on virtual CiA 402 drives, verify, preview; the
     motion's Stop and whether the verification seated the spindle."""
+    from pbd.plan.seating import pushes
+
     rep = retarget(task, out / "plan.json", out=out / "trajectory.csv", report=out / "trajectory.md").report
     say(f"6. retarget: {rep.waypoints} waypoints through IK, {rep.duration:.2f} s at {rep.rate_hz:g} Hz, "
         f"deviation {1e3 * rep.max_position_deviation:.3f} mm / {np.degrees(rep.max_angle_deviation):.3f} deg, "
         f"min clearance {1e3 * rep.min_clearance:.1f} mm"
-        + (f", ends pressed {1e3 * rep.seat_press:.1f} mm into the goal" if rep.seat_press else "")
+        + (f", ends pressed into the goal ({pushes(rep.seat_forces)}; margin {rep.seat_margin:.2f} N over the "
+           f"placement tolerance)" if rep.seat_forces else "")
         + f" -> {out / 'trajectory.csv'}")
     drives = drives_config()
     try:

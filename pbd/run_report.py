@@ -28,6 +28,7 @@ import numpy as np
 
 from pbd.errors import InputError
 from pbd.io.atomic import replacing, write_text
+from pbd.plan.seating import pushes
 from pbd.task.geometry import TaskGeometry
 
 log = logging.getLogger(__name__)
@@ -371,9 +372,9 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
     rep = traj.meta.get("report", {})
     lines = [f"# pbd run: {task.name}", ""]
     if rep:
-        press = rep.get("seat_press", 0.0)
+        press = rep.get("seat_forces", {})
         lines += [f"Trajectory: {rep['duration']:.2f} s at {rep['rate_hz']:g} Hz, deviation from the plan"
-                  + (f" and its seating press ({1e3 * press:.2f} mm into the goal)" if press else "")
+                  + (f" and its seating press ({pushes(press)})" if press else "")
                   + f" {1e3 * rep['max_position_deviation']:.3f} mm / {np.degrees(rep['max_angle_deviation']):.3f} deg, "
                   f"min clearance {1e3 * rep['min_clearance']:.1f} mm, min manipulability "
                   f"{rep['min_manipulability']:.3f}.", ""]

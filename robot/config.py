@@ -193,16 +193,17 @@ class ComplianceConfig:
 
     translation [N/m]: along y and z; rotation [N*m/rad]: about the task plane's normal;
     force_limit [N]: a contact force beyond it is a jam (the arm's collision reflex stops there);
-    seat_press [m]: how far past the seated pose the trajectory ends, so that the stiffness
-    presses the spindle home on a holder mounted off its model (pbd.plan.seating; 0, the
-    default for a config that does not say: no press);
+    seat_placement [m], seat_angle [deg]: the holder placement error (+- in y and z, +- about the
+    seat rebate floor's centre) that the trajectory's end is pressed to seat through
+    (pbd.plan.seating); both 0, the default for a config that does not say: no press;
     source: where the figures come from, in words (reports quote it).
     """
 
     translation: float = 3000.0
     rotation: float = 100.0
     force_limit: float = 10.0
-    seat_press: float = 0.0
+    seat_placement: float = 0.0
+    seat_angle: float = 0.0
     source: str = "stated"
 
 
@@ -360,11 +361,9 @@ def check_robot_config(cfg: RobotConfig) -> RobotConfig:
     for key, unit in (("translation", "N/m"), ("rotation", "N*m/rad"), ("force_limit", "N")):
         v = getattr(cfg.compliance, key)
         k.require(key, v, bool(np.isfinite(v) and v > 0), f"must be a finite number > 0 {unit}")
-    press = cfg.compliance.seat_press
-    k.require("seat_press", press, bool(np.isfinite(press) and press >= 0), "must be a finite number >= 0 m")
-    k.require("seat_press", press, bool(press * cfg.compliance.translation < cfg.compliance.force_limit),
-              f"its spring force alone ({press * cfg.compliance.translation:g} N) reaches force_limit "
-              f"(a stiff arm: set seat_press = 0)")
+    for key, unit, top in (("seat_placement", "m", 0.01), ("seat_angle", "deg", 10.0)):
+        v = getattr(cfg.compliance, key)
+        k.require(key, v, bool(np.isfinite(v) and 0 <= v <= top), f"must be a finite number from 0 to {top:g} {unit}")
     return cfg
 
 

@@ -8,9 +8,10 @@ time-parameterise (robot.timing) and measure what came out (deviation from the c
 forward kinematics, peaks against limits by finite differences, clearance, manipulability). The
 resampling and smoothing of the command path is :mod:`pbd.plan.path_smoothing`.
 
-Given the goal formation, the command ends pressed into it (:mod:`pbd.plan.seating`, by the
-robot config's ``[compliance] seat_press``): one more point past the plan's last, so that the
-arm's stiffness presses the spindle home on a holder mounted off its model. The commanded path
+Given the goal formation, the command ends pressed into it (:mod:`pbd.plan.seating`, through
+the robot config's ``[compliance]`` stiffness and placement tolerance, ``seat_placement`` and
+``seat_angle``): one more point past the plan's last, so that the arm's stiffness presses the
+spindle home on a holder mounted off its model. The commanded path
 is then the plan and that press; the deviation is measured against it.
 """
 
@@ -25,7 +26,8 @@ import pinocchio as pin
 
 from pbd.errors import RetargetError
 from pbd.plan.path_smoothing import path_deviation, smooth_path
-from pbd.plan.seating import with_press
+from pbd.plan.seating import pushes, with_press
+from pbd.verify.campaign import seating_of
 from pbd.task.clearance import clearance
 from pbd.task.geometry import TaskGeometry
 from robot.collision import CollisionChecker
@@ -48,9 +50,10 @@ class RetargetReport:
     clearance_pair; min_manipulability [-]; ik_position_error [m] and ik_angle_error [rad]: the
     worst waypoint; max_joint_step [rad] between successive waypoints; waypoints; samples;
     in_contact: the fraction of waypoints under the contact speed limit; rounds: profile rounds;
-    seat_press [m]: how far the press past the plan's end closes the goal's contacts (the least
-    of them, to first order; 0: not pressed), seat_press_offset: that press in C-space (dy, dz
-    [m], dtheta [rad], 0).
+    seat_forces: each support's push [N] at the press on the holder as modelled (empty: not
+    pressed); seat_margin [N]: the press's least margin over the config's placement tolerance
+    (a contact still pushing, a support under the jam limit; first order); seat_press_offset: the
+    press in C-space (dy, dz [m], dtheta [rad], 0).
     """
 
     duration: float
@@ -73,7 +76,8 @@ class RetargetReport:
     in_contact: float
     mode: str
     rounds: int
-    seat_press: float = 0.0
+    seat_forces: dict = field(default_factory=dict)
+    seat_margin: float = 0.0
     seat_press_offset: list = field(default_factory=lambda: [0.0] * 4)
 
     def to_dict(self) -> dict:
@@ -95,9 +99,10 @@ class RetargetReport:
             f"largest joint step {self.max_joint_step:.4f} rad",
             f"min clearance {1e3 * self.min_clearance:.1f} mm ({self.clearance_pair}); "
             f"min manipulability {self.min_manipulability:.4f}",
-        ] + ([f"ends pressed {1e3 * self.seat_press:.2f} mm past the plan's end into its goal formation (every contact) "
+        ] + ([f"ends pressed into its goal formation, pushing {pushes(self.seat_forces)} "
               f"(dy {1e3 * self.seat_press_offset[0]:.2f} mm, dz {1e3 * self.seat_press_offset[1]:.2f} mm, "
-              f"dtheta {math.degrees(self.seat_press_offset[2]):.3f} deg)"] if self.seat_press else [])
+              f"dtheta {math.degrees(self.seat_press_offset[2]):.3f} deg past the plan's end); over the placement "
+              f"tolerance a margin of {self.seat_margin:.2f} N"] if self.seat_forces else [])
 
 
 @dataclass
@@ -228,15 +233,16 @@ def tcp_speed_check(robot: RobotModel, task: TaskGeometry, s: np.ndarray, contac
 
 
 def check_press(press, compliance, plan_command: np.ndarray) -> None:
-    """A RetargetError (at the plan's last point) if the seating press's translation alone
-    would spring the arm to its jam limit: ``compliance.translation`` [N/m] times the press's
-    length in y and z [m] against ``compliance.force_limit`` [N]."""
-    force = compliance.translation * float(np.linalg.norm(press.offset[:2]))
-    if force >= compliance.force_limit:
+    """A RetargetError (at the plan's last point) if the seating press would push a support to
+    the jam limit on the holder as modelled: the sum of its contacts' forces [N] against
+    ``compliance.force_limit`` [N]."""
+    forces = press.support_forces
+    worst = max(forces, key=forces.get, default=None)
+    if worst is not None and forces[worst] >= compliance.force_limit:
         raise RetargetError(len(plan_command) - 1, plan_command[-1],
-                            f"the seating press into {press.formation} moves the end {1e3 * np.linalg.norm(press.offset[:2]):.2f} mm: "
-                            f"{force:.1f} N of spring at {compliance.translation:g} N/m, not under the jam limit "
-                            f"{compliance.force_limit:g} N (lower [compliance] seat_press)")
+                            f"the seating press into {press.formation} pushes {worst} with {forces[worst]:.1f} N, "
+                            f"not under the jam limit {compliance.force_limit:g} N (narrow [compliance] "
+                            f"seat_placement and seat_angle)")
 
 
 def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, reduced_speed: bool = False,
@@ -245,7 +251,7 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
     formation ``goal`` (a label; None: not pressed); raises RetargetError at the first bad waypoint."""
     cfg = robot.config
     weights = task.metric_weights
-    command, press = with_press(plan_command, task, goal, cfg.compliance.seat_press if goal else 0.0)
+    command, press = with_press(plan_command, task, goal, seating_of(cfg.compliance))
     check_press(press, cfg.compliance, plan_command)
     waypoints, s = smooth_path(command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, weights)
     if len(waypoints) < 2:
@@ -273,5 +279,6 @@ def retarget(plan_command: np.ndarray, task: TaskGeometry, robot: RobotModel, re
         min_manipulability=ik_fig["min_manipulability"], ik_position_error=ik_fig["position_error"],
         ik_angle_error=ik_fig["angle_error"], max_joint_step=ik_fig["max_joint_step"],
         in_contact=float(contact.mean()), mode="reduced-speed" if reduced_speed else "normal", rounds=timed.rounds,
-        seat_press=press.achieved, seat_press_offset=press.offset.tolist())
+        seat_forces=press.support_forces if press.pressing else {}, seat_margin=press.margin if press.pressing else 0.0,
+        seat_press_offset=press.offset.tolist())
     return Retargeted(list(robot.joints), timed, waypoints, Q, report)

@@ -298,12 +298,13 @@ def retargeted(default_plan_file, tmp_path_factory):
 
 def commanded_path(plan_file: Path, task, robot_toml: Path) -> np.ndarray:
     """What retargeting is to follow (n, 4): the plan's command and its seating press into the
-    plan's goal (pbd.plan.seating, by the robot config's [compliance] seat_press)."""
+    plan's goal (pbd.plan.seating, by the robot config's [compliance])."""
     from pbd.plan.seating import with_press
+    from pbd.verify.campaign import seating_of
 
     plan = json.loads(Path(plan_file).read_text())
-    depth = load_robot_config(robot_toml).compliance.seat_press
-    return with_press(np.array(plan["command"]), task, plan["goal"], depth)[0]
+    seating = seating_of(load_robot_config(robot_toml).compliance)
+    return with_press(np.array(plan["command"]), task, plan["goal"], seating)[0]
 
 
 def _fk_cspace(meta, traj):

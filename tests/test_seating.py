@@ -1,43 +1,48 @@
-"""The seating press: the trajectory ends a little past the seated pose so that the arm's
-stiffness presses the spindle home.
+"""The seating press: the trajectory ends past the seated pose so that the arm's stiffness
+presses the spindle home on a holder mounted off its model.
 
-Physical bounds asserted: the press closes every goal contact by its depth (finite differences of
-the contacts' signed distances, the head free along its axis), it is the least such offset
-(scipy's SLSQP as the oracle, on formations pressed straight and at an angle), contacts that
-oppose are said to, a press that alone would spring to the jam limit is refused, the retargeted
-trajectory ends where the press puts it, and on a holder mounted a millimetre away from the arm
-the pressed motion seats where the unpressed one hangs open, its forces under the jam limit.
+Physical bounds asserted: the holder's placement opens the contacts as the moved holder's finite
+differences say; the linearised seat solves its complementarity problem (gaps and forces
+non-negative, never both) and agrees with the quasi-static contact model (the one verification
+runs) on the default four-contact seat and the offset-narrow three-contact one; the press leaves
+the spindle on its seat with the model's forces, under the jam limit; no offset a random search
+finds has a wider margin; on the default holder the pressed motion seats at every corner of the
+placement tolerance without jamming, where the unpressed one hangs open a millimetre away; a press
+that would jam on the modelled holder is refused; the retargeted trajectory ends where the press
+puts it; the config's tolerance is checked.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.optimize import minimize
+from scipy.optimize import least_squares
 
 from pbd.errors import ConfigError, PlanFormatError, RetargetError
 from pbd.io.trajectory import read_trajectory
 from pbd.plan.planner import plan_goal, read_plan
-from pbd.plan.seating import Press, seating_press, with_press
-from pbd.task.contacts import PrimitiveContact
-from pbd.task.contacts import parse_formation
-from pbd.verify.campaign import grip_of
-from pbd.verify.trial import TrialRunner, contact_gaps
-from pbd.verify.holder import placed
+from pbd.plan.seating import SEAT_DRIFT, LinearSeat, Press, Seating, placement_sensitivity, seating_press, with_press
+from pbd.sim.quasistatic import QuasiStaticContact
+from pbd.task.contacts import ContactCatalogue, parse_formation
+from pbd.task.geometry import load_task
+from pbd.verify.campaign import grip_of, seating_of
+from pbd.verify.holder import placed, seat_floor_centre
 from pbd.verify.motions import trajectory_motion
+from pbd.verify.trial import TrialRunner, contact_gaps
 from robot.config import ComplianceConfig, robot_config_from_dict
 from robot.retarget import check_press
 
 ROOT = Path(__file__).resolve().parent.parent
-DEPTH = 1.5e-3
-#: the default goal (four contacts, pressed straight down) and parts of it that are pressed at an
-#: angle (their press turns the spindle: the task metric's weight on theta decides how much)
-FORMATIONS = ["goal", "body.v0/bottom.e4", "body.v0/bottom.e4+head.v2/top.e2", "body.v1/bottom.e4+head.v3/top.e2"]
+NARROW_GOAL = "body.v0/bottom.e4+head.v2/top.e2+top.v4/head.e1"
+#: within micrometres of where the offset-narrow demonstrations end seated (tools/make_variant.py)
+NARROW_END = np.array([0.554654, 0.21338091, 0.02904867, 0.00559094])
 
 
 @pytest.fixture(scope="module")
@@ -45,84 +50,148 @@ def plan(default_plan_file):
     return json.loads(default_plan_file.read_text())
 
 
-def _head_delta(task, contacts, q: np.ndarray, offset: np.ndarray) -> float:
-    """The head compression that best closes every contact at q + offset, by least squares on
-    the contacts' actual signed distances (not their gradients)."""
-    from scipy.optimize import least_squares
-
-    base = np.array([c.phi(task, q) for c in contacts])
-
-    def residual(x):
-        moved = q + offset + np.array([0.0, 0.0, 0.0, x[0]])
-        return np.array([c.phi(task, moved) for c in contacts]) - (base - DEPTH)
-
-    return float(least_squares(residual, [0.0]).x[0])
+@pytest.fixture(scope="module")
+def seating(panda) -> Seating:
+    return seating_of(panda.config.compliance)
 
 
-def _formation(plan, name: str) -> str:
-    return plan["goal"] if name == "goal" else name
+@pytest.fixture(scope="module")
+def narrow():
+    """(task, seated q) of the offset-narrow holder on its three contacts, solved exactly."""
+    task = load_task(ROOT / "config" / "tasks" / "spindle_offset_narrow.toml")
+    contacts = sorted(parse_formation(NARROW_GOAL, task))
+    fit = least_squares(lambda x: [float(c.phi(task, np.r_[x, NARROW_END[3]])) for c in contacts], NARROW_END[:3],
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    q = np.r_[fit.x, NARROW_END[3]]
+    assert max(abs(float(c.phi(task, q))) for c in contacts) < 1e-9
+    return task, q
 
 
-@pytest.mark.parametrize("name", FORMATIONS)
-def test_the_press_closes_every_contact_by_its_depth_with_the_head_free(task, plan, name):
-    formation = _formation(plan, name)
+def _seats(task, plan, narrow):
+    """(task, formation, seated q) of the default goal and of the offset-narrow one."""
+    return [(task, plan["goal"], np.asarray(plan["command"][-1], dtype=float)), (narrow[0], NARROW_GOAL, narrow[1])]
+
+
+def test_a_holder_s_placement_opens_the_contacts_as_the_moved_holder_s_finite_differences_say(task, plan):
     q = np.asarray(plan["command"][-1], dtype=float)
-    contacts = sorted(parse_formation(formation, task))
-    press = seating_press(task, formation, q, DEPTH)
+    catalogue = ContactCatalogue(task).contacts
+    contacts = [c for c in catalogue if c.type == "VE"][:4] + [c for c in catalogue if c.type == "EV"][:4]
+    pivot = seat_floor_centre(task)
+    ours = placement_sensitivity(task, contacts, q, pivot)
+    h = np.array([1e-6, 1e-6, 1e-5])
+    for j in range(3):
+        step = np.zeros(3)
+        step[j] = h[j]
+        fd = [(float(c.phi(placed(task, step), q)) - float(c.phi(placed(task, -step), q))) / (2 * h[j]) for c in contacts]
+        assert np.allclose(ours[:, j], fd, atol=1e-7), (j, ours[:, j], fd)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_linear_seat_solves_its_complementarity_problem(task, plan, narrow, seating, seed):
+    """Gaps g = W lambda + e, g >= 0, lambda >= 0, g . lambda = 0: for random offsets and
+    placements around either seat."""
+    rng = np.random.default_rng(seed)
+    for t, formation, q in _seats(task, plan, narrow):
+        seat = LinearSeat(t, sorted(parse_formation(formation, t)), q, seating)
+        offsets = rng.uniform(-1, 1, (40, 3)) * [2e-3, 2e-3, 0.02]
+        placements = rng.uniform(-1, 1, (6, 3)) * [1e-3, 1e-3, math.radians(0.5)]
+        gaps, forces = seat.solve(offsets, placements)
+        assert np.all(np.isfinite(gaps)) and np.all(gaps >= 0) and np.all(forces >= 0)
+        assert np.all(np.abs(gaps * forces) < 1e-9)  # [m N]: one or the other
+        e = (offsets @ seat.commanded.T)[:, None, :] + (placements @ seat.placing.T)[None] + seat.pushed
+        assert np.allclose(gaps, e + forces @ seat.compliance.T, atol=1e-9)
+
+
+def _support_forces(task, contacts, forces) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for c, f in zip(contacts, forces):
+        out[c.support] = out.get(c.support, 0.0) + float(f)
+    return out
+
+
+@pytest.mark.parametrize("which", ["default", "narrow"])
+def test_the_press_leaves_the_spindle_on_its_seat_with_the_contact_model_s_forces(task, plan, narrow, seating, panda,
+                                                                                   which):
+    t, formation, q = _seats(task, plan, narrow)[which == "narrow"]
+    press = seating_press(t, formation, q, seating)
+    assert press.pressing and press.margin > 0.0
     assert press.offset[3] == 0.0  # delta is not commanded
-    d_delta = _head_delta(task, contacts, q, press.offset)
-    moved = q + press.offset + np.array([0.0, 0.0, 0.0, d_delta])
-    closed = np.array([c.phi(task, q) - c.phi(task, moved) for c in contacts])
-    # to first order: the curvature over 1.5 mm leaves a few micrometres
-    assert np.all(np.abs(closed - DEPTH) < 0.05 * DEPTH), closed
-    assert press.closed == pytest.approx(np.full(len(contacts), DEPTH), abs=1e-9)
-    assert press.achieved == pytest.approx(DEPTH)
-    assert np.linalg.norm(press.offset[:2]) < 3 * DEPTH  # a press, not a move
+    st = QuasiStaticContact(t, grip_of(panda.config.compliance)).project(q, q + press.offset)
+    w = t.metric_weights[:3]
+    # on the seat: the spring gives what the press commands, to within the drift allowed and the
+    # linearisation's second order
+    assert np.linalg.norm((st.q - q)[:3] * w) < SEAT_DRIFT + 20e-6
+    model = _support_forces(t, st.contacts, st.forces)
+    ours = press.support_forces
+    assert set(model) == set(ours)
+    for support, f in ours.items():
+        assert abs(model[support] - f) < 0.05 * f + 0.05, (support, model, ours)
+        assert 0.5 < f < seating.force_limit  # it pushes, and under the jam limit
 
 
-@pytest.mark.parametrize("name", FORMATIONS)
-def test_the_press_is_the_least_offset_in_the_task_metric_that_closes_the_contacts(task, plan, name):
-    formation = _formation(plan, name)
-    q = np.asarray(plan["command"][-1], dtype=float)
-    contacts = sorted(parse_formation(formation, task))
-    grad = np.array([c.gradient(task, q) for c in contacts])
-    w = np.asarray(task.metric_weights, dtype=float)
-    ours = seating_press(task, formation, q, DEPTH).offset
-
-    # the oracle, in millimetres and milliradians: (dy, dz, dtheta, d_delta), d_delta free of cost,
-    # every contact closed by the depth (to a nanometre: two-sided, since parallel contacts make
-    # the equalities redundant)
-    depth = 1e3 * DEPTH
-    cons = [{"type": "ineq", "fun": lambda x: -(grad @ x) - depth, "jac": lambda x: -grad},
-            {"type": "ineq", "fun": lambda x: (grad @ x) + depth + 1e-6, "jac": lambda x: grad}]
-    res = minimize(lambda x: float(np.sum((w[:3] * x[:3]) ** 2)), np.zeros(4), method="SLSQP",
-                   jac=lambda x: np.r_[2.0 * w[:3] ** 2 * x[:3], 0.0], constraints=cons,
-                   options={"ftol": 1e-14, "maxiter": 500})
-    assert res.success, res.message
-    mine = 1e3 * ours[:3]
-    assert np.sum((w[:3] * mine) ** 2) <= np.sum((w[:3] * res.x[:3]) ** 2) * (1 + 1e-6) + 1e-12
-    assert np.allclose(mine, res.x[:3], atol=1e-3)  # a micrometre, a microradian
+@pytest.mark.parametrize("which", ["default", "narrow"])
+def test_no_offset_a_random_search_finds_has_a_wider_margin(task, plan, narrow, seating, which):
+    t, formation, q = _seats(task, plan, narrow)[which == "narrow"]
+    press = seating_press(t, formation, q, seating)
+    seat = LinearSeat(t, sorted(parse_formation(formation, t)), q, seating)
+    tol = np.asarray(seating.tolerance)
+    placements = np.array(list(itertools.product(*[(-v, 0.0, v) for v in tol])))
+    assert seat.margin(press.offset[None, :3], placements, seating)[0] == pytest.approx(press.margin)
+    w = np.asarray(t.metric_weights[:3])
+    span = 3.0 * float(np.max(tol * w))
+    rng = np.random.default_rng(7)
+    trial = rng.uniform(-span, span, (200000, 3)) / w
+    on_seat = trial[np.linalg.norm(seat.drift(trial) * w, axis=1) <= SEAT_DRIFT][:3000]
+    assert len(on_seat) > 100
+    assert seat.margin(on_seat, placements, seating).max() <= press.margin + 0.05  # [N]
 
 
-def test_contacts_that_oppose_are_said_to_and_not_claimed_pressed(task, plan, monkeypatch, caplog):
-    """Two contacts pushed apart by the same motion: no offset closes both, so the press closes
-    neither, says so, and reports nothing achieved."""
-    rows = {"body.v0/bottom.e4": np.array([0.0, 1.0, 0.0, 0.0]), "body.v1/bottom.e4": np.array([0.0, -1.0, 0.0, 0.0])}
-    monkeypatch.setattr(PrimitiveContact, "gradient", lambda self, task, q: rows[self.label])
-    q = np.asarray(plan["command"][-1], dtype=float)
+def test_over_the_tolerance_the_pressed_default_motion_seats_at_every_corner_without_jamming(
+        task, plan, default_trajectory_file, panda, seating):
+    comp = panda.config.compliance
+    motion = trajectory_motion(read_trajectory(default_trajectory_file), panda, 100.0)
+    for corner in itertools.product(*[(-v, v) for v in seating.tolerance]):
+        trial = TrialRunner(placed(task, corner), [plan["goal"]], grip_of(comp), comp.force_limit).run(motion, corner)
+        assert trial.seated and not trial.jammed, (corner, trial.jam)
+        assert trial.max_force < comp.force_limit
+
+
+def test_on_a_holder_a_millimetre_away_the_pressed_motion_seats_and_the_unpressed_one_hangs_open(
+        task, plan, default_trajectory_file, panda, seating):
+    comp = panda.config.compliance
+    motion = trajectory_motion(read_trajectory(default_trajectory_file), panda, 100.0)
+    contacts = sorted(parse_formation(plan["goal"], task))
+    end = np.asarray(plan["command"][-1])
+    press = seating_press(task, plan["goal"], end, seating).offset
+    # the unpressed motion: the same, its commanded poses no further than the plan's end
+    w = task.metric_weights[:3]
+    k = int(np.argmin(np.linalg.norm((motion.q[:, :3] - end[:3]) * w, axis=1)))
+    unpressed = replace(motion, t=motion.t[:k + 1], q=motion.q[:k + 1], name="unpressed")
+    away = press[:2] / np.linalg.norm(press[:2]) * 1e-3  # the holder 1 mm further along the press
+    placement = (float(away[0]), float(away[1]), 0.0)
+    holder = placed(task, placement)
+    runner = TrialRunner(holder, [plan["goal"]], grip_of(comp), comp.force_limit)
+    hangs, seats = runner.run(unpressed, placement), runner.run(motion, placement)
+    assert not hangs.seated and contact_gaps(holder, contacts, hangs.q[-1]).max() > 0.5e-3
+    assert seats.seated and not seats.jammed
+    assert seats.max_force < comp.force_limit
+
+
+def test_a_tolerance_wider_than_the_arm_can_seat_through_is_said_to(task, plan, seating, caplog):
+    wide = replace(seating, tolerance=(5e-3, 5e-3, math.radians(3.0)))
     with caplog.at_level("WARNING", logger="pbd.plan.seating"):
-        press = seating_press(task, "body.v0/bottom.e4+body.v1/bottom.e4", q, DEPTH)
-    assert "its contacts oppose" in caplog.text
-    assert not press.pressing and press.achieved == 0.0
+        press = seating_press(task, plan["goal"], np.asarray(plan["command"][-1]), wide)
+    assert press.margin < 0.0
+    assert "cannot seat every contact" in caplog.text and "+-5.00 mm" in caplog.text
 
 
-def test_no_formation_free_space_or_no_depth_leaves_the_command_as_it_is(task, plan):
+def test_no_formation_free_space_or_no_tolerance_leaves_the_command_as_it_is(task, plan, seating):
     cmd = np.asarray(plan["command"], dtype=float)
-    for formation, depth in ((None, DEPTH), ("free", DEPTH), (plan["goal"], 0.0)):
-        out, press = with_press(cmd, task, formation, depth)
+    for formation, s in ((None, seating), ("free", seating), (plan["goal"], replace(seating, tolerance=(0.0, 0.0, 0.0)))):
+        out, press = with_press(cmd, task, formation, s)
         assert np.array_equal(out, cmd) and len(out) == len(cmd)
-        assert not press.pressing and press.achieved == 0.0
-    out, press = with_press(cmd, task, plan["goal"], DEPTH)
+        assert not press.pressing and press.support_forces == {}
+    out, press = with_press(cmd, task, plan["goal"], seating)
     assert len(out) == len(cmd) + 1 and np.array_equal(out[-1], cmd[-1] + press.offset)
 
 
@@ -138,57 +207,42 @@ def test_a_plan_ends_in_its_goal_else_in_the_last_state_of_its_sequence(default_
         read_plan(tmp_path / "bad.json")
 
 
-def test_a_press_whose_spring_alone_reaches_the_jam_limit_is_refused_at_the_plan_s_end(plan):
+def test_a_press_that_would_jam_on_the_modelled_holder_is_refused_at_the_plan_s_end(plan):
     cmd = np.asarray(plan["command"], dtype=float)
-    comp = ComplianceConfig(translation=3000.0, force_limit=10.0)
-    check_press(Press("g", 1.5e-3, np.array([0.0, -1.5e-3, 0.0, 0.0]), np.array([1.5e-3])), comp, cmd)  # 4.5 N
-    with pytest.raises(RetargetError, match=r"waypoint \d+ .*seating press into g .*10\.5 N .*jam limit 10 N"):
-        check_press(Press("g", 3.5e-3, np.array([0.0, -3.5e-3, 0.0, 0.0]), np.array([3.5e-3])), comp, cmd)
+    comp = ComplianceConfig(force_limit=10.0)
+
+    def press(forces):
+        return Press("g", ("a", "b", "c"), ("bottom", "bottom", "top"), np.array([0.0, -1e-3, 0.0, 0.0]),
+                     np.asarray(forces, dtype=float), 0.1)
+
+    check_press(press([4.0, 5.5, 9.0]), comp, cmd)  # 9.5 N and 9 N
+    with pytest.raises(RetargetError, match=r"waypoint \d+ .*seating press into g pushes bottom with 10\.5 N.*jam limit 10 N"):
+        check_press(press([4.0, 6.5, 1.0]), comp, cmd)
 
 
-def test_the_retargeted_trajectory_ends_pressed_past_the_plan_by_the_configured_depth(
-        task, plan, default_trajectory_file, panda):
+def test_the_retargeted_trajectory_ends_where_the_press_puts_it(task, plan, default_trajectory_file, panda, seating):
     traj = read_trajectory(default_trajectory_file)
     q_end = panda.cspace(traj.positions[-1:])[0][0]
-    press = seating_press(task, plan["goal"], np.asarray(plan["command"][-1]), panda.config.compliance.seat_press)
-    target = np.asarray(plan["command"][-1]) + press.offset
+    end = np.asarray(plan["command"][-1])
+    press = seating_press(task, plan["goal"], end, seating)
     w = task.metric_weights[:3]
-    assert np.linalg.norm((q_end[:3] - target[:3]) * w) < 0.1e-3  # where the press puts it
-    assert np.linalg.norm((q_end[:3] - np.asarray(plan["command"][-1])[:3]) * w) > 1e-3  # past the plan's end
-    meta = json.loads(default_trajectory_file.with_suffix(".json").read_text())
-    assert meta["report"]["seat_press"] == pytest.approx(panda.config.compliance.seat_press)
-    assert meta["report"]["seat_press_offset"] == pytest.approx(press.offset.tolist())
+    assert np.linalg.norm((q_end[:3] - (end + press.offset)[:3]) * w) < 0.1e-3  # where the press puts it
+    assert np.linalg.norm((q_end[:3] - end[:3]) * w) > 0.5e-3  # past the plan's end
+    report = json.loads(default_trajectory_file.with_suffix(".json").read_text())["report"]
+    assert report["seat_forces"] == pytest.approx(press.support_forces)
+    assert report["seat_margin"] == pytest.approx(press.margin)
+    assert report["seat_press_offset"] == pytest.approx(press.offset.tolist())
 
 
-def test_on_a_holder_a_millimetre_away_the_pressed_motion_seats_and_the_unpressed_one_hangs_open(
-        task, plan, default_trajectory_file, panda):
-    comp = panda.config.compliance
-    motion = trajectory_motion(read_trajectory(default_trajectory_file), panda, 100.0)
-    contacts = sorted(parse_formation(plan["goal"], task))
-    press = seating_press(task, plan["goal"], np.asarray(plan["command"][-1]), comp.seat_press).offset
-    # the unpressed motion: the same, its commanded poses no further than the plan's end
-    w = task.metric_weights[:3]
-    k = int(np.argmin(np.linalg.norm((motion.q[:, :3] - np.asarray(plan["command"][-1])[:3]) * w, axis=1)))
-    unpressed = replace(motion, t=motion.t[:k + 1], q=motion.q[:k + 1], name="unpressed")
-    away = press[:3] / np.linalg.norm(press[:2]) * 1e-3  # the holder 1 mm further along the press: the arm is short of it
-    placement = (float(away[0]), float(away[1]), 0.0)
-    holder = placed(task, placement)
-    runner = TrialRunner(holder, [plan["goal"]], grip_of(comp), comp.force_limit)
-    hangs, seats = runner.run(unpressed, placement), runner.run(motion, placement)
-    assert not hangs.seated and contact_gaps(holder, contacts, hangs.q[-1]).max() > 0.5e-3
-    assert seats.seated and not seats.jammed
-    assert seats.max_force < comp.force_limit
-
-
-def test_a_seat_press_that_is_negative_or_would_jam_by_itself_is_refused():
+def test_a_placement_tolerance_that_is_negative_or_out_of_range_is_refused():
     raw = tomllib.loads((ROOT / "config" / "robots" / "panda.toml").read_text())
-    for value in (-1e-3, float("nan"), 0.004):  # 0.004 m x 3000 N/m = 12 N, beyond the 10 N limit
-        bad = {**raw, "compliance": {**raw["compliance"], "seat_press": value}}
-        with pytest.raises(ConfigError, match="seat_press"):
+    for key, value in (("seat_placement", -1e-3), ("seat_placement", float("nan")), ("seat_placement", 0.02),
+                       ("seat_angle", -0.5), ("seat_angle", 45.0)):
+        bad = {**raw, "compliance": {**raw["compliance"], key: value}}
+        with pytest.raises(ConfigError, match=key):
             robot_config_from_dict(bad, "panda.toml")
-    stiff = {**raw, "compliance": {**raw["compliance"], "translation": 20000.0}}
-    with pytest.raises(ConfigError, match="set seat_press = 0"):
-        robot_config_from_dict(stiff, "panda.toml")
-    unsaid = {k: v for k, v in raw["compliance"].items() if k != "seat_press"}
-    assert robot_config_from_dict({**raw, "compliance": unsaid}, "panda.toml").compliance.seat_press == 0.0
-    assert robot_config_from_dict(raw, "panda.toml").compliance.seat_press == 0.0015  # the Panda's, stated
+    unsaid = {k: v for k, v in raw["compliance"].items() if k not in ("seat_placement", "seat_angle")}
+    quiet = robot_config_from_dict({**raw, "compliance": unsaid}, "panda.toml").compliance
+    assert (quiet.seat_placement, quiet.seat_angle) == (0.0, 0.0) and not seating_of(quiet).pressing
+    stated = robot_config_from_dict(raw, "panda.toml").compliance
+    assert (stated.seat_placement, stated.seat_angle) == (0.001, 0.5)  # the Panda's, stated

@@ -60,7 +60,8 @@ def command_motion(default_trajectory_file, panda):
     return trajectory_motion(read_trajectory(default_trajectory_file), panda, 100.0)
 
 
-def test_the_default_command_seats_on_the_true_holder_under_the_force_limit(default_verification, panda):
+def test_the_default_command_seats_on_the_true_holder_under_the_force_limit(default_verification, panda, task,
+                                                                         default_trajectory_file):
     v = default_verification
     assert v.geometry.startswith("the true holder")
     s = v.command
@@ -68,9 +69,10 @@ def test_the_default_command_seats_on_the_true_holder_under_the_force_limit(defa
     trial = v.trials["command"][0]
     assert 0.5 < trial.max_force < panda.config.compliance.force_limit  # it touches, and gently
     assert 0.0 < trial.time_to_seat <= s.duration
-    # the supports stop the spindle short of where the arm presses it, by about the press
-    press = panda.config.compliance.seat_press
-    assert 0.5 * press < trial.final_error < press + 1e-3
+    # the supports stop the spindle where the plan ends: short of where the arm presses it by
+    # about the press (the spring's give)
+    press = np.asarray(read_trajectory(default_trajectory_file).meta["report"]["seat_press_offset"][:3])
+    assert trial.final_error == pytest.approx(float(np.linalg.norm(press * task.metric_weights[:3])), abs=0.3e-3)
 
 
 def test_a_motion_pushed_5_mm_into_the_bottom_support_jams(setup, command_motion):

@@ -63,6 +63,7 @@ def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> 
     logging.disable(logging.WARNING)
     from pbd.plan.planner import plan_goal, read_plan
     from pbd.plan.seating import with_press
+    from pbd.verify.campaign import seating_of
     from pbd.task.geometry import load_default_task
     from robot.config import load_default_robot, load_robot_config
     from robot.kinematics import RobotModel
@@ -77,7 +78,7 @@ def run(plan_path: Path | None, repeat: int, robot_path: Path | None = None) -> 
     print(f"robot: {cfg.model.name} ({cfg.source})")
     w = task.metric_weights
     # what pbd retarget follows: the plan's command and its seating press into the plan's goal
-    command = with_press(plan["command"], task, plan_goal(plan), cfg.compliance.seat_press)[0]
+    command = with_press(plan["command"], task, plan_goal(plan), seating_of(cfg.compliance))[0]
     _, s = smooth_path(command, cfg.ik.path_tolerance, cfg.ik.waypoint_spacing, w)
     # The same smoothing, with the spacing that gives 2,000 waypoints.
     waypoints, s = smooth_path(command, cfg.ik.path_tolerance, s[-1] / 1999, w)

@@ -11,12 +11,14 @@ Units: forces [N], times [s], lengths [m], angles [rad].
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from pbd.plan.seating import Seating
 from pbd.sim.quasistatic import GripModel
 from pbd.task.geometry import TaskGeometry
 from pbd.verify.holder import HolderError, placed
@@ -44,6 +46,16 @@ def grip_of(compliance, head: GripModel | None = None) -> GripModel:
     head = head or GripModel()
     return GripModel(translation=compliance.translation, rotation=compliance.rotation, spring=head.spring,
                      preload=head.preload)
+
+
+def seating_of(compliance, head: GripModel | None = None) -> Seating:
+    """How an arm of that compliance (robot.config.ComplianceConfig) seats the spindle: its
+    stiffness (:func:`grip_of`, the head spring that of ``head``), jam limit and placement
+    tolerance (``seat_placement`` [m], ``seat_angle`` [deg]), seated by the seat rule's gap."""
+    grip = grip_of(compliance, head)
+    return Seating(grip.translation, grip.rotation, grip.spring, grip.preload, compliance.force_limit,
+                   (compliance.seat_placement, compliance.seat_placement, math.radians(compliance.seat_angle)),
+                   SeatRule().seat_gap)
 
 
 def _one(setup: Setup, motion: Motion, placement, keep_trace: bool) -> Trial:

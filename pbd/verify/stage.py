@@ -131,9 +131,10 @@ def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> t
         paths["via_points"] = via_point_path(plan)
     except InputError as exc:
         left["via_points"] = str(exc)
+    goal = goals_of(task, plan)[0]
     for name, path in paths.items():
         try:
-            out.append(retargeted_motion(name, path, task, robot, rate_hz, goals_of(task, plan)[0])[0])
+            out.append(retargeted_motion(name, path, task, robot, rate_hz, goal)[0])
         except RetargetError as exc:
             left[name] = f"not retargeted: {exc}"
     return out, left
