@@ -68,6 +68,14 @@ class WedgedError(SimulationError):
     """No configuration satisfies the contacts: the spindle is wedged between the supports."""
 
 
+class SeatingError(PbdError):
+    """No seating press for the goal: reason, why."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(f"the seating press: {reason}")
+
+
 class RetargetError(InputError):
     """The plan cannot be carried out by the robot as configured (placement, grasp, limits).
 

@@ -52,7 +52,8 @@ class RetargetReport:
     in_contact: the fraction of waypoints under the contact speed limit; rounds: profile rounds;
     seat_forces: each support's push [N] at the press on the holder as modelled (empty: not
     pressed); seat_margin [N]: the press's least margin over the config's placement tolerance
-    (a contact still pushing, a support under the jam limit; first order); seat_press_offset: the
+    (every goal contact within the seat rule's gap, every support under the jam limit; first
+    order, pbd.plan.seating); seat_press_offset: the
     press in C-space (dy, dz [m], dtheta [rad], 0).
     """
 

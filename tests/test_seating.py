@@ -88,8 +88,8 @@ def test_a_holder_s_placement_opens_the_contacts_as_the_moved_holder_s_finite_di
 
 @pytest.mark.parametrize("seed", range(5))
 def test_the_linear_seat_solves_its_complementarity_problem(task, plan, narrow, seating, seed):
-    """Gaps g = W lambda + e, g >= 0, lambda >= 0, g . lambda = 0: for random offsets and
-    placements around either seat."""
+    """Gaps g = W lambda + e, g >= 0, lambda >= 0, g . lambda = 0 (the goal's contacts and the
+    head's two stroke stops): for random offsets and placements around either seat."""
     rng = np.random.default_rng(seed)
     for t, formation, q in _seats(task, plan, narrow):
         seat = LinearSeat(t, sorted(parse_formation(formation, t)), q, seating)
@@ -100,6 +100,23 @@ def test_the_linear_seat_solves_its_complementarity_problem(task, plan, narrow, 
         assert np.all(np.abs(gaps * forces) < 1e-9)  # [m N]: one or the other
         e = (offsets @ seat.commanded.T)[:, None, :] + (placements @ seat.placing.T)[None] + seat.pushed
         assert np.allclose(gaps, e + forces @ seat.compliance.T, atol=1e-9)
+        assert gaps.shape[-1] == seat.m + 2
+        # the head's stops: the head never beyond its stroke, the outer stop never pushing it out
+        # by more than the spring's preload force
+        assert np.all(forces[..., seat.m] <= seating.spring * (seating.preload + t.head.delta_max) + 1e-9)
+
+
+def test_a_plan_end_a_little_off_its_seat_is_pressed_onto_it_not_along_it(task, plan, seating, panda):
+    """The plan is checked to 0.5 mm of its surfaces: its end 0.2 mm above the seat floor still
+    gets a press that seats it (the model's spindle on every goal contact, no slide along the seat)."""
+    end = np.asarray(plan["command"][-1], dtype=float)
+    lifted = end + np.array([0.0, 0.2e-3, 0.0, 0.0])
+    press = seating_press(task, plan["goal"], lifted, seating)
+    assert press.pressing and press.margin > 0.0
+    st = QuasiStaticContact(task, grip_of(panda.config.compliance)).project(lifted, lifted + press.offset)
+    contacts = sorted(parse_formation(plan["goal"], task))
+    assert contact_gaps(task, contacts, st.q).max() <= seating.seat_gap
+    assert abs(st.q[0] - end[0]) < SEAT_DRIFT + 20e-6  # y is the default seat's free direction
 
 
 def _support_forces(task, contacts, forces) -> dict[str, float]:
@@ -141,7 +158,7 @@ def test_no_offset_a_random_search_finds_has_a_wider_margin(task, plan, narrow, 
     span = 3.0 * float(np.max(tol * w))
     rng = np.random.default_rng(7)
     trial = rng.uniform(-span, span, (200000, 3)) / w
-    on_seat = trial[np.linalg.norm(seat.drift(trial) * w, axis=1) <= SEAT_DRIFT][:3000]
+    on_seat = trial[seat.drift(trial) <= SEAT_DRIFT][:3000]
     assert len(on_seat) > 100
     assert seat.margin(on_seat, placements, seating).max() <= press.margin + 0.05  # [N]
 

@@ -16,21 +16,26 @@ linearised at the seated configuration q0 (:class:`LinearSeat`):
   centre, as pbd verify places it) opens the contacts by o = J p at q0 (J, (m, 3), from the moved
   supports' closed-form geometry, :func:`placement_sensitivity`);
 - commanding q0 + (d, 0) leaves the gaps g = W lambda + e >= 0 with forces lambda >= 0 [N] and
-  g . lambda = 0, W = G K^-1 G^T the contacts' compliance [m/N], e = phi(q0) + J p + G (d, -preload - delta0):
-  a linear complementarity problem of m contacts, solved exactly by trying every set of touching
-  contacts (m is a handful), vectorised over candidates and placements.
+  g . lambda = 0, W = G K^-1 G^T the contacts' compliance [m/N],
+  e = phi(q0) + J p + G (d, -preload - delta0):
+  a linear complementarity problem of m contacts and the head's two stroke stops, solved exactly
+  by trying every set of touching rows (m is a handful), vectorised over candidates and
+  placements.
 
 The press is the offset d of the widest margin over the placement tolerance that leaves the
-spindle on its seat on the holder as modelled (within ``SEAT_DRIFT``: where the goal has fewer
-contacts than the spindle has freedoms, e.g. three with the head's, an offset along the seated
-poses would otherwise slide or turn it to another): at each placement
-of a 3 x 3 x 3 grid over the tolerance box (its corners, edges, faces and centre), every goal
+spindle on its seat on the holder as modelled (it moves at most ``SEAT_DRIFT`` along the seat,
+in directions that open or close no goal contact: where the goal has fewer contacts than the
+spindle has freedoms, e.g. three with the head's, an offset along the seated poses would
+otherwise slide or turn it to another; moving into the seat, from a plan end a little off it,
+is what a press is for): at each placement of a 3 x 3 x 3 grid over the tolerance box (its corners, edges, faces and centre), every goal
 contact within the seat rule's ``seat_gap`` of touching, every support (the sum of its
 contacts' forces) under the jam limit; the margin [N] is the least, over the placements, of the
 jam limit less the largest support force and of k_t times what the seat rule still allows of the
-largest gap. The search is a grid over offsets within three times the tolerance (in the task's
-metric), refined twice around its best; among offsets within ``MARGIN_SLACK`` of the best margin
-the shortest. A negative margin (the tolerance is wider than the arm's stiffness and the jam
+largest gap. It is at most k_t seat_gap (every contact touching at every placement): among such
+presses, the shortest. The grid is not every placement (the response is piecewise linear, not
+convex); the tests run the nonlinear model at the tolerance's corners. The search is a grid
+over offsets within three times the tolerance (in the task's metric), refined twice around its
+best; among offsets within ``MARGIN_SLACK`` of the best margin, the shortest. A negative margin (the tolerance is wider than the arm's stiffness and the jam
 limit allow) is warned about and reported: the press is then the least bad.
 
 Units: metres, radians, newtons; forces in the contacts' normal directions.
@@ -49,6 +54,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
+from pbd.errors import SeatingError
 from pbd.task.contacts import PrimitiveContact, parse_formation
 from pbd.task.geometry import TaskGeometry, rotation
 from pbd.verify.holder import seat_floor_centre
@@ -73,17 +79,17 @@ _QUARTER = rotation(np.pi / 2)
 class Seating:
     """How the arm seats the spindle: translation [N/m], rotation [N*m/rad], the arm's Cartesian
     stiffness in the task plane; spring [N/m] and preload [m], the head spring's; force_limit [N],
-    a support force beyond it is a jam; tolerance (dy [m], dz [m], angle [rad]), the holder
-    placement error the press must seat through (each +-; all zero: no press); seat_gap [m], the
-    largest gap of a seated contact (pbd.verify.trial.SeatRule's)."""
+    a support force beyond it is a jam; seat_gap [m], the largest gap of a seated contact
+    (pbd.verify.trial.SeatRule's); tolerance (dy [m], dz [m], angle [rad]), the holder placement
+    error the press must seat through (each +-; all zero: no press)."""
 
     translation: float
     rotation: float
     spring: float
     preload: float
     force_limit: float
+    seat_gap: float
     tolerance: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    seat_gap: float = 2.5e-4
 
     @property
     def pressing(self) -> bool:
@@ -155,40 +161,50 @@ class LinearSeat:
     """The contact model linearised at a seated configuration (see the module): gaps and forces
     of the goal's contacts for commanded offsets and holder placements.
 
-    task, contacts (the goal's), q (4,) the seated configuration, seating: the arm and the head."""
+    task, contacts (the goal's), q (4,) the seated configuration, seating: the arm and the head.
+    The head's two stroke stops (delta >= 0, delta <= delta_max) are two more rows of the
+    complementarity problem, after the goal's contacts; they belong to no support."""
 
     def __init__(self, task: TaskGeometry, contacts: list[PrimitiveContact], q: np.ndarray, seating: Seating):
         q = np.asarray(q, dtype=float)
-        grad = np.array([c.gradient(task, q) for c in contacts])
+        goal = np.array([c.gradient(task, q) for c in contacts])
+        grad = np.vstack([goal, [[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, -1.0]]])
+        phi = np.r_[[float(c.phi(task, q)) for c in contacts], q[3], task.head.delta_max - q[3]]
         compliance = 1.0 / seating.stiffness
-        head = seating.preload + q[3]
-        if not 0.0 < q[3] < task.head.delta_max:  # the head on a stroke stop: the stop holds it
-            compliance[3], head = 0.0, 0.0
+        self.m = len(contacts)
         self.commanded = grad[:, :3]  # d e / d d [m/m, m/m, m/rad]
-        self.placing = placement_sensitivity(task, contacts, q, seat_floor_centre(task))
+        self.placing = np.vstack([placement_sensitivity(task, contacts, q, seat_floor_centre(task)), np.zeros((2, 3))])
         # the gaps at q0 (a seat from the demonstrations is within micrometres of touching) and
-        # the head spring's push on them [m]
-        self.pushed = np.array([float(c.phi(task, q)) for c in contacts]) - grad[:, 3] * head
+        # the head spring's push on them (the head commanded to -preload) [m]
+        self.rest = np.r_[np.zeros(3), -seating.preload - q[3]]
+        self.pushed = phi + grad @ self.rest
         self.compliance = (grad * compliance) @ grad.T  # W [m/N]
-        self.yielding = (grad * compliance)[:, :3]  # how far each contact's unit force moves the spindle [m/N, rad/N]
+        self.yielding = grad * compliance  # how far each row's unit force moves q [m/N, rad/N]
         names = sorted({c.support for c in contacts})
-        self.supports = np.array([[c.support == n for c in contacts] for n in names], dtype=float)
-        m = len(contacts)
-        self._sets = [np.array(a, dtype=bool) for a in itertools.product((True, False), repeat=m)]
+        self.supports = np.array([[c.support == n for c in contacts] + [False, False] for n in names], dtype=float)
+        # directions along the seat: q moves without opening or closing a goal contact (task metric)
+        weights = np.asarray(task.metric_weights, dtype=float)
+        _, sv, vt = np.linalg.svd(goal / weights)
+        rank = int(np.sum(sv > 1e-9 * max(sv.max(initial=0.0), 1.0)))
+        self._along_w = vt[rank:]
+        self._weights = weights
+        sets = itertools.product((True, False), repeat=len(grad))
+        self._sets = [(t, np.linalg.pinv(self.compliance[np.ix_(t, t)], rcond=1e-10)) for t in map(np.array, sets)]
 
     def solve(self, offsets: np.ndarray, placements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gaps [m] and forces [N], each (n, k, m), for offsets (n, 3) (dy, dz [m], dtheta [rad])
-        and placements (k, 3) (dy, dz [m], angle [rad])."""
+        """Gaps [m] and forces [N], each (n, k, m + 2) (the goal's contacts, then the head's
+        stops), for offsets (n, 3) (dy, dz [m], dtheta [rad]) and placements (k, 3) (dy, dz [m],
+        angle [rad]). Where no set of touching contacts solves the problem (the spindle wedged),
+        the gaps and the forces are infinite."""
         e = (offsets @ self.commanded.T)[:, None, :] + (placements @ self.placing.T)[None, :, :] + self.pushed
         gaps = np.full(e.shape, np.inf)
-        forces = np.zeros(e.shape)
+        forces = np.full(e.shape, np.inf)
         found = np.zeros(e.shape[:2], dtype=bool)
         scale = 1e-9 + 1e-9 * np.abs(e).max(initial=0.0)
-        for touching in self._sets:
+        for touching, inverse in self._sets:
             lam = np.zeros(e.shape)
             if touching.any():
-                w = self.compliance[np.ix_(touching, touching)]
-                lam[..., touching] = -e[..., touching] @ np.linalg.pinv(w, rcond=1e-10).T
+                lam[..., touching] = -e[..., touching] @ inverse.T
             g = e + lam @ self.compliance.T
             ok = ~found & np.all(lam >= -1e-9, axis=-1) & np.all(g >= -scale, axis=-1) \
                 & np.all(np.abs(g[..., touching]) <= scale, axis=-1)
@@ -197,17 +213,19 @@ class LinearSeat:
         return gaps, forces
 
     def drift(self, offsets: np.ndarray) -> np.ndarray:
-        """(n, 3) [m, m, rad]: how far the spindle moves from the seat for each offset (n, 3) on the
-        holder as modelled (the offset less the spring's give)."""
+        """(n,) [m, task metric]: how far the spindle moves along its seat (not into or out of a
+        goal contact) for each offset (n, 3) on the holder as modelled."""
         forces = self.solve(offsets, np.zeros((1, 3)))[1][:, 0, :]
-        return offsets + forces @ self.yielding
+        moved = np.c_[offsets, np.zeros(len(offsets))] + self.rest + forces @ self.yielding
+        return np.linalg.norm((moved * self._weights) @ self._along_w.T, axis=1)
 
     def margin(self, offsets: np.ndarray, placements: np.ndarray, seating: Seating) -> np.ndarray:
         """(n,) [N] the least margin of each offset over the placements: of the jam limit over
-        the largest support force, and of k_t times the seat rule's gap over the largest gap."""
+        the largest support force, and of k_t times the seat rule's gap over the largest gap of a
+        goal contact (at most k_t seat_gap: every contact touching everywhere)."""
         gaps, forces = self.solve(offsets, placements)
         jam = seating.force_limit - (forces @ self.supports.T).max(axis=-1)
-        seat = seating.translation * (seating.seat_gap - gaps.max(axis=-1))
+        seat = seating.translation * (seating.seat_gap - gaps[..., :self.m].max(axis=-1))
         return np.minimum(jam, seat).min(axis=-1)
 
 
@@ -221,8 +239,11 @@ def _best(seat: LinearSeat, candidates: np.ndarray, placements: np.ndarray, seat
           weights: np.ndarray) -> tuple[np.ndarray, float]:
     """Of the candidates that leave the spindle on its seat (within SEAT_DRIFT in the task's
     metric, weights (3,)), the shortest within MARGIN_SLACK of the widest margin; and its margin [N]."""
-    stays = np.linalg.norm(seat.drift(candidates) * weights, axis=1) <= SEAT_DRIFT
-    candidates = candidates[stays] if stays.any() else candidates
+    stays = seat.drift(candidates) <= SEAT_DRIFT
+    if not stays.any():
+        raise SeatingError(f"no offset of the {len(candidates)} searched keeps the spindle within "
+                           f"{1e3 * SEAT_DRIFT:g} mm of its seat")
+    candidates = candidates[stays]
     # rounded far below what matters and far above round-off, so that candidates equal but for
     # the last bits (mirror images) are ties, broken by their order, on every CPU
     margin = np.round(seat.margin(candidates, placements, seating), 9)
@@ -238,12 +259,12 @@ def search_offset(seat: LinearSeat, seating: Seating, weights: np.ndarray) -> tu
     tol = np.asarray(seating.tolerance, dtype=float)
     placements = _box(tol, SEAT_GRID)
     span = 3.0 * float(np.max(tol * weights))
-    centre, step = np.zeros(3), span / 6.0
-    for points, half in ((13, span), (9, 2.0 * step), (9, 0.5 * step)):
+    centre, half = np.zeros(3), span
+    for points, cells in ((13, 2), (9, 1), (9, 0)):  # the next grid spans this many cells each side of the best
         axes = [np.linspace(c - half / w, c + half / w, points) for c, w in zip(centre, weights)]
         candidates = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         centre, margin = _best(seat, candidates, placements, seating, weights)
-        step = 2.0 * half / (points - 1)
+        half = cells * 2.0 * half / (points - 1)
     return centre, margin
 
 
@@ -255,7 +276,7 @@ def seating_press(task: TaskGeometry, formation: str | None, q: np.ndarray, seat
         return Press(formation or "")
     seat = LinearSeat(task, contacts, q, seating)
     offset, margin = search_offset(seat, seating, np.asarray(task.metric_weights[:3], dtype=float))
-    forces = seat.solve(offset[None, :], np.zeros((1, 3)))[1][0, 0]
+    forces = seat.solve(offset[None, :], np.zeros((1, 3)))[1][0, 0, :seat.m]
     press = Press(formation, tuple(c.label for c in contacts), tuple(c.support for c in contacts),
                   np.r_[offset, 0.0], forces, margin)
     if margin < 0.0:

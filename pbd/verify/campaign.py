@@ -54,8 +54,8 @@ def seating_of(compliance, head: GripModel | None = None) -> Seating:
     tolerance (``seat_placement`` [m], ``seat_angle`` [deg]), seated by the seat rule's gap."""
     grip = grip_of(compliance, head)
     return Seating(grip.translation, grip.rotation, grip.spring, grip.preload, compliance.force_limit,
-                   (compliance.seat_placement, compliance.seat_placement, math.radians(compliance.seat_angle)),
-                   SeatRule().seat_gap)
+                   SeatRule().seat_gap,
+                   (compliance.seat_placement, compliance.seat_placement, math.radians(compliance.seat_angle)))
 
 
 def _one(setup: Setup, motion: Motion, placement, keep_trace: bool) -> Trial:
