@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from pbd.errors import ConfigError, PlanFormatError, RetargetError
+from pbd.errors import ConfigError, PlanFormatError, RetargetError, SeatingError
 from pbd.io.trajectory import read_trajectory
 from pbd.plan.planner import plan_goal, read_plan
 from pbd.plan.seating import SEAT_DRIFT, LinearSeat, Press, Seating, placement_sensitivity, seating_press, with_press
@@ -200,6 +200,14 @@ def test_a_tolerance_wider_than_the_arm_can_seat_through_is_said_to(task, plan, 
         press = seating_press(task, plan["goal"], np.asarray(plan["command"][-1]), wide)
     assert press.margin < 0.0
     assert "cannot seat every contact" in caplog.text and "+-5.00 mm" in caplog.text
+
+
+def test_no_offset_that_keeps_the_spindle_on_its_seat_is_an_error_not_a_wider_search(task, plan, seating, monkeypatch):
+    import pbd.plan.seating as seating_module
+
+    monkeypatch.setattr(seating_module, "SEAT_DRIFT", -1.0)
+    with pytest.raises(SeatingError, match="no offset of the 2197 searched keeps the spindle within"):
+        seating_press(task, plan["goal"], np.asarray(plan["command"][-1]), seating)
 
 
 def test_no_formation_free_space_or_no_tolerance_leaves_the_command_as_it_is(task, plan, seating):
