@@ -763,3 +763,35 @@ def test_the_plan_says_how_well_each_surface_it_moves_on_is_known_where_it_uses_
     assert set(unc) == wanted
     assert all(0 < v <= 2e-3 for v in unc.values())
     assert plan_dict(default_plan)["command_uncertainty"] == pytest.approx(unc, rel=0, abs=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from("abcdefg"), st.integers(1, 500)), min_size=0, max_size=30))
+def test_the_states_are_split_whole_between_two_processes_as_evenly_as_their_weights_allow(jobs):
+    """Every job lands on one side, in its order; all of a state's jobs on the same side; the
+    sides' total weights differ by no more than the heaviest state's (the greedy split's bound)."""
+    from pbd.plan.planner import split_states
+
+    jobs = [("demo", i, Segment("demo", st_, 0, w)) for i, (st_, w) in enumerate(jobs)]
+    a, b = split_states(jobs, lambda job: len(job[2]))
+    assert sorted(a + b, key=lambda j: j[1]) == jobs and a == sorted(a, key=lambda j: j[1])
+    assert not {j[2].state for j in a} & {j[2].state for j in b}
+    load = {}
+    for j in jobs:
+        load[j[2].state] = load.get(j[2].state, 0) + len(j[2])
+    assert abs(sum(len(j[2]) for j in a) - sum(len(j[2]) for j in b)) <= max(load.values(), default=0)
+
+
+def test_segments_planned_on_two_processes_are_those_planned_on_one_bit_for_bit(task, default_planner, default_plan):
+    """The default's segments denoised here alone are the plan's (planned with a forked child
+    taking half the states): the same paths, methods, reasons and checks."""
+    from pbd.plan.planner import Planner
+
+    pl = default_planner
+    alone = Planner(task, pl.model, list(pl.demos.values()), {d: _labels_of(pl, d) for d in pl.demos})
+    serial = alone.denoise_all(parallel=False)
+    assert len(serial) == len(default_plan.segments) > 40
+    for s, p in zip(serial, default_plan.segments):
+        assert (s.demo, s.index, s.state, s.method, s.reason, s.check) == (p.demo, p.index, p.state, p.method,
+                                                                           p.reason, p.check)
+        assert s.derived.tobytes() == p.derived.tobytes() and s.derived.shape == p.derived.shape

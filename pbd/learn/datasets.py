@@ -95,7 +95,7 @@ def build_datasets(task: TaskGeometry, demos: list[Demonstration], labels: dict[
         if state == FREE:
             continue
         try:
-            prims = parse_formation(state, task)
+            prims = sorted(parse_formation(state, task))
         except LabelError:
             continue
         for c in prims:

@@ -99,7 +99,7 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
     for seg in segments_of("", labels):
         if seg.state != FREE and len(seg) > 2 * trim:
             idx = np.arange(seg.start + trim, seg.stop - trim)
-            for c in parse_formation(seg.state, task):
+            for c in sorted(parse_formation(seg.state, task)):
                 if c.label in surfaces:
                     rows_by_contact.setdefault(c.label, []).append(idx)
     offset = np.zeros((k, 2))

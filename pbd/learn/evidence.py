@@ -160,7 +160,7 @@ class Evidence:
 
     def _cost_of(self, state: str, start: int, stop: int) -> np.ndarray:
         k = np.arange(start, stop)
-        contacts = parse_formation(state, self.task)
+        contacts = sorted(parse_formation(state, self.task))  # a fixed order of summing
         cost = np.zeros(len(k))
         # geometry: contacts of the formation should touch
         for c in contacts:

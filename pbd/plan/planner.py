@@ -31,6 +31,7 @@ import networkx as nx
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pbd.background import Background
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import Segment, segments_of
 from pbd.learn.drift import usable_surface
@@ -268,7 +269,7 @@ class Planner:
         return ""
 
     def usable_state(self, state: str) -> tuple[bool, str]:
-        bad = [c.label for c in parse_formation(state, self.task) if not _usable(self.model, c.label, self.cfg)]
+        bad = [c.label for c in sorted(parse_formation(state, self.task)) if not _usable(self.model, c.label, self.cfg)]
         if bad:
             return False, f"surface not usable for planning: {', '.join(bad)}"
         return True, ""
@@ -745,27 +746,82 @@ class Planner:
         x, ok = self.surface(target).project(p)
         return x[0] if ok[0] else p
 
-    def denoise_all(self) -> list[PlanSegment]:
-        out = []
-        for demo, segs in self.by_demo.items():
-            for i, seg in enumerate(segs):
-                if seg in self.refused:
-                    continue
-                pts = self.points(seg)
-                # a refused neighbour's label is not believed: no contact to meet there
-                prev = segs[i - 1].state if i > 0 and segs[i - 1] not in self.refused else None
-                nxt = segs[i + 1].state if i + 1 < len(segs) and segs[i + 1] not in self.refused else None
-                first, last = self.ends(seg)
-                start = self.via_point(first, seg.state, prev)
-                goal = self.via_point(last, seg.state, nxt)
-                path, method, reason = self.plan_on(seg.state, start, goal, self.smoothed(seg))
-                if method != "roadmap":
-                    path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
-                path, method, reason, check = self.finish(seg.state, path, method, reason, self.smoothed(seg),
-                                                          (prev, nxt))
-                out.append(PlanSegment(seg.state, demo, i, pts, path, method, reason, seg.start, seg.stop,
-                                       self.smoothed(seg), check))
-        return out
+    def denoise_all(self, parallel: bool = True) -> list[PlanSegment]:
+        """Every planned segment denoised (:meth:`denoise_segment`), in the demonstrations'
+        order. The states are split between this process and a forked child
+        (:class:`pbd.background.Background`; ``parallel`` False: all here), which sends back
+        its segments and the roadmaps it built (:meth:`adopt`). A state's segments and
+        roadmap depend on that state alone, so the plan is the same either way, bit for bit."""
+        jobs = self.planning_jobs()
+        mine, theirs = split_states(jobs, lambda job: len(job[2]))
+        with Background(self._denoise_states, theirs, parallel=parallel) as other:
+            done = self._denoise_states(mine)[0]
+            found, built = other.result()
+        self.adopt(built)
+        done.update(found)
+        return [done[(demo, i)] for demo, i, _ in jobs]
+
+    def planning_jobs(self) -> list[tuple[str, int, Segment]]:
+        """(demonstration, index, segment) of every segment that is planned, in order."""
+        return [(demo, i, seg) for demo, segs in self.by_demo.items() for i, seg in enumerate(segs)
+                if seg not in self.refused]
+
+    def _denoise_states(self, jobs: list[tuple[str, int, Segment]]
+                        ) -> tuple[dict[tuple[str, int], PlanSegment], dict[str, tuple]]:
+        """The jobs' segments denoised, by (demonstration, index), and what was built on the
+        way for their states (:meth:`built`)."""
+        done = {(demo, i): self.denoise_segment(demo, i) for demo, i, _ in jobs}
+        return done, self.built({seg.state for _, _, seg in jobs})
+
+    def built(self, states: set[str]) -> dict[str, tuple]:
+        """Per state, what planning on it built and another process can take over
+        (:meth:`adopt`): (roadmap, the reason it has none or is limited, consistency)."""
+        return {st: (self.roadmaps[st], self.reasons[st], self.consistency.get(st))
+                for st in states if st in self.roadmaps}
+
+    def adopt(self, built: dict[str, tuple]) -> None:
+        """Take over roadmaps built elsewhere (:meth:`built`) for states not yet built here."""
+        for st, (rm, why, consistent) in built.items():
+            if st not in self.roadmaps:
+                self.roadmaps[st], self.reasons[st] = rm, why
+                if consistent is not None:
+                    self.consistency.setdefault(st, consistent)
+
+    def denoise_segment(self, demo: str, i: int) -> PlanSegment:
+        """One demonstrated segment denoised: its ends made via points (:meth:`via_point`,
+        on the neighbouring state's surface where the contact changes), planned between
+        them (:meth:`plan_on`), refined and verified (:meth:`finish`)."""
+        segs = self.by_demo[demo]
+        seg = segs[i]
+        # a refused neighbour's label is not believed: no contact to meet there
+        prev = segs[i - 1].state if i > 0 and segs[i - 1] not in self.refused else None
+        nxt = segs[i + 1].state if i + 1 < len(segs) and segs[i + 1] not in self.refused else None
+        first, last = self.ends(seg)
+        start = self.via_point(first, seg.state, prev)
+        goal = self.via_point(last, seg.state, nxt)
+        path, method, reason = self.plan_on(seg.state, start, goal, self.smoothed(seg))
+        if method != "roadmap":
+            path = np.vstack([start, path[1:-1], goal]) if len(path) > 2 else np.vstack([start, goal])
+        path, method, reason, check = self.finish(seg.state, path, method, reason, self.smoothed(seg),
+                                                  (prev, nxt))
+        return PlanSegment(seg.state, demo, i, self.points(seg), path, method, reason, seg.start, seg.stop,
+                           self.smoothed(seg), check)
+
+
+def split_states(jobs: list, weight) -> tuple[list, list]:
+    """Jobs (each with its segment third) split into two lists by state, every state's
+    jobs on one side, the sides' total weights (``weight(job)``, e.g. samples) as even as
+    the states allow: the heaviest states first, each to the lighter side (ties: the
+    first)."""
+    load: dict[str, float] = {}
+    for job in jobs:
+        load[job[2].state] = load.get(job[2].state, 0.0) + weight(job)
+    side, totals = {}, [0.0, 0.0]
+    for st in sorted(load, key=lambda st: (-load[st], st)):
+        k = int(totals[1] < totals[0])
+        side[st] = k
+        totals[k] += load[st]
+    return [j for j in jobs if side[j[2].state] == 0], [j for j in jobs if side[j[2].state] == 1]
 
 
 def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], labels: dict[str, list[str]],
