@@ -795,29 +795,3 @@ def test_segments_planned_on_two_processes_are_those_planned_on_one_bit_for_bit(
         assert (s.demo, s.index, s.state, s.method, s.reason, s.check) == (p.demo, p.index, p.state, p.method,
                                                                            p.reason, p.check)
         assert s.derived.tobytes() == p.derived.tobytes() and s.derived.shape == p.derived.shape
-
-
-def test_a_vertex_on_its_own_contact_does_not_hide_another_going_into_the_support_beside_it(task, default_planner):
-    """The spindle seated flat on the rebate floor (where a demonstration ends) and lowered 0.3 mm,
-    the head down from the ceiling with it: both body vertices are
-    inside the grown floor. With body.v0's floor contact the state's own, the deepest contact
-    is body.v1's (nearer the floor than its stand-off allows, by about 0.3 mm plus the growth);
-    with both own, nothing on the floor is; with none, one of the two."""
-    from pbd.plan.csurface import CSurface
-    from pbd.task.contacts import parse_contact
-
-    pl = default_planner
-    v0, v1 = (parse_contact(f"body.v{k}/bottom.e4", task) for k in (0, 1))
-    seat = CSurface(task, (v0, v1), (pl.planning_params(v0.label), pl.planning_params(v1.label)))
-    seated = next(sg for sg in pl.planned if sg.state.startswith("body.v0/bottom.e4+body.v1/bottom.e4+"))
-    q, ok = seat.project(pl.smoothed(seated)[-1:])
-    assert ok.all()
-    q = q + np.array([0.0, -3e-4, 0.0, 0.0])
-    labels = [c.label for c in pl._model_catalogue.contacts]
-    found, deep = pl.deepest_contact(q, frozenset({v0}))
-    assert labels[found[0]] == v1.label
-    assert 3e-4 - 1e-5 < deep[0] - pl.untouched_stand_off + pl.contact_stand_off(v1.label) < 3e-4 + 5e-5
-    found, deep = pl.deepest_contact(q, frozenset({v0, v1}))
-    assert found[0] < 0 or "bottom.e4" not in labels[found[0]]
-    found, _ = pl.deepest_contact(q)
-    assert labels[found[0]] in (v0.label, v1.label)

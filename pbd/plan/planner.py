@@ -505,17 +505,14 @@ class Planner:
             groups.setdefault((c.type,) + key, []).append(j)
         return groups
 
-    def deepest_contact(self, x: np.ndarray, own: frozenset = frozenset()) -> tuple[np.ndarray, np.ndarray]:
+    def deepest_contact(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per point of x (N, 4), the primitive contact of the grown model geometry
         (:attr:`_model_catalogue`) that goes deepest into a solid (a vertex inside the other
         polygon, on the edge nearest it: catalogue index, -1 where nothing penetrates) and its
-        depth [m]. A vertex nearest an edge it is in contact with (``own``, the state's
-        primitive contacts) is where it belongs, however far inside the grown solid: it does not
-        hide another vertex that goes into a support beside it."""
+        depth [m]."""
         cat = self._model_catalogue
         geo = cat.task
         dist = cat.segment_distances(x)  # (N, C)
-        mine = np.array([c in own for c in cat.contacts], dtype=bool)
         best = np.full(len(x), -1)
         deep = np.zeros(len(x))
         inside_of: dict[tuple[str, str, str], np.ndarray] = {}  # every vertex of an owner against a polygon, once
@@ -530,10 +527,9 @@ class Planner:
             inside = inside_of[ctype, owner, other][:, vertex]
             # a vertex inside a polygon is as deep as its distance to the polygon's nearest edge
             near = np.argmin(dist[:, cols], axis=1)
-            col = np.asarray(cols)[near]
-            d = np.where(inside & ~mine[col], dist[np.arange(len(x)), col], 0.0)
+            d = np.where(inside, dist[np.arange(len(x)), np.asarray(cols)[near]], 0.0)
             deeper = d > deep
-            best[deeper], deep[deeper] = col[deeper], d[deeper]
+            best[deeper], deep[deeper] = np.asarray(cols)[near][deeper], d[deeper]
         return best, deep
 
     def push_out_of_model(self, state: str, x: np.ndarray, depth: float = 1e-4) -> np.ndarray:
@@ -556,7 +552,7 @@ class Planner:
             near = np.flatnonzero(max_penetration(cat.task, x) > depth)  # cheap: vertex depths only
             if not len(near):
                 break
-            found, deep = self.deepest_contact(x[near], frozenset(own.contacts) if own is not None else frozenset())
+            found, deep = self.deepest_contact(x[near])
             slack = np.where(found >= 0, self._slack[found], 0.0)
             keep = (deep > slack + depth) & (deep < self.cfg.push_out_depth + grown)
             todo = near[keep]
