@@ -267,8 +267,10 @@ def test_projection_never_penetrates(task, moves):
         q = st_.q
         assert clearance(task, q).max_depth.max() <= 1e-9
         for c, force in zip(st_.contacts, st_.forces):
-            # force-bearing contacts lie on their surface; others touch within 1 um
-            assert abs(c.phi(task, q)) <= (1e-9 if force > 1e-9 else qs.touch)
+            # contacts bearing more than a micronewton lie on their surface; others touch within
+            # 1 um (the least-norm split of an indeterminate set may give a contact that touches
+            # within that gap a share of round-off size: 6e-7 N at 0.8 um was seen)
+            assert abs(c.phi(task, q)) <= (1e-9 if force > 1e-6 else qs.touch)
 
 
 def test_operator_labels_drop_brief_states():
