@@ -795,3 +795,29 @@ def test_segments_planned_on_two_processes_are_those_planned_on_one_bit_for_bit(
         assert (s.demo, s.index, s.state, s.method, s.reason, s.check) == (p.demo, p.index, p.state, p.method,
                                                                            p.reason, p.check)
         assert s.derived.tobytes() == p.derived.tobytes() and s.derived.shape == p.derived.shape
+
+
+def test_a_segment_labelled_past_the_head_springing_is_cut_at_the_spring(task, default_planner):
+    """On the default, refined labels run a few samples past the step where the head springs
+    out (demo1, demo2, demo5: 3 samples). The planner takes such a segment up to the spring
+    only: the samples across it are off the labelled contact's true surface by the spring's
+    9 mm, and the derived path keeps to that surface (within 1.5 mm) to its end."""
+    from pbd.learn.evaluation import truth_task
+    from pbd.plan.smoothing import jumps
+    from pbd.plan.verify import ON_SURFACE, true_surface
+
+    pl = default_planner
+    cut = []
+    for demo, segs in pl.by_demo.items():
+        spring = np.flatnonzero(jumps(pl.demos[demo].q)[:, 3]) + 1
+        for i, seg in enumerate(segs):
+            inside = spring[(spring > seg.start) & (spring < seg.stop)]
+            if seg.state != "free" and seg not in pl.refused and len(inside) == 1 and seg.stop - inside[0] <= 5:
+                cut.append((demo, i, seg, int(inside[0])))
+    assert len(cut) >= 2
+    for demo, i, seg, at in cut:
+        assert pl.span(seg) == (seg.start, at)
+        truth = truth_task(task, pl.demos[demo])
+        surf = true_surface(truth, seg.state)
+        assert np.abs(surf.phi(pl.demos[demo].true_q[at:seg.stop])).max() > 5e-3
+        assert np.abs(surf.phi(pl.denoise_segment(demo, i).derived)).max() <= ON_SURFACE

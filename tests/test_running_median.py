@@ -37,3 +37,20 @@ def test_an_outlier_of_5_cm_on_a_noisy_path_is_replaced_by_a_value_within_a_mill
     out = reject_outliers(noisy)
     assert abs(out[80, 1] - pts[80, 1]) < 1e-3
     assert np.abs(out - pts).max() < 1e-3  # nothing else is moved further than the noise allows
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_9_mm_spring_of_the_head_is_the_one_jump_on_a_noisy_recording(seed):
+    """delta steps by 9 mm once (the head springing out) on a slow noisy path (0.1 mm and
+    0.1 mrad tracker noise, every step of the motion itself below it): jumps flags that step in
+    delta and nothing else, in any coordinate."""
+    from pbd.plan.smoothing import jumps
+
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 2.0, 400)
+    pts = np.column_stack([0.55 + 0.01 * t, 0.21 + 0.005 * np.sin(t), 0.05 * t, np.where(t < 1.3, 0.015, 0.006)])
+    noisy = pts + rng.normal(scale=1e-4, size=pts.shape)
+    out = jumps(noisy)
+    k = int(np.argmax(t >= 1.3))
+    assert out.shape == (len(t) - 1, 4)
+    assert np.flatnonzero(out[:, 3]).tolist() == [k - 1] and not out[:, :3].any()

@@ -189,7 +189,8 @@ def test_on_a_holder_a_millimetre_away_the_pressed_motion_seats_and_the_unpresse
     holder = placed(task, placement)
     runner = TrialRunner(holder, [plan["goal"]], grip_of(comp), comp.force_limit)
     hangs, seats = runner.run(unpressed, placement), runner.run(motion, placement)
-    assert not hangs.seated and contact_gaps(holder, contacts, hangs.q[-1]).max() > 0.5e-3
+    # open beyond the seat rule's gap (0.25 mm): not seated (0.47 mm on the default's plan end)
+    assert not hangs.seated and contact_gaps(holder, contacts, hangs.q[-1]).max() > seating.seat_gap
     assert seats.seated and not seats.jammed
     assert seats.max_force < comp.force_limit
 

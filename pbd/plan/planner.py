@@ -38,7 +38,7 @@ from pbd.learn.drift import usable_surface
 from pbd.learn.model import CSpaceModel
 from pbd.plan.csurface import CSurface
 from pbd.plan.roadmap import LENGTH_RESOLUTION, Boundary, Roadmap, RoadmapSettings, build_roadmap
-from pbd.plan.smoothing import smooth_track
+from pbd.plan.smoothing import jumps, smooth_track
 from pbd.plan.taskgraph import best_sequence, candidate_sequences, transition_graph
 from pbd.plan.standoff import grown_supports, stand_off
 from pbd.plan.verify import PENETRATION, SPACING, PathCheck, check_path, densify_at, onto_surface
@@ -195,6 +195,7 @@ class Planner:
         self.demos = {d.name: d for d in demos}
         self.segments: list[Segment] = [s for d in demos for s in segments_of(d.name, labels[d.name])]
         self._smoothed: dict[str, np.ndarray] = {}
+        self._delta_jumps: dict[str, np.ndarray] = {}  # see span
         self.refused: dict[Segment, str] = {}
         for seg in self.segments:
             why = self.contradiction(seg)
@@ -220,7 +221,26 @@ class Planner:
         return out
 
     def points(self, seg: Segment) -> np.ndarray:
-        return self.demos[seg.demo].q[seg.start:seg.stop]
+        """The recorded configurations of a segment where it is in its state (:meth:`span`)."""
+        a, b = self.span(seg)
+        return self.demos[seg.demo].q[a:b]
+
+    def span(self, seg: Segment) -> tuple[int, int]:
+        """Samples [a, b) of a segment that are in its state: the longest stretch without a
+        jump of the head's compression delta (:func:`pbd.plan.smoothing.jumps`). The head
+        springs in or out only where a head contact is made or lost, so a jump inside a
+        labelled segment is a label early or late: the samples across it belong to the
+        neighbouring state (on the default's seed 1, two samples of demo2 #7 had the head
+        sprung out, 9.4 mm off the labelled contact's surface)."""
+        if seg.demo not in self._delta_jumps:
+            self._delta_jumps[seg.demo] = np.flatnonzero(jumps(self.demos[seg.demo].q)[:, 3]) + 1
+        cut = self._delta_jumps[seg.demo]
+        cut = cut[(cut > seg.start) & (cut < seg.stop)]
+        if not len(cut):
+            return seg.start, seg.stop
+        edges = np.r_[seg.start, cut, seg.stop]
+        k = int(np.argmax(np.diff(edges)))
+        return int(edges[k]), int(edges[k + 1])
 
     def planning_params(self, label: str) -> dict:
         """The parameters (b, c, d, e, f) paths are planned on for a primitive contact: its
@@ -243,7 +263,8 @@ class Planner:
         whole demonstration, so that a short segment and its ends are as good as any)."""
         if seg.demo not in self._smoothed:
             self._smoothed[seg.demo] = smooth_track(self.demos[seg.demo].q, keep_ends=False)
-        return self._smoothed[seg.demo][seg.start:seg.stop]
+        a, b = self.span(seg)
+        return self._smoothed[seg.demo][a:b]
 
     def ends(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
         """First and last configuration of a segment, smoothed (:meth:`smoothed`)."""

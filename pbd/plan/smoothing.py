@@ -54,6 +54,23 @@ def noise_level(y: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
 
 
+def _jumps(clean: np.ndarray, sigma: np.ndarray, jump_factor: float) -> np.ndarray:
+    """(N - 1, d) whether each step of clean (N, d) is beyond ``jump_factor`` times the noise
+    of a difference (sqrt(2) sigma, sigma (d,) per coordinate)."""
+    return np.abs(np.diff(clean, axis=0)) > jump_factor * np.sqrt(2.0) * np.maximum(sigma, 1e-12)
+
+
+def jumps(pts: np.ndarray, jump_factor: float = 8.0) -> np.ndarray:
+    """(N - 1, d) whether each step of the path pts (N, d) is a jump, as :func:`smooth_track`
+    finds them (after its outlier rejection): beyond ``jump_factor`` times the noise of a
+    difference in that coordinate. Fewer than 5 samples: none."""
+    pts = np.asarray(pts, dtype=float)
+    if len(pts) < 5:
+        return np.zeros((max(len(pts) - 1, 0), pts.shape[1]), dtype=bool)
+    clean = reject_outliers(pts)
+    return _jumps(clean, np.array([noise_level(clean[:, j]) for j in range(pts.shape[1])]), jump_factor)
+
+
 def smooth_track(pts: np.ndarray, keep_ends: bool = True, jump_factor: float = 8.0) -> np.ndarray:
     """The path pts (N, d), sampled at equal steps, with its measurement noise removed
     (outliers first, then a smoothing spline per coordinate whose residual is the noise
@@ -67,8 +84,7 @@ def smooth_track(pts: np.ndarray, keep_ends: bool = True, jump_factor: float = 8
     sigma = np.array([noise_level(clean[:, j]) for j in range(pts.shape[1])])
     out = clean.copy()
     # a jump (the head springing out) is not noise: smooth each side of it on its own
-    step = np.abs(np.diff(clean, axis=0))
-    jump = np.any(step > jump_factor * np.sqrt(2.0) * np.maximum(sigma, 1e-12), axis=1)
+    jump = _jumps(clean, sigma, jump_factor).any(axis=1)
     cuts = np.r_[0, np.flatnonzero(jump) + 1, len(pts)]
     for a, b in zip(cuts[:-1], cuts[1:]):
         if b - a < 5:
