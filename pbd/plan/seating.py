@@ -229,10 +229,14 @@ class LinearSeat:
         return np.minimum(jam, seat).min(axis=-1)
 
 
+def _grid(axes: list[np.ndarray]) -> np.ndarray:
+    """(n0 n1 n2, 3): every combination of the three axes' values, the last varying fastest."""
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
 def _box(tolerance: np.ndarray, points: int) -> np.ndarray:
     """(points**3, 3): a grid over the box +-tolerance (3,)."""
-    axes = [np.linspace(-t, t, points) for t in tolerance]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return _grid([np.linspace(-t, t, points) for t in tolerance])
 
 
 def _best(seat: LinearSeat, candidates: np.ndarray, placements: np.ndarray, seating: Seating,
@@ -262,8 +266,7 @@ def search_offset(seat: LinearSeat, seating: Seating, weights: np.ndarray) -> tu
     centre, half = np.zeros(3), span
     for points, cells in ((13, 2), (9, 1), (9, 0)):  # the next grid spans this many cells each side of the best
         axes = [np.linspace(c - half / w, c + half / w, points) for c, w in zip(centre, weights)]
-        candidates = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        centre, margin = _best(seat, candidates, placements, seating, weights)
+        centre, margin = _best(seat, _grid(axes), placements, seating, weights)
         half = cells * 2.0 * half / (points - 1)
     return centre, margin
 

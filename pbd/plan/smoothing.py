@@ -54,6 +54,13 @@ def noise_level(y: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
 
 
+def _cleaned(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pts (N, d) with its outliers replaced (:func:`reject_outliers`), and each coordinate's
+    noise level (d,) measured on it (:func:`noise_level`)."""
+    clean = reject_outliers(pts)
+    return clean, np.array([noise_level(clean[:, j]) for j in range(pts.shape[1])])
+
+
 def _jumps(clean: np.ndarray, sigma: np.ndarray, jump_factor: float) -> np.ndarray:
     """(N - 1, d) whether each step of clean (N, d) is beyond ``jump_factor`` times the noise
     of a difference (sqrt(2) sigma, sigma (d,) per coordinate)."""
@@ -67,8 +74,7 @@ def jumps(pts: np.ndarray, jump_factor: float = 8.0) -> np.ndarray:
     pts = np.asarray(pts, dtype=float)
     if len(pts) < 5:
         return np.zeros((max(len(pts) - 1, 0), pts.shape[1]), dtype=bool)
-    clean = reject_outliers(pts)
-    return _jumps(clean, np.array([noise_level(clean[:, j]) for j in range(pts.shape[1])]), jump_factor)
+    return _jumps(*_cleaned(pts), jump_factor)
 
 
 def smooth_track(pts: np.ndarray, keep_ends: bool = True, jump_factor: float = 8.0) -> np.ndarray:
@@ -80,8 +86,7 @@ def smooth_track(pts: np.ndarray, keep_ends: bool = True, jump_factor: float = 8
     pts = np.asarray(pts, dtype=float)
     if len(pts) < 5:
         return pts.copy()
-    clean = reject_outliers(pts)
-    sigma = np.array([noise_level(clean[:, j]) for j in range(pts.shape[1])])
+    clean, sigma = _cleaned(pts)
     out = clean.copy()
     # a jump (the head springing out) is not noise: smooth each side of it on its own
     jump = _jumps(clean, sigma, jump_factor).any(axis=1)
