@@ -95,3 +95,36 @@ def test_fit_with_drift_round_trip(tmp_path, task):
         with pytest.raises(InputError, match="drift"):
             read_model(model, task)
         assert main(["denoise", str(demos), "--model", str(model), "--out", str(tmp_path / "p2.json")]) == 2
+
+
+def _labelled_early(task, d, surfaces, labels: list[str], lead: int) -> tuple[list[str], int]:
+    """The labels with the first state that makes a contact of a surface in ``surfaces``
+    (and touches nothing it did not before) starting ``lead`` samples early; and that
+    state's first true sample."""
+    from pbd.learn.datasets import segments_of
+    from pbd.task.contacts import parse_formation
+
+    segs = segments_of(d.name, labels)
+    for before, seg in zip(segs, segs[1:]):
+        made = {c.label for c in parse_formation(seg.state, task)} - \
+            ({c.label for c in parse_formation(before.state, task)} if before.state != "free" else set())
+        if len(made) == 1 and made <= set(surfaces) and len(before) > 2 * lead:
+            out = list(labels)
+            out[seg.start - lead:seg.start] = [seg.state] * lead
+            return out, seg.start
+    raise AssertionError("no contact made in this demonstration")
+
+
+def test_a_contact_labelled_early_does_not_pass_for_drift(task):
+    """A contact labelled a third of a second before it was made (the spindle still some
+    millimetres off its surface): the samples beyond ``gap`` on the free side are not read
+    as drift, so a recording without drift keeps an estimate of under 0.4 mm (0.2 mm with the labels as refined); read as drift
+    (no gap rule), the same labels make one of over a millimetre."""
+    d, surfaces = _demo_and_surfaces(task, 0)
+    labels = segment(task, [d], "refined")[d.name]
+    rate = (len(d.t) - 1) / (d.t[-1] - d.t[0])
+    early, start = _labelled_early(task, d, surfaces, labels, int(round(0.33 * rate)))
+    est = estimate_drift(task, d.t, d.q, early, surfaces)
+    assert np.abs(est).max() < 4e-4
+    unguarded = estimate_drift(task, d.t, d.q, early, surfaces, DriftSettings(gap=1.0))
+    assert np.abs(unguarded).max() > 1e-3

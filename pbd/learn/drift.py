@@ -45,7 +45,10 @@ class DriftSettings:
     ``negligible`` (taken as nothing: a floor says nothing about y); a sample in between
     is not used (a nearly level edge: read through its small gain, a tenth of a millimetre
     of model error would pass for millimetres of drift); axes: which offsets are estimated;
-    iterations: Gauss-Newton steps; rounds: fit / estimate rounds in learning."""
+    iterations: Gauss-Newton steps; rounds: fit / estimate rounds in learning; gap [m]: a
+    contact sample further than this on its surface's free side is not used (a contact
+    labelled before it was made or after it was lost: a gap, where drift would go either
+    way)."""
 
     knot_spacing: float = 1.0
     walk: float = 5.0e-4
@@ -57,10 +60,11 @@ class DriftSettings:
     axes: str = "yz"
     iterations: int = 6
     rounds: int = 2
+    gap: float = 2.0e-3
 
     def __post_init__(self) -> None:
         # ranges (types are checked where settings are read: pbd.tomlconfig.typed_table)
-        bad = [k for k in ("knot_spacing", "walk", "prior", "noise") if not getattr(self, k) > 0]
+        bad = [k for k in ("knot_spacing", "walk", "prior", "noise", "gap") if not getattr(self, k) > 0]
         bad += [k for k in ("trim", "min_gain", "negligible") if not getattr(self, k) >= 0]
         bad += [k for k in ("iterations", "rounds") if not getattr(self, k) >= 1]
         if not self.negligible <= self.min_gain:
@@ -126,7 +130,7 @@ def estimate_drift(task: TaskGeometry, t: np.ndarray, q: np.ndarray, labels: lis
             usable = ~ambiguous.any(axis=1) & (g != 0.0).any(axis=1)
             # Huber: the square root of its IRLS weight on each row (quadratic within 1.5 noise)
             w = np.sqrt(np.minimum(1.0, 1.5 * cfg.noise / np.maximum(np.abs(r), 1e-12))) / cfg.noise
-            w = np.where(usable, w, 0.0)
+            w = np.where(usable & (r <= cfg.gap), w, 0.0)
             m = np.zeros((len(idx), 2 * k))
             for j in range(2):
                 np.add.at(m, (np.arange(len(idx)), 2 * lo[idx] + j), a[idx] * g[:, j])
