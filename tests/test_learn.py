@@ -274,6 +274,39 @@ def test_read_model_rejects_bad_files(tmp_path, task, learned):
         read_model(path, task)
 
 
+def _one_primitive_state(data: dict) -> dict:
+    return next(st for st in data["states"] if len(st["primitive_set"]) == 1)
+
+
+def _surface_of_another_contact(data: dict) -> str:
+    mine = set(_one_primitive_state(data)["primitive_set"])
+    return next(s["id"] for s in data["surfaces"] if s["id"] not in mine)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda d: d["surfaces"][1].update(id=d["surfaces"][0]["id"]), r"surfaces\[1\]: id 'c1' is that of an earlier"),
+    (lambda d: d["surfaces"][1].update(contact=d["surfaces"][0]["contact"]), r"surfaces\[1\]: contact .* earlier"),
+    (lambda d: d["surfaces"][0].update(type={"VE": "EV", "EV": "VE"}[d["surfaces"][0]["type"]]),
+     r"surfaces\[0\]: type .* does not agree with contact"),
+    (lambda d: d["surfaces"][0].update(contact="body.v0/bottom.e4+body.v1/bottom.e4"), "one primitive contact"),
+    (lambda d: d["states"][0].update(primitive_set=["c999"]), r"states\[0\]: primitive_set names 'c999', which is no"),
+    (lambda d: _one_primitive_state(d).update(primitive_set=[_surface_of_another_contact(d)]),
+     "which is not a contact of"),
+    (lambda d: d["states"][0].update(label="body.v9/bottom.e4"), r"states\[0\]: .*no vertex 9"),
+])
+def test_a_model_whose_surfaces_and_states_do_not_agree_is_refused_with_where_and_why(tmp_path, task, learned,
+                                                                                     mutate, message):
+    """Other tools read a model's states by their surfaces' ids: every id names one surface,
+    every surface one primitive contact of its own type and part, and a state's primitive set
+    only contacts of that state."""
+    path = write_model(learned, tmp_path / "model.json")
+    data = json.loads(path.read_text())
+    mutate(data)
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match=message):
+        read_model(path, task)
+
+
 def test_pbd_fit_command(tmp_path):
     out = tmp_path / "model.json"
     res = subprocess.run([sys.executable, "-m", "pbd.cli", "fit", str(default_demos_dir()), "--out", str(out)],

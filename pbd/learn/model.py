@@ -183,12 +183,40 @@ def _surface(s, where: str, path: Path, task: TaskGeometry | None) -> ModelSurfa
         raise bad(f"identified must be true or false, got {s['identified']!r}")
     if task is not None:
         try:
-            parse_formation(fields["contact"], task)
+            (c,) = parse_formation(fields["contact"], task)
         except InputError as exc:
             raise bad(str(exc)) from None
+        except ValueError:
+            raise bad(f"contact {fields['contact']!r} must be one primitive contact") from None
+        wrong = [f"{k} {fields[k]!r} (the contact's is {v!r})" for k, v in (("type", c.type), ("part", c.part))
+                 if fields[k] != v]
+        if wrong:
+            raise bad(f"{' and '.join(wrong)} does not agree with contact {fields['contact']!r}")
     return ModelSurface(fields["id"], fields["contact"], fields["type"], fields["part"], params,
                         s.get("identified", True), s.get("rmse"), states, n_points, s.get("position_se"),
                         _cov(s.get("cov"), bad))
+
+
+def _state(st: dict, where: str, path: Path, task: TaskGeometry | None, ids: dict[str, str]) -> None:
+    """A states entry checked against the surfaces (``ids``: surface id -> contact label): a
+    formation label, and a primitive set of surface ids, each a contact of that formation."""
+    label, prims = st.get("label"), st.get("primitive_set", [])
+    if not isinstance(label, str):
+        raise ModelFormatError(path, f"{where}: label must be a formation label, got {label!r}")
+    if not (isinstance(prims, list) and all(isinstance(x, str) for x in prims)):
+        raise ModelFormatError(path, f"{where}: primitive_set must be a list of surface ids")
+    contacts = None
+    if task is not None:
+        try:
+            contacts = set() if label == FREE else {c.label for c in parse_formation(label, task)}
+        except InputError as exc:
+            raise ModelFormatError(path, f"{where}: {exc}") from None
+    for x in prims:
+        if x not in ids:
+            raise ModelFormatError(path, f"{where}: primitive_set names {x!r}, which is no surface's id")
+        if contacts is not None and ids[x] not in contacts:
+            raise ModelFormatError(path, f"{where}: primitive_set names {x!r} ({ids[x]}), which is not a "
+                                         f"contact of {label!r}")
 
 
 def _cov(value, bad) -> np.ndarray | None:
@@ -247,10 +275,15 @@ def model_from_data(data, path: Path, task: TaskGeometry | None = None) -> CSpac
     for key in ("task", "segmentation"):
         if not isinstance(data.get(key, ""), str):
             raise ModelFormatError(path, f"{key} must be a string, got {data[key]!r}")
-    surfaces = {}
+    surfaces, ids = {}, {}
     for i, s in enumerate(data.get("surfaces", [])):
         ms = _surface(s, f"surfaces[{i}]", path, task)
-        surfaces[ms.contact] = ms
+        for seen, key, what in ((surfaces, ms.contact, "contact"), (ids, ms.id, "id")):
+            if key in seen:
+                raise ModelFormatError(path, f"surfaces[{i}]: {what} {key!r} is that of an earlier surface")
+        surfaces[ms.contact], ids[ms.id] = ms, ms.contact
+    for i, st in enumerate(data.get("states", [])):
+        _state(st, f"states[{i}]", path, task, ids)
     drift = None
     if data.get("drift") is not None:
         from pbd.tomlconfig import typed_table
