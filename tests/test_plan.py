@@ -607,6 +607,20 @@ def default_plan(task, default_planner):
     return denoise(task, default_planner.model, demos, labels)
 
 
+def test_a_sequence_is_as_long_as_the_polyline_the_robot_follows_with_the_edges_where_its_parts_meet(
+        task, default_plan):
+    """The length sequences are compared by is that of the command from its first contact part
+    on, as one polyline: the edges where one state's part ends and the next begins count (on
+    the default, the head springing out into the top rebate, about 9 mm of compression)."""
+    from pbd.plan.planner import first_contact
+
+    first = first_contact(default_plan.sequence)
+    parts = default_plan.info["parts"][first:]
+    chosen = next(n for q, n, _ in default_plan.info["sequences_compared"] if list(q) == default_plan.sequence)
+    assert chosen == pytest.approx(task.path_length(np.vstack(parts)), rel=1e-12)
+    assert chosen > sum(task.path_length(p) for p in parts) + 5e-3
+
+
 def test_the_derived_path_of_demo4_segment_2_lies_on_its_surface_and_out_of_the_supports_along_every_edge(
         task, default_planner, default_plan):
     """demo4 #2 (body vertex 0 on the bottom face, head vertex 2 on the top face) turns the

@@ -152,7 +152,9 @@ def main() -> None:
     print(f"{name}: command {len(plan.command)} points ({cc.points} checked): deepest penetration "
           f"{1e3 * cc.depth:.2f} mm along its length ({'within' if cc.depth <= PENETRATION else 'BEYOND'} 0.5 mm), "
           f"farthest from its state's {judge} C-surface {1e3 * cc.off:.2f} mm ({cc.off_state or '-'})")
-    contact_len = sum(task.path_length(x) for x in plan.info["parts"][first_contact(plan.sequence):])
+    # the command as the robot follows it: its polyline from the first contact part on, the
+    # edges where one state's part meets the next included
+    contact_len = task.path_length(np.vstack(plan.info["parts"][first_contact(plan.sequence):]))
     raw, smooth, true = span_lengths(task, demos, res.labels, plan.sequence[-1])
     if raw:
         print(f"{name}: command from first contact to the goal {1e3 * contact_len:.0f} mm vs the median of the "

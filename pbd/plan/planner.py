@@ -977,7 +977,7 @@ def chain_command(pl: Planner, seq: list[str]) -> Command:
         methods.append(method)
         reasons.append(reason)
     verified = check_path(np.vstack(parts), pl.task, pl.geometry, None, SPACING)
-    length = float(sum(pl.task.path_length(x) for x in parts[first_contact(seq):]))
+    length = float(pl.task.path_length(np.vstack(parts[first_contact(seq):])))  # the edges between parts too
     return Command(list(seq), used, parts, methods, reasons, verified, length)
 
 
