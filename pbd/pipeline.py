@@ -258,19 +258,20 @@ def denoise(task, demos, model, out: PathLike | None = None, report: PathLike | 
     from pbd.learn.pipeline import segment
 
     model = load_model(model, task)
-    # the segmentation (numpy alone) on the other core while this one loads the planner
-    # (scipy's interpolation, sparse graphs and k-d trees, networkx)
+    # the segmentation (numpy alone) on the other core while this one loads the report's
+    # modules (scipy's k-d trees and sparse graphs)
     with Background(segment, task, demos, model.segmentation) as seg:
+        from pbd.plan.report import labelled_figures
+
+        labels = seg.result()
+    # the report's figures that need the demonstrations alone (the oracle's true shortest
+    # paths, the raw and Kaiser & Dillmann baselines) on the other core while this one loads
+    # the planner (networkx, scipy's interpolation) and plans
+    with Background(labelled_figures, task, demos, labels, parallel=report is not None) as figures:
         from pbd.plan.planner import denoise as plan_demos
         from pbd.plan.planner import settings_from_toml
 
         settings = settings_from_toml(config) if config is not None else None
-        labels = seg.result()
-    # the report's figures that need the demonstrations alone (the oracle's true shortest
-    # paths, the raw and Kaiser & Dillmann baselines) on the other core while this one plans
-    from pbd.plan.report import labelled_figures
-
-    with Background(labelled_figures, task, demos, labels, parallel=report is not None) as figures:
         plan = plan_demos(task, model, demos, labels, settings)
         _write_plan(task, plan, demos, out, report, figures)
     return plan

@@ -835,3 +835,28 @@ def test_a_segment_labelled_past_the_head_springing_is_cut_at_the_spring(task, d
         surf = true_surface(truth, seg.state)
         assert np.abs(surf.phi(pl.demos[demo].true_q[at:seg.stop])).max() > 5e-3
         assert np.abs(surf.phi(pl.denoise_segment(demo, i).derived)).max() <= ON_SURFACE
+
+
+def test_the_commands_compared_are_the_same_chained_two_at_a_time_as_one_after_another(task, default_planner,
+                                                                                       default_plan):
+    """The first candidate sequence after the best is chained in a forked child beside the
+    best: every sequence the default compares gives the same command that way as chained
+    here one after another (parts, length and check, bit for bit), and the lengths the plan
+    compared."""
+    from pbd.plan.planner import chained_options
+
+    compared = default_plan.info["sequences_compared"]
+    seqs = [list(c[0]) for c in compared]
+    assert len(seqs) >= 2
+
+    def nothing(state):  # no least cost: every candidate is chained
+        return 0.0
+
+    beside = chained_options(default_planner, seqs[0], seqs, nothing)
+    serial = chained_options(default_planner, seqs[0], seqs, nothing, parallel=False)
+    assert [c.sequence for c in beside] == [c.sequence for c in serial] == seqs
+    for a, b in zip(beside, serial):
+        assert len(a.parts) == len(b.parts) and all(p.tobytes() == q.tobytes() for p, q in zip(a.parts, b.parts))
+        assert a.contact_length == b.contact_length and a.verified == b.verified
+    assert [c.contact_length for c in beside] == [c[1] for c in compared]
+    assert all(0.05 < c.contact_length < 0.5 for c in beside)  # [m]: a spindle's way into its holder

@@ -178,12 +178,15 @@ class SurfaceModel:
             # phi = c cos(th + alpha) + d sin(th + alpha) - (R n).t - n.p0 - b
             cu, cv = np.cos(th + a), np.sin(th + a)
             known = -(cu * q[:, 0] + cv * q[:, 1]) - (np.cos(a) * p0[:, 0] + np.sin(a) * p0[:, 1])
-        design = np.stack([cu, cv, -np.ones_like(cu)], -1)  # (G, N, 3)
-        ata = np.einsum("gni,gnj->gij", design, design)
-        aty = np.einsum("gni,gn->gi", design, -known)
+        # the normal equations of the columns (cu, cv, -1), (G, 3, 3) and (G, 3), from sums over the samples
+        suu, suv, svv = (cu * cu).sum(1), (cu * cv).sum(1), (cv * cv).sum(1)
+        su, sv, n = cu.sum(1), cv.sum(1), np.full(len(alphas), float(len(q)))
+        ata = np.stack([np.stack([suu, suv, -su], -1), np.stack([suv, svv, -sv], -1),
+                        np.stack([-su, -sv, n], -1)], 1)
+        aty = np.stack([-(cu * known).sum(1), -(cv * known).sum(1), known.sum(1)], -1)
         sol = np.einsum("gij,gj->gi", np.linalg.pinv(ata, rcond=1e-10), aty)
-        res = np.einsum("gni,gi->gn", design, sol) + known
-        cost = np.einsum("gn,gn->g", res, res)
+        res = cu * sol[:, :1] + cv * sol[:, 1:2] - sol[:, 2:] + known
+        cost = (res * res).sum(1)
         x = np.column_stack([sol[:, 0], sol[:, 1], alphas, sol[:, 2]])
         return x, cost
 

@@ -861,14 +861,7 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
         return min(lengths.get(st, [np.inf]))
 
     goal, source, best = choose_goal(pl, cost)
-    options = [chain_command(pl, best)]
-    for seq in candidate_sequences(pl.graph, goal, cost, pl.cfg.sequences):
-        # the states' least derived lengths are what a command along seq would cost if it
-        # could use each state's shortest segment: one that cannot beat the shortest command
-        # so far even so is not chained
-        shortest = min(c.contact_length for c in options)
-        if seq != best and _contact_cost(seq, cost) < shortest:
-            options.append(chain_command(pl, seq))
+    options = chained_options(pl, best, candidate_sequences(pl.graph, goal, cost, pl.cfg.sequences), cost)
     # the command that passes its own check, shortest from its first contact (the way there
     # through free space starts wherever the robot is); equal ones in the order of their
     # states' costs
@@ -888,6 +881,25 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
     refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
     return Plan(seq, segs, np.vstack(parts), cmd.methods, info, refused, goal, source)
+
+
+def chained_options(pl: Planner, best: list[str], candidates: list[list[str]], cost,
+                    parallel: bool = True) -> list[Command]:
+    """The commands worth comparing: along ``best`` first, then along each other candidate
+    sequence (in their order) whose states' least derived lengths (``cost``, [m]) sum to less
+    than the shortest command so far: they are what a command along it would cost if it could
+    use each state's shortest segment, so one that cannot beat the shortest so far even so is
+    not chained. The first other candidate is chained in a forked child
+    (:class:`pbd.background.Background`; ``parallel`` False: here, when it passes) beside
+    ``best`` and kept only if it passes that test: chaining depends on the planner and the
+    sequence alone, so the commands are the same either way, bit for bit."""
+    others = [seq for seq in candidates if seq != best]
+    with Background(chain_command, pl, (others or [best])[0], parallel=parallel and bool(others)) as ahead:
+        options = [chain_command(pl, best)]
+        for k, seq in enumerate(others):
+            if _contact_cost(seq, cost) < min(c.contact_length for c in options):
+                options.append(ahead.result() if k == 0 else chain_command(pl, seq))
+    return options
 
 
 def first_contact(sequence: list[str]) -> int:

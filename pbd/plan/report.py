@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,11 +37,13 @@ from pbd.learn.datasets import segments_of
 from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
-from pbd.plan.planner import Plan
 from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, densify_at, true_surface
 from pbd.task.clearance import max_penetration
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
+
+if TYPE_CHECKING:  # the planner's imports (networkx, scipy.interpolate) are not the report's
+    from pbd.plan.planner import Plan
 
 SHORTER = 0.9
 EXCESS = 0.5  # share of the excess over the true shortest path that counts as removed
