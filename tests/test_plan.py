@@ -860,3 +860,61 @@ def test_the_commands_compared_are_the_same_chained_two_at_a_time_as_one_after_a
         assert a.contact_length == b.contact_length and a.verified == b.verified
     assert [c.contact_length for c in beside] == [c[1] for c in compared]
     assert all(0.05 < c.contact_length < 0.5 for c in beside)  # [m]: a spindle's way into its holder
+
+
+def test_a_command_part_handing_over_to_a_state_without_its_contacts_keeps_to_its_surface_to_its_end(
+        task, default_planner):
+    """Where the next state does not hold every contact of this one (the head springing from
+    one rebate edge to the next: 9-10 mm of compression), the via point into it is on the
+    next state's surface only. A command part that follows its demonstration into the next
+    segment of the same demonstration ends where the demonstration does, so every point of it, edges included, stays within 1.5 mm of its
+    state's true C-surface; the spring is the edge between the parts."""
+    from pbd.learn.evaluation import truth_task
+    from pbd.plan.planner import command_part, hand_over_edges
+    from pbd.plan.verify import ON_SURFACE, check_path, true_surface
+
+    pl = default_planner
+    followed = 0
+    for demo, segs in pl.by_demo.items():
+        truth = truth_task(task, pl.demos[demo])
+        for a, b in zip(segs, segs[1:]):
+            if "free" in (a.state, b.state) or a in pl.refused or b in pl.refused or pl.hands_over_on(a.state, b.state):
+                continue
+            start = pl.via_point(pl.ends(a)[0], a.state, None)
+            goal = pl.via_point(pl.ends(b)[0], b.state, a.state)
+            (own_end,) = hand_over_edges(pl, [a.state, b.state], [a, b])
+            path, method, _ = command_part(pl, a.state, start, goal, a, (None, b.state), own_end)
+            sprung = np.abs(true_surface(truth, a.state).phi(goal[None])).max() > 5e-3  # the spring's compression
+            followed += bool(sprung and method == "demonstrated")
+            assert check_path(path, task, None, true_surface(truth, a.state)).off <= ON_SURFACE, (demo, a.state)
+    assert followed >= 2
+
+
+@pytest.mark.parametrize("turn", [0.02, 0.04, 0.06])
+def test_the_head_springing_from_a_turned_pose_goes_round_the_top_supports_corner(task, default_planner, turn):
+    """demo1's head springs from top vertex 1 on its edge 2 into the top rebate (about 9 mm
+    of compression). From a pose turned ``turn`` rad further on the compressed surface, the
+    straight edge to where it lands cuts the top support by 0.6-3.3 mm; the command goes
+    through the corner with the compression held (the pose first), within 0.5 mm of the
+    model's and the true supports. From where it did spring the edge is free and kept."""
+    from pbd.learn.evaluation import truth_task
+    from pbd.plan.planner import _surface, spring_step
+    from pbd.plan.verify import PENETRATION, check_path
+
+    pl = default_planner
+    segs = pl.by_demo["demo1"]
+    (k,) = [k for k, (a, b) in enumerate(zip(segs, segs[1:]))
+            if (a.state, b.state) == ("body.v0/bottom.e4+top.v1/head.e2", "body.v0/bottom.e4+head.v2/top.e2")]
+    (landed,), _ = _surface(task, pl.model, segs[k + 1].state).project(pl.demos["demo1"].q[segs[k + 1].start][None])
+    compressed = _surface(task, pl.model, segs[k].state)
+    (sprung,), _ = compressed.project(landed[None])
+    assert len(spring_step(pl, sprung, landed)) == 0
+    (turned,), ok = compressed.project((landed + [0.0, 0.0, turn, 0.0])[None])
+    assert ok and turned[3] - landed[3] > 8e-3  # [m] still compressed
+    assert check_path(np.vstack([turned, landed]), task, pl.geometry).depth > PENETRATION
+    corner = spring_step(pl, turned, landed)
+    assert corner.shape == (1, 4)
+    assert np.array_equal(corner[0], np.r_[landed[:3], turned[3]])
+    path = np.vstack([turned, corner, landed])
+    assert check_path(path, task, pl.geometry).depth <= PENETRATION
+    assert check_path(path, task, truth_task(task, pl.demos["demo1"])).depth <= PENETRATION

@@ -753,13 +753,28 @@ class Planner:
             reason = self.reasons.get(state, "")
         return self.fallback(state, demonstrated), "demonstrated", reason
 
-    def via_point(self, p: np.ndarray, state: str, neighbour: str | None) -> np.ndarray:
-        """A segment's end, projected onto its surface and, where the neighbouring state is
-        one of its boundaries, onto that boundary as well (where the contact changes)."""
+    def via_target(self, state: str, neighbour: str | None) -> str | None:
+        """The formation whose (trusted) C-surface :meth:`via_point` puts a segment's end on
+        where ``state`` meets ``neighbour``: the neighbour where it has every contact of
+        ``state`` and more, else ``state``; None where the one tried is not trusted."""
         targets = [state]
         if neighbour is not None and parse_formation(state, self.task) < parse_formation(neighbour, self.task):
             targets.insert(0, neighbour)
-        target = next((t for t in targets if self.trusted(t)), None)
+        return next((t for t in targets if self.trusted(t)), None)
+
+    def hands_over_on(self, state: str, after: str) -> bool:
+        """Whether the via point where ``state`` gives way to ``after`` (:meth:`via_point` of
+        ``after``'s first configuration) lies on ``state``'s C-surface: it is put on a
+        formation with every contact of ``state``. Where not (a contact made as another is
+        lost, the head springing from one edge to the next, or ``state`` not trusted), that
+        point belongs to ``after`` and the edge into it to neither state."""
+        target = self.via_target(after, state)
+        return target is not None and parse_formation(state, self.task) <= parse_formation(target, self.task)
+
+    def via_point(self, p: np.ndarray, state: str, neighbour: str | None) -> np.ndarray:
+        """A segment's end, projected onto its surface and, where the neighbouring state is
+        one of its boundaries, onto that boundary as well (where the contact changes)."""
+        target = self.via_target(state, neighbour)
         if target is None:
             return p
         # no per-point reach test: the last sample of a state can already be across a fast
@@ -953,21 +968,56 @@ def followed_segments(pl: Planner, seq: list[str]) -> list[Segment]:
 
 
 def command_part(pl: Planner, state: str, start: np.ndarray, goal: np.ndarray, used: Segment,
-                 around: tuple[str | None, str | None]) -> tuple[np.ndarray, str, str]:
+                 around: tuple[str | None, str | None], own_end: bool = False) -> tuple[np.ndarray, str, str]:
     """The command's path on one state between two via points (:meth:`Planner.plan_on`,
     refined and verified by :meth:`Planner.finish`), the demonstrated segment ``used`` its
-    fallback, ``around`` the states before and after: (path, method, reason). Kept per
-    planner, since candidate sequences share states between the same via points."""
-    key = (state, start.tobytes(), goal.tobytes(), used, around)
+    fallback, ``around`` the states before and after: (path, method, reason). ``own_end``: a
+    path that follows the demonstration ends where ``used`` does, not at ``goal`` (see
+    :func:`hand_over_edges`); the edge into ``goal`` is then the hand-over between the parts,
+    as after a roadmap's path, which ends on its surface. Kept per planner, since candidate
+    sequences share states between the same via points."""
+    key = (state, start.tobytes(), goal.tobytes(), used, around, own_end)
     if key not in pl.command_parts:
         path, method, reason = pl.plan_on(state, start, goal, pl.smoothed(used))
         if method != "roadmap":
-            path = np.vstack([start, path[1:-1], goal])
+            path = np.vstack([start, path[1:-1], path[-1] if own_end else goal])
         path, method, reason, _ = pl.finish(state, path, method, reason, pl.smoothed(used), around)
         if method != "roadmap":
             log.debug("state %s: command follows %s's demonstrated path (%s)", state, used.demo, reason)
         pl.command_parts[key] = (path, method, reason)
     return pl.command_parts[key]
+
+
+def hand_over_edges(pl: Planner, seq: list[str], used: list[Segment]) -> list[bool]:
+    """Per change of state along ``seq``: whether the demonstration's own step is the edge
+    between the parts. That is so where the followed segments (``used``) are one
+    demonstration's consecutive segments and the via point into the next state is not on
+    this state's surface (:meth:`Planner.hands_over_on`: the head springing from one rebate
+    edge to the next, 9-10 mm of compression in one sample): the sample before the step is
+    this state's, the one after the next's, and a path that follows the demonstration ends
+    at the former."""
+    return [a.demo == b.demo and a.stop == b.start and not pl.hands_over_on(s, t)
+            for s, t, a, b in zip(seq, seq[1:], used, used[1:])]
+
+
+def spring_step(pl: Planner, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The corner (0 or 1 configurations, (k, 4)) to go through from one part's end ``a`` to
+    the next part's start ``b`` where the straight edge between them goes deeper than
+    ``PENETRATION`` [m] into the planner's geometry: the head's compression ``delta`` [m]
+    changing together with the pose (y, z [m], theta [rad]) can cut a support's corner where
+    it springs from one rebate edge to the next. Of the pose first (the compression held) and
+    the compression first, the shallower, where it is shallower than the edge; none where the
+    edge is within ``PENETRATION`` or neither corner helps."""
+    def depth(path: np.ndarray) -> float:
+        return check_path(path, pl.task, pl.geometry, None, SPACING).depth
+
+    straight = depth(np.vstack([a, b]))
+    if not straight > PENETRATION:
+        return np.zeros((0, 4))
+    corners = [np.r_[b[:3], a[3]], np.r_[a[:3], b[3]]]
+    deep = [depth(np.vstack([a, c, b])) for c in corners]
+    k = int(np.argmin(deep))
+    return corners[k][None] if deep[k] < straight else np.zeros((0, 4))
 
 
 def chain_command(pl: Planner, seq: list[str]) -> Command:
@@ -982,12 +1032,15 @@ def chain_command(pl: Planner, seq: list[str]) -> Command:
         ends.append(pl.via_point(pl.ends(used[k + 1])[0], seq[k + 1], seq[k]))
     ends.append(pl.via_point(assembled_end(pl, seq[-1], used[-1]), seq[-1], None))
     parts, methods, reasons = [], [], []
+    own_end = hand_over_edges(pl, seq, used) + [False]
     for k, state in enumerate(seq):
         around = (seq[k - 1] if k > 0 else None, seq[k + 1] if k + 1 < len(seq) else None)
-        path, method, reason = command_part(pl, state, ends[k], ends[k + 1], used[k], around)
+        path, method, reason = command_part(pl, state, ends[k], ends[k + 1], used[k], around, own_end[k])
         parts.append(path)
         methods.append(method)
         reasons.append(reason)
+    for k in range(len(parts) - 1):
+        parts[k] = np.vstack([parts[k], spring_step(pl, parts[k][-1], parts[k + 1][0])])
     verified = check_path(np.vstack(parts), pl.task, pl.geometry, None, SPACING)
     length = float(pl.task.path_length(np.vstack(parts[first_contact(seq):])))  # the edges between parts too
     return Command(list(seq), used, parts, methods, reasons, verified, length)
