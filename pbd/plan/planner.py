@@ -211,6 +211,7 @@ class Planner:
         self.consistency: dict[str, tuple[bool, str]] = {}
         self._planning_params: dict[str, dict] = {}
         self.command_parts: dict[tuple, tuple[np.ndarray, str, str]] = {}  # see command_part
+        self._boundary_chains: dict[str, list[np.ndarray]] = {}  # see boundary_chains
 
     @cached_property
     def by_demo(self) -> dict[str, list[Segment]]:
@@ -324,6 +325,21 @@ class Planner:
         where it was demonstrated (free space is not a surface)."""
         return state != FREE and self.usable_state(state)[0] and self.consistent_state(state)[0]
 
+    def boundary_chains(self, state: str) -> list[np.ndarray]:
+        """Each demonstrated segment of ``state`` projected onto its surface, the points whose
+        projection converged, where at least two did: the state as a boundary of the states
+        with fewer contacts (their roadmaps' likely-free points are drawn next to it). Made
+        once per state, with one projection of all its segments' points (each point's
+        projection is its own, so the same as segment by segment)."""
+        if state not in self._boundary_chains:
+            segs = self.graph.nodes[state]["segments"]
+            pts = [self.points(seg) for seg in segs]
+            x, conv = self.surface(state).project(np.vstack(pts))
+            cut = np.cumsum([len(p) for p in pts])[:-1]
+            self._boundary_chains[state] = [xs[cs] for xs, cs in zip(np.split(x, cut), np.split(conv, cut))
+                                            if cs.sum() >= 2]
+        return self._boundary_chains[state]
+
     def roadmap(self, state: str) -> Roadmap | None:
         if state in self.roadmaps:
             return self.roadmaps[state]
@@ -339,14 +355,9 @@ class Planner:
                     continue
                 oprims = parse_formation(other, self.task)
                 if prims < oprims and self.usable_state(other)[0]:
-                    surf = self.surface(other)
-                    clean = []
-                    for seg in self.graph.nodes[other]["segments"]:
-                        x, conv = surf.project(self.points(seg))
-                        if conv.sum() >= 2:
-                            clean.append(x[conv])
+                    clean = self.boundary_chains(other)
                     if clean:
-                        boundaries.append(Boundary(other, surf, clean))
+                        boundaries.append(Boundary(other, self.surface(other), clean))
             # smoothed over each whole demonstration, as the fallback and the via points are
             interior = [self.smoothed(s) for s in self.graph.nodes[state]["segments"]]
             try:
@@ -442,8 +453,11 @@ class Planner:
                 continue
             phi = one.phi(pts)[:, 0]
             u = one.along(pts)[:, 0]
-            need = self.clearances[c.label](pts)
-            short = np.where((need > 0) & (phi > -self.cfg.push_out_depth) & (u >= lo) & (u <= hi), need - phi, 0.0)
+            near = np.flatnonzero((phi > -self.cfg.push_out_depth) & (u >= lo) & (u <= hi))
+            if not len(near):
+                continue
+            need = self.clearances[c.label](pts[near])  # the costly test, only where it counts
+            short = np.where(need > 0, need - phi[near], 0.0)
             k = int(np.argmax(short))
             if short[k] > worst[0]:
                 worst = (float(short[k]), c.label, float(need[k]))

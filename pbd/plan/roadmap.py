@@ -189,23 +189,32 @@ class Roadmap:
         """k-d tree of the nodes in the metric's scaled coordinates."""
         return cKDTree(self.nodes * self.task.metric_weights)
 
-    def _connect(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nodes a free point q can be joined to (straight line inside the region), and costs [m]."""
-        tree = self.tree
-        radius = max(self.mcd_l, 1e-9)
-        idx = np.array(tree.query_ball_point(q * self.task.metric_weights, radius * 3), dtype=int)
+    def _candidates(self, q: np.ndarray) -> np.ndarray:
+        """Nodes near a free point q (4,): within three times mcd_l [m], else its three nearest."""
+        w = self.task.metric_weights
+        idx = np.array(self.tree.query_ball_point(q * w, max(self.mcd_l, 1e-9) * 3), dtype=int)
         if len(idx) == 0:
-            d, i = tree.query(q * self.task.metric_weights, k=min(3, len(self.nodes)))
+            _, i = self.tree.query(q * w, k=min(3, len(self.nodes)))
             idx = np.atleast_1d(i)
-        ok = _lines_valid(self.region, np.repeat(q[None], len(idx), 0), self.nodes[idx], self.settings.line_checks)
-        idx = idx[ok]
-        # a via point is where a demonstrated chain arrives at or leaves the surface: it is
-        # joined to the nearest demonstrated (interior) point as the demonstration was
+        return idx
+
+    def _connect(self, *qs: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """For each free point q (4,): the nodes it can be joined to (straight line inside the
+        region; the lines of all the points checked at once) and the costs [m]."""
+        near = [self._candidates(q) for q in qs]
+        ok = _lines_valid(self.region, np.vstack([np.repeat(q[None], len(i), 0) for q, i in zip(qs, near)]),
+                          self.nodes[np.concatenate(near)], self.settings.line_checks)
         inner = np.flatnonzero(self.kind == 0)
-        if len(inner):
-            nearest = inner[np.argmin(self.task.distance(self.nodes[inner], q))]
-            idx = np.union1d(idx, [nearest]).astype(int)
-        return idx, self.task.distance(self.nodes[idx], q)
+        out = []
+        for q, idx, good in zip(qs, near, np.split(ok, np.cumsum([len(i) for i in near])[:-1])):
+            idx = idx[good]
+            # a via point is where a demonstrated chain arrives at or leaves the surface: it is
+            # joined to the nearest demonstrated (interior) point as the demonstration was
+            if len(inner):
+                nearest = inner[np.argmin(self.task.distance(self.nodes[inner], q))]
+                idx = np.union1d(idx, [nearest]).astype(int)
+            out.append((idx, self.task.distance(self.nodes[idx], q)))
+        return out
 
     def search_graph(self) -> csr_matrix:
         """The graph's quantised edge lengths [m] as a CSR matrix with two more rows and columns
@@ -220,8 +229,7 @@ class Roadmap:
         """Least-cost path (K, 4) from start to goal (each (4,)) through the roadmap, in the
         C-space metric [m] (None if not connected)."""
         n = len(self.nodes)
-        si, sc = self._connect(start)
-        gi, gc = self._connect(goal)
+        (si, sc), (gi, gc) = self._connect(start, goal)
         if len(si) == 0 or len(gi) == 0:
             return None
         # the start's and goal's edges are in rows and columns of their own: added to the
@@ -404,7 +412,7 @@ def _likely_free(region: Region, boundaries: list[Boundary], cfg: RoadmapSetting
     kept inside the region, the task's limits and the clearance [m] asked."""
     task, surface, w = region.task, region.surface, region.task.metric_weights
     hold_delta = not any(c.part == "head" for c in surface.contacts)
-    free_pts, mds = [], []
+    drawn, mds = [], []
     for b in boundaries:
         for clean in b.clean:
             if len(clean) < 2:
@@ -416,11 +424,15 @@ def _likely_free(region: Region, boundaries: list[Boundary], cfg: RoadmapSetting
             dst = rng.uniform(0, 1, k) * md
             dst = np.where(dst <= 0, md, dst)
             dirs = _tangent_directions(surface.jacobian(r), w, rng, hold_delta=hold_delta)
-            q, ok = surface.project(r + (dst[:, None] * dirs) / w)
-            inside, phi = region.inside(q)
-            keep = ok & inside & task.within_limits(q)
-            free_pts.append(q[_clear_phi(region.clearance, phi, q, keep)])
-    return (np.vstack(free_pts) if free_pts else np.zeros((0, 4))), mds
+            drawn.append(r + (dst[:, None] * dirs) / w)
+    if not drawn:
+        return np.zeros((0, 4)), mds
+    # every segment's draws projected and tested at once (each point's projection and tests
+    # are its own, so the same points as segment by segment)
+    q, ok = surface.project(np.vstack(drawn))
+    inside, phi = region.inside(q)
+    keep = ok & inside & task.within_limits(q)
+    return q[_clear_phi(region.clearance, phi, q, keep)], mds
 
 
 def _join_distance(task: TaskGeometry, chains: list[np.ndarray], mcd_d: float | None) -> float:
