@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from pbd.plan.verify import check_path, densify, densify_at, true_surface
+from pbd.plan.verify import check_path, check_paths, densify, densify_at, true_surface
 
 _COORD = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 
@@ -33,6 +33,24 @@ def test_densify_puts_no_gap_wider_than_the_spacing_and_keeps_every_point_in_ord
     np.testing.assert_array_equal(out[kept], path)
     assert np.all(np.diff(where) >= 0)
     np.testing.assert_array_equal(densify(path, task, spacing), out)
+
+
+@settings(max_examples=30, deadline=None)
+@given(paths=st.lists(arrays(float, st.tuples(st.integers(1, 8), st.just(4)),
+                             elements=st.floats(-0.05, 0.05, allow_nan=False)), min_size=1, max_size=5),
+       state=st.sampled_from(["free", "body.v0/bottom.e4", "body.v0/bottom.e4+head.v2/top.e2"]))
+def test_paths_checked_together_are_checked_as_each_alone_bit_for_bit(task, paths, state):
+    """One penetration evaluation over several paths' points gives each path's own check:
+    depth, where, distance off its surface, points (paths near the default's seat, mm to
+    cm off it)."""
+    seat = np.array([0.555, 0.213, 0.0, 0.006])
+    paths = [seat + p for p in paths]
+    surfaces = [true_surface(task, state), None] * len(paths)
+    together = check_paths(paths, task, task, surfaces[:len(paths)])
+    alone = [check_path(p, task, task, s) for p, s in zip(paths, surfaces)]
+    for a, b in zip(together, alone):
+        assert a.depth == b.depth and a.depth_at == b.depth_at and a.off == b.off and a.off_at == b.off_at
+        assert a.points == b.points and a.depth >= 0.0
 
 
 def test_densify_of_a_straight_edge_spaces_its_points_evenly(task):

@@ -37,7 +37,7 @@ from pbd.learn.datasets import segments_of
 from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
-from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, densify_at, true_surface
+from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, check_paths, densify_at, true_surface
 from pbd.task.clearance import max_penetration
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
@@ -218,10 +218,11 @@ def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
     verdicts = _free_each(lines + distinct, task, geo)
     lines_free = verdicts[:len(lines)]
     mc_free = dict(zip((id(mc) for mc in distinct), verdicts[len(lines):]))
+    judged_all = check_paths([s.derived for s in plan.segments], task, geo,
+                             [true_surface(geo, s.state) for s in plan.segments])
     out = []
-    for s, line, mc, fl in zip(plan.segments, lines, consistent, lines_free):
+    for s, line, mc, fl, judged in zip(plan.segments, lines, consistent, lines_free, judged_all):
         ld, lv = task.path_length(s.shown), task.path_length(s.derived)
-        judged = check_path(s.derived, task, geo, true_surface(geo, s.state))
         ok = judged.free(PENETRATION)
         d = by_name[s.demo]
         noisy = None if d.true_noise is None else bool(d.true_noise[s.start:s.stop].any())

@@ -104,18 +104,31 @@ def check_path(path: np.ndarray, task: TaskGeometry, geometry: TaskGeometry | No
     """Deepest penetration [m] of ``geometry``'s supports and largest |phi| [m] off
     ``surface`` along the whole polyline ``path`` (N, 4), checked at points at most
     ``spacing`` [m] apart in ``task``'s C-space metric."""
-    pts, where = densify_at(path, task, spacing)
-    depth, depth_at = float("nan"), float("nan")
-    if geometry is not None and len(pts):
-        pen = max_penetration(geometry, pts)
-        k = int(np.argmax(pen))
-        depth, depth_at = float(pen[k]), float(where[k])
-    off, off_at = 0.0, 0.0
-    if surface is not None and surface.contacts and len(pts):
-        dev = np.abs(surface.phi(pts)).max(axis=1)
-        k = int(np.argmax(dev))
-        off, off_at = float(dev[k]), float(where[k])
-    return PathCheck(depth, depth_at, off, off_at, len(pts), spacing)
+    return check_paths([path], task, geometry, [surface], spacing)[0]
+
+
+def check_paths(paths: list[np.ndarray], task: TaskGeometry, geometry: TaskGeometry | None,
+                surfaces: list[CSurface | None], spacing: float = SPACING) -> list[PathCheck]:
+    """:func:`check_path` of each path against ``geometry`` and its own surface, with one
+    penetration evaluation over all their checked points (a point's depth is its own, so the
+    same checks at a fraction of the calls)."""
+    dense = [densify_at(p, task, spacing) for p in paths]
+    ends = np.cumsum([0] + [len(pts) for pts, _ in dense])
+    pen = max_penetration(geometry, np.vstack([pts for pts, _ in dense])) \
+        if geometry is not None and ends[-1] else np.zeros(0)
+    out = []
+    for (pts, where), surface, a, b in zip(dense, surfaces, ends[:-1], ends[1:]):
+        depth, depth_at = float("nan"), float("nan")
+        if geometry is not None and b > a:
+            k = int(np.argmax(pen[a:b]))
+            depth, depth_at = float(pen[a + k]), float(where[k])
+        off, off_at = 0.0, 0.0
+        if surface is not None and surface.contacts and len(pts):
+            dev = np.abs(surface.phi(pts)).max(axis=1)
+            k = int(np.argmax(dev))
+            off, off_at = float(dev[k]), float(where[k])
+        out.append(PathCheck(depth, depth_at, off, off_at, len(pts), spacing))
+    return out
 
 
 def true_surface(geometry: TaskGeometry, state: str) -> CSurface:
