@@ -163,6 +163,29 @@ def main() -> None:
               f"{1e3 * np.median(raw):.0f} mm as recorded (ratio {contact_len / np.median(raw):.2f})"
               + (f", {1e3 * np.median(true):.0f} mm the teachers' true paths (ratio "
                  f"{contact_len / np.median(true):.2f})" if true else ""))
+    if judge == "true" and raw:
+        bound = via_point_bound(task, plan, geo)
+        print(f"{name}: the oracle's true shortest path between the command's own via points, state by state, "
+              f"and the edges between them: {1e3 * bound:.0f} mm from first contact (the command is "
+              f"{contact_len / bound:.2f} of it; against the demonstrations' median that is "
+              f"{bound / np.median(smooth):.2f} at best along these via points)")
+
+
+def via_point_bound(task, plan, geo) -> float:
+    """Length [m, C-space metric] of the command from its first contact with each contact part
+    replaced by the oracle's true shortest path between the part's own ends (where that is
+    shorter), the edges between parts kept: how short a command through the same via points
+    could be on the true geometry."""
+    rng = np.random.default_rng(0)
+    parts = plan.info["parts"]
+    total = 0.0
+    for k in range(first_contact(plan.sequence), len(parts)):
+        part, state = parts[k], plan.sequence[k]
+        length = task.path_length(part)
+        if state != FREE and len(part) > 1:
+            length = min(length, true_shortest(geo, state, part[0], part[-1], part, rng))
+        total += length + (task.distance(part[-1], parts[k + 1][0]) if k + 1 < len(parts) else 0.0)
+    return float(total)
 
 
 if __name__ == "__main__":
