@@ -918,3 +918,23 @@ def test_the_head_springing_from_a_turned_pose_goes_round_the_top_supports_corne
     path = np.vstack([turned, corner, landed])
     assert check_path(path, task, pl.geometry).depth <= PENETRATION
     assert check_path(path, task, truth_task(task, pl.demos["demo1"])).depth <= PENETRATION
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_deepest_contact_is_as_deep_as_the_clearance_module_finds_and_is_its_vertex_to_edge_distance(
+        task, default_planner, seed):
+    """Over 1000 configurations about the seat (1 cm, 0.2 rad, 4 mm of compression, 1 SD),
+    the grown model geometry's deepest contact is as deep as pbd.task.clearance's independent
+    max_penetration says (to round-off), and that depth is its own vertex's distance to its
+    edge segment; where nothing penetrates, none is named."""
+    from pbd.task.clearance import max_penetration
+
+    pl = default_planner
+    rng = np.random.default_rng(seed)
+    x = np.array([0.555, 0.213, 0.0, 0.006]) + rng.normal(size=(1000, 4)) * [0.01, 0.01, 0.2, 0.004]
+    found, deep = pl.deepest_contact(x)
+    cat = pl._model_catalogue
+    np.testing.assert_allclose(deep, max_penetration(cat.task, x), rtol=0, atol=1e-12)
+    hit = found >= 0
+    assert 0 < hit.sum() < len(x) and np.all(deep[~hit] == 0.0)
+    assert np.array_equal(cat.segment_distances(x[hit])[np.arange(hit.sum()), found[hit]], deep[hit])

@@ -540,32 +540,47 @@ class Planner:
             groups.setdefault((c.type,) + key, []).append(j)
         return groups
 
+    @cached_property
+    def _group_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, np.ndarray]:
+        """:attr:`_vertex_groups` as arrays, in its order: the catalogue columns group after
+        group, where each group starts among them, each one's group, and per group the
+        (type, vertex owner, other polygon's owner) of its inside test and its vertex."""
+        groups = list(self._vertex_groups.items())
+        sizes = [len(cols) for _, cols in groups]
+        order = np.concatenate([np.asarray(cols, dtype=int) for _, cols in groups])
+        starts = np.cumsum([0] + sizes[:-1])
+        return (order, starts, np.repeat(np.arange(len(groups)), sizes), [key[:3] for key, _ in groups],
+                np.array([key[3] for key, _ in groups], dtype=int))
+
     def deepest_contact(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per point of x (N, 4), the primitive contact of the grown model geometry
         (:attr:`_model_catalogue`) that goes deepest into a solid (a vertex inside the other
         polygon, on the edge nearest it: catalogue index, -1 where nothing penetrates) and its
-        depth [m]."""
+        depth [m]. Every vertex group at once: per group the nearest edge (the first of equals)
+        and, over the groups, the first of the deepest."""
         cat = self._model_catalogue
         geo = cat.task
-        dist = cat.segment_distances(x)  # (N, C)
-        best = np.full(len(x), -1)
-        deep = np.zeros(len(x))
+        order, starts, group, keys, vertices = self._group_columns
+        dist = cat.segment_distances(x)[:, order]  # (N, C), group after group
         inside_of: dict[tuple[str, str, str], np.ndarray] = {}  # every vertex of an owner against a polygon, once
-        for (ctype, owner, other, vertex), cols in self._vertex_groups.items():
-            if (ctype, owner, other) not in inside_of:
-                if ctype == "VE":
-                    pts = geo.part_vertices(x, owner)
-                    inside_of[ctype, owner, other] = points_in_polygon(pts, geo.support(other).polygon.vertices)
-                else:
-                    local = geo.to_part(x, other, geo.support(owner).polygon.vertices)
-                    inside_of[ctype, owner, other] = points_in_polygon(local, geo.part_polygon(other).vertices)
-            inside = inside_of[ctype, owner, other][:, vertex]
-            # a vertex inside a polygon is as deep as its distance to the polygon's nearest edge
-            near = np.argmin(dist[:, cols], axis=1)
-            d = np.where(inside, dist[np.arange(len(x)), np.asarray(cols)[near]], 0.0)
-            deeper = d > deep
-            best[deeper], deep[deeper] = np.asarray(cols)[near][deeper], d[deeper]
-        return best, deep
+        for ctype, owner, other in dict.fromkeys(keys):
+            if ctype == "VE":
+                pts = geo.part_vertices(x, owner)
+                inside_of[ctype, owner, other] = points_in_polygon(pts, geo.support(other).polygon.vertices)
+            else:
+                local = geo.to_part(x, other, geo.support(owner).polygon.vertices)
+                inside_of[ctype, owner, other] = points_in_polygon(local, geo.part_polygon(other).vertices)
+        inside = np.column_stack([inside_of[k][:, v] for k, v in zip(keys, vertices)])  # (N, G)
+        # a vertex inside a polygon is as deep as its distance to the polygon's nearest edge
+        near = np.minimum.reduceat(dist, starts, axis=1)  # (N, G)
+        column = np.arange(dist.shape[1])
+        first = np.minimum.reduceat(np.where(dist == near[:, group], column, dist.shape[1]), starts, axis=1)
+        d = np.where(inside, near, 0.0)
+        g = np.argmax(d, axis=1)
+        rows = np.arange(len(x))
+        deep = d[rows, g]
+        found = deep > 0
+        return np.where(found, order[first[rows, g]], -1), np.where(found, deep, 0.0)
 
     def push_out_of_model(self, state: str, x: np.ndarray, depth: float = 1e-4) -> np.ndarray:
         """x (N, 4) with every point that comes nearer a support of the model's fitted geometry

@@ -160,17 +160,25 @@ def demonstration_figures(task: TaskGeometry, geo: TaskGeometry, d: Demonstratio
     """The plan-independent figures of segment ``index`` of demonstration ``d`` (samples
     [start, stop), its points ``demonstrated`` (N, 4)), judged against ``geo``."""
     kd = kaiser_dillmann(demonstrated, task, 1e-3, 1e-3)
-    shortest = taught_len = None
+    raw_free, kd_free = _free_each([demonstrated, kd], task, geo)
+    return DemonstrationFigures(raw_free, task.path_length(kd), kd_free,
+                                *_oracle_lengths(task, geo, d, state, index, start, stop))
+
+
+def _oracle_lengths(task: TaskGeometry, geo: TaskGeometry, d: Demonstration, state: str, index: int,
+                    start: int, stop: int) -> tuple[float | None, float | None]:
+    """(the true shortest path's length, the teacher's true length) [m] of a contact segment
+    with injected suboptimal motion, between the teacher's own (true) ends; (None, None)
+    elsewhere or where the teacher's path is not longer than the shortest by ``MIN_EXCESS``."""
     noisy = None if d.true_noise is None else bool(d.true_noise[start:stop].any())
-    if noisy and d.true_q is not None and d.truth_geometry and state != FREE:
-        taught = d.true_q[start:stop]
-        rng = np.random.default_rng([zlib.crc32(d.name.encode()), index])  # the same figure every run
-        # between the teacher's own (true) ends, as the teacher's length is
-        best_len = true_shortest(geo, state, taught[0], taught[-1], taught, rng)
-        if np.isfinite(best_len) and task.path_length(taught) > best_len + MIN_EXCESS:
-            shortest, taught_len = best_len, task.path_length(taught)
-    return DemonstrationFigures(_free(demonstrated, task, geo), task.path_length(kd), _free(kd, task, geo),
-                                shortest, taught_len)
+    if not (noisy and d.true_q is not None and d.truth_geometry and state != FREE):
+        return None, None
+    taught = d.true_q[start:stop]
+    rng = np.random.default_rng([zlib.crc32(d.name.encode()), index])  # the same figure every run
+    best_len = true_shortest(geo, state, taught[0], taught[-1], taught, rng)
+    if np.isfinite(best_len) and task.path_length(taught) > best_len + MIN_EXCESS:
+        return best_len, task.path_length(taught)
+    return None, None
 
 
 def labelled_figures(task: TaskGeometry, demos: list[Demonstration],
@@ -178,13 +186,18 @@ def labelled_figures(task: TaskGeometry, demos: list[Demonstration],
     """:func:`demonstration_figures` of every labelled segment (the planner's segments, refused
     ones included, :func:`pbd.learn.datasets.segments_of`), on the recorded points, keyed by
     (demo, index, state, start, stop): what :func:`rows` needs of each before the plan is
-    there (``pbd denoise`` computes them on the other core while it plans)."""
+    there (``pbd denoise`` computes them on the other core while it plans). Every raw and
+    Kaiser & Dillmann path is checked in one evaluation (:func:`_free_each`)."""
     geo, _ = judge_geometry(task, demos)
+    segs = [(d, i, seg) for d in demos for i, seg in enumerate(segments_of(d.name, labels[d.name]))]
+    raws = [d.q[seg.start:seg.stop] for d, _, seg in segs]
+    kds = [kaiser_dillmann(raw, task, 1e-3, 1e-3) for raw in raws]
+    free = _free_each(raws + kds, task, geo)
     out = {}
-    for d in demos:
-        for i, seg in enumerate(segments_of(d.name, labels[d.name])):
-            out[(d.name, i, seg.state, seg.start, seg.stop)] = demonstration_figures(
-                task, geo, d, d.q[seg.start:seg.stop], seg.state, i, seg.start, seg.stop)
+    for k, ((d, i, seg), kd) in enumerate(zip(segs, kds)):
+        out[(d.name, i, seg.state, seg.start, seg.stop)] = DemonstrationFigures(
+            free[k], task.path_length(kd), free[len(segs) + k],
+            *_oracle_lengths(task, geo, d, seg.state, i, seg.start, seg.stop))
     return out
 
 
