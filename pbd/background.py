@@ -93,3 +93,27 @@ class Background:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class Claims:
+    """Indices 0, 1, 2, ... handed out once each, to this process and the children it forks
+    after making it (a counter in shared memory, taken under its lock): work split
+    dynamically, each process taking the next item when it is free, so that neither waits
+    for the other however the items' costs or the machine's load turn out. ``shared`` False
+    (or no ``fork``): a counter of this process alone."""
+
+    def __init__(self, shared: bool = True):
+        self._value = None
+        if shared and "fork" in multiprocessing.get_all_start_methods():
+            self._value = multiprocessing.get_context("fork").Value("q", 0)
+        self._local = 0
+
+    def take(self) -> int:
+        """The next index not yet taken by any process."""
+        if self._value is None:
+            self._local += 1
+            return self._local - 1
+        with self._value.get_lock():
+            self._value.value += 1
+            return self._value.value - 1
+

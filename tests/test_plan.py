@@ -781,19 +781,45 @@ def test_the_plan_says_how_well_each_surface_it_moves_on_is_known_where_it_uses_
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from("abcdefg"), st.integers(1, 500)), min_size=0, max_size=30))
-def test_the_states_are_split_whole_between_two_processes_as_evenly_as_their_weights_allow(jobs):
-    """Every job lands on one side, in its order; all of a state's jobs on the same side; the
-    sides' total weights differ by no more than the heaviest state's (the greedy split's bound)."""
-    from pbd.plan.planner import split_states
+def test_the_states_are_taken_heaviest_first_each_once(jobs):
+    """Every state of the jobs once, in order of its jobs' total weight (samples), heaviest
+    first, ties by name."""
+    from pbd.plan.planner import heaviest_first
 
     jobs = [("demo", i, Segment("demo", st_, 0, w)) for i, (st_, w) in enumerate(jobs)]
-    a, b = split_states(jobs, lambda job: len(job[2]))
-    assert sorted(a + b, key=lambda j: j[1]) == jobs and a == sorted(a, key=lambda j: j[1])
-    assert not {j[2].state for j in a} & {j[2].state for j in b}
+    order = heaviest_first(jobs, lambda job: len(job[2]))
     load = {}
     for j in jobs:
         load[j[2].state] = load.get(j[2].state, 0) + len(j[2])
-    assert abs(sum(len(j[2]) for j in a) - sum(len(j[2]) for j in b)) <= max(load.values(), default=0)
+    assert sorted(order) == sorted(load)
+    assert all((-load[a], a) < (-load[b], b) for a, b in zip(order, order[1:]))
+
+
+def _take_all(claims, n: int) -> list[int]:
+    import time
+
+    got = []
+    while (k := claims.take()) < n:
+        got.append(k)
+        time.sleep(2e-4)  # [s] a little work per item, so that the two processes interleave
+    return got
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_claims_hand_every_index_to_exactly_one_of_a_process_and_its_forked_child(shared):
+    """The states a planner and its forked child denoise are claimed from one counter in
+    shared memory: 300 indices taken by both at once are each taken once, none lost (a counter
+    of this process alone: all of them here, in order)."""
+    from pbd.background import Background, Claims
+
+    claims = Claims(shared=shared)
+    with Background(_take_all, claims, 300, parallel=shared) as child:
+        here = _take_all(claims, 300)
+        there = child.result()
+    assert sorted(here + there) == list(range(300))
+    assert here == sorted(here) and there == sorted(there)
+    if not shared:
+        assert here == list(range(300)) and there == []
 
 
 def test_segments_planned_on_two_processes_are_those_planned_on_one_bit_for_bit(task, default_planner, default_plan):

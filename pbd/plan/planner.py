@@ -31,7 +31,7 @@ import networkx as nx
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pbd.background import Background
+from pbd.background import Background, Claims
 from pbd.io.demo import Demonstration
 from pbd.learn.datasets import Segment, segments_of
 from pbd.learn.drift import usable_surface
@@ -813,18 +813,37 @@ class Planner:
 
     def denoise_all(self, parallel: bool = True) -> list[PlanSegment]:
         """Every planned segment denoised (:meth:`denoise_segment`), in the demonstrations'
-        order. The states are split between this process and a forked child
-        (:class:`pbd.background.Background`; ``parallel`` False: all here), which sends back
-        its segments and the roadmaps it built (:meth:`adopt`). A state's segments and
-        roadmap depend on that state alone, so the plan is the same either way, bit for bit."""
+        order. This process and a forked child (:class:`pbd.background.Background`;
+        ``parallel`` False: all here) take the states in turn, heaviest first
+        (:func:`heaviest_first`, :class:`pbd.background.Claims`), each the next one as it is
+        free; the child sends back its segments and the roadmaps it built (:meth:`adopt`). A
+        state's segments and roadmap depend on that state alone, so the plan is the same
+        whoever planned which, bit for bit; a state no process finished (a child that failed)
+        is planned here."""
         jobs = self.planning_jobs()
-        mine, theirs = split_states(jobs, lambda job: len(job[2]))
-        with Background(self._denoise_states, theirs, parallel=parallel) as other:
-            done = self._denoise_states(mine)[0]
+        order = heaviest_first(jobs, lambda job: len(job[2]))
+        claims = Claims(shared=parallel)
+        with Background(self._denoise_claimed, jobs, order, claims, parallel=parallel) as other:
+            done = self._denoise_claimed(jobs, order, claims)[0]
             found, built = other.result()
         self.adopt(built)
         done.update(found)
+        rest = [job for job in jobs if (job[0], job[1]) not in done]
+        if rest:
+            done.update(self._denoise_states(rest)[0])
         return [done[(demo, i)] for demo, i, _ in jobs]
+
+    def _denoise_claimed(self, jobs: list[tuple[str, int, Segment]], order: list[str], claims: Claims
+                         ) -> tuple[dict[tuple[str, int], PlanSegment], dict[str, tuple]]:
+        """The states of ``order`` this process claims (``claims``), one at a time until none
+        is left, their jobs' segments denoised (:meth:`_denoise_states`)."""
+        done: dict[tuple[str, int], PlanSegment] = {}
+        built: dict[str, tuple] = {}
+        while (k := claims.take()) < len(order):
+            found, made = self._denoise_states([job for job in jobs if job[2].state == order[k]])
+            done.update(found)
+            built.update(made)
+        return done, built
 
     def planning_jobs(self) -> list[tuple[str, int, Segment]]:
         """(demonstration, index, segment) of every segment that is planned, in order."""
@@ -873,20 +892,13 @@ class Planner:
                            self.smoothed(seg), check)
 
 
-def split_states(jobs: list, weight) -> tuple[list, list]:
-    """Jobs (each with its segment third) split into two lists by state, every state's
-    jobs on one side, the sides' total weights (``weight(job)``, e.g. samples) as even as
-    the states allow: the heaviest states first, each to the lighter side (ties: the
-    first)."""
+def heaviest_first(jobs: list, weight) -> list[str]:
+    """The states of the jobs (each with its segment third), heaviest first: by the total
+    ``weight(job)`` (e.g. samples) of their jobs, ties by name."""
     load: dict[str, float] = {}
     for job in jobs:
         load[job[2].state] = load.get(job[2].state, 0.0) + weight(job)
-    side, totals = {}, [0.0, 0.0]
-    for st in sorted(load, key=lambda st: (-load[st], st)):
-        k = int(totals[1] < totals[0])
-        side[st] = k
-        totals[k] += load[st]
-    return [j for j in jobs if side[j[2].state] == 0], [j for j in jobs if side[j[2].state] == 1]
+    return sorted(load, key=lambda st: (-load[st], st))
 
 
 def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], labels: dict[str, list[str]],
