@@ -37,7 +37,7 @@ from pbd.learn.datasets import segments_of
 from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
-from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, check_paths, densify_at, true_surface
+from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, check_paths, true_surface
 from pbd.task.clearance import max_penetration
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
@@ -148,21 +148,25 @@ def _free(path: np.ndarray, task: TaskGeometry, geo: TaskGeometry) -> bool:
 
 def _free_each(paths: list[np.ndarray], task: TaskGeometry, geo: TaskGeometry) -> list[bool]:
     """:func:`_free` of each path, from one clearance evaluation over all their checked points
-    (a point's penetration depth is its own, so the same verdicts, at a fraction of the calls)."""
-    pts = [densify_at(p, task, SPACING)[0] for p in paths]
-    ends = np.cumsum([0] + [len(p) for p in pts])
-    pen = max_penetration(geo, np.vstack(pts)) if ends[-1] else np.zeros(0)
-    return [bool(b > a and pen[a:b].max() <= PENETRATION) for a, b in zip(ends[:-1], ends[1:])]
+    (:func:`pbd.plan.verify.check_paths`: the same verdicts, at a fraction of the calls)."""
+    return [c.free(PENETRATION) for c in check_paths(paths, task, geo, [None] * len(paths))]
 
 
 def demonstration_figures(task: TaskGeometry, geo: TaskGeometry, d: Demonstration, demonstrated: np.ndarray,
                           state: str, index: int, start: int, stop: int) -> DemonstrationFigures:
     """The plan-independent figures of segment ``index`` of demonstration ``d`` (samples
     [start, stop), its points ``demonstrated`` (N, 4)), judged against ``geo``."""
-    kd = kaiser_dillmann(demonstrated, task, 1e-3, 1e-3)
-    raw_free, kd_free = _free_each([demonstrated, kd], task, geo)
-    return DemonstrationFigures(raw_free, task.path_length(kd), kd_free,
-                                *_oracle_lengths(task, geo, d, state, index, start, stop))
+    return _figures_of(task, geo, [(d, demonstrated, state, index, start, stop)])[0]
+
+
+def _figures_of(task: TaskGeometry, geo: TaskGeometry, segs: list[tuple]) -> list[DemonstrationFigures]:
+    """:func:`demonstration_figures` of each (demonstration, points, state, index, start, stop),
+    every raw and Kaiser & Dillmann path checked in one evaluation (:func:`_free_each`)."""
+    kds = [kaiser_dillmann(x, task, 1e-3, 1e-3) for _, x, *_ in segs]
+    free = _free_each([x for _, x, *_ in segs] + kds, task, geo)
+    return [DemonstrationFigures(free[k], task.path_length(kd), free[len(segs) + k],
+                                 *_oracle_lengths(task, geo, d, state, index, start, stop))
+            for k, ((d, _, state, index, start, stop), kd) in enumerate(zip(segs, kds))]
 
 
 def _oracle_lengths(task: TaskGeometry, geo: TaskGeometry, d: Demonstration, state: str, index: int,
@@ -186,19 +190,13 @@ def labelled_figures(task: TaskGeometry, demos: list[Demonstration],
     """:func:`demonstration_figures` of every labelled segment (the planner's segments, refused
     ones included, :func:`pbd.learn.datasets.segments_of`), on the recorded points, keyed by
     (demo, index, state, start, stop): what :func:`rows` needs of each before the plan is
-    there (``pbd denoise`` computes them on the other core while it plans). Every raw and
-    Kaiser & Dillmann path is checked in one evaluation (:func:`_free_each`)."""
+    there (``pbd denoise`` computes them on the other core while it plans), in one batch
+    (:func:`_figures_of`)."""
     geo, _ = judge_geometry(task, demos)
     segs = [(d, i, seg) for d in demos for i, seg in enumerate(segments_of(d.name, labels[d.name]))]
-    raws = [d.q[seg.start:seg.stop] for d, _, seg in segs]
-    kds = [kaiser_dillmann(raw, task, 1e-3, 1e-3) for raw in raws]
-    free = _free_each(raws + kds, task, geo)
-    out = {}
-    for k, ((d, i, seg), kd) in enumerate(zip(segs, kds)):
-        out[(d.name, i, seg.state, seg.start, seg.stop)] = DemonstrationFigures(
-            free[k], task.path_length(kd), free[len(segs) + k],
-            *_oracle_lengths(task, geo, d, seg.state, i, seg.start, seg.stop))
-    return out
+    figures = _figures_of(task, geo, [(d, d.q[seg.start:seg.stop], seg.state, i, seg.start, seg.stop)
+                                      for d, i, seg in segs])
+    return {(d.name, i, seg.state, seg.start, seg.stop): fig for (d, i, seg), fig in zip(segs, figures)}
 
 
 def _same(a: np.ndarray, b: np.ndarray) -> bool:
