@@ -4,7 +4,8 @@ SIGTERM give 130 = 128 + SIGINT and 143 = 128 + SIGTERM, after the command kept 
 
 SIGTERM is turned into a KeyboardInterrupt (TerminateRequest) in the main thread while a
 command runs (:func:`terminate_as_interrupt`), so that whatever keeps its work on Ctrl-C (a
-teaching session, the atomic writers) keeps it on SIGTERM too. While streaming, the
+teaching session, the atomic writers) keeps it on SIGTERM too. A loop that must end between
+its steps takes both signals as a request instead (:func:`stop_requests`). While streaming, the
 streamer's own handlers take both signals as a stop request; its Stop says which signal.
 """
 
@@ -82,6 +83,29 @@ def terminate_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+@contextmanager
+def stop_requests():
+    """While the block runs (main thread only): SIGINT and SIGTERM set the yielded
+    threading.Event instead of raising, so that a loop that checks it between steps ends at a
+    step's end, never inside a lock's acquire or release; kind_of() still says which signal came.
+    Outside the main thread the event is never set (a signal then raises as before)."""
+    requested = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield requested
+        return
+
+    def _on_signal(signum, frame):
+        _received.add(signum)
+        requested.set()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield requested
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
 
 
 def one_line(exc: BaseException) -> tuple[str, int]:

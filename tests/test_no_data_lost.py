@@ -489,3 +489,17 @@ def test_ctrl_c_in_the_execute_step_of_pbd_run_stops_the_run_there_in_one_line_w
     assert "10. report" not in stdout
     assert (out / "trajectory.csv").is_file() and (out / "plan.json").is_file()
     assert (out / "execute" / "summary.json").is_file() and not (out / "preview.html").exists()
+
+
+def test_a_stop_request_sets_its_event_instead_of_raising_says_which_signal_and_puts_the_handlers_back(monkeypatch):
+    from pbd.exits import Interrupted, Terminated, kind_of, stop_requests
+
+    monkeypatch.setattr("pbd.exits._received", set())
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    with stop_requests() as stop:
+        assert not stop.is_set()
+        signal.raise_signal(signal.SIGINT)  # would be a KeyboardInterrupt here
+        assert stop.is_set() and kind_of() is Interrupted
+        signal.raise_signal(signal.SIGTERM)  # would end the process here
+        assert kind_of() is Terminated
+    assert {s: signal.getsignal(s) for s in before} == before

@@ -213,3 +213,34 @@ def test_a_ctrl_c_while_a_sample_is_taken_keeps_every_column_of_the_recording_as
     assert len(d.t) == len(d.q) == len(d.label) == 299
     write_demo(d, tmp_path)
     assert len(read_demo(tmp_path / f"{d.name}.csv", task).t) == 299
+
+
+def test_a_ctrl_c_while_the_drives_are_read_ends_the_recording_after_that_sample_never_inside_it(task, demo1, panda):
+    """A real SIGINT arrives while the 300th request goes out to the drives: the handler only asks
+    for a stop, so that sample is taken whole and the loop ends before the next one (before, the
+    KeyboardInterrupt landed wherever the loop was, once inside a lock's release: 'cannot release
+    un-acquired lock', exit code 1 instead of 130)."""
+    import signal
+
+    from pbd.teach.robot import INTERRUPTED
+
+    calls, completed = [0], []
+
+    def interrupt(vd, arm, faulty):
+        sample = arm.sample_compliant
+
+        def interrupted():
+            calls[0] += 1
+            if calls[0] == 300:
+                signal.raise_signal(signal.SIGINT)
+            sample()
+            completed.append(calls[0])
+
+        arm.sample_compliant = interrupted
+
+    rec = teach(demo1, panda, task, inject=interrupt)
+    assert rec.ended == INTERRUPTED
+    assert calls[0] == 300 and completed[-1] == 300  # the 300th sample finished, no 301st began
+    assert len(rec.demo.t) == 300 - 3  # the first three samples are never kept
+    assert np.allclose(np.diff(rec.demo.t), 1 / 200.0, rtol=0, atol=1e-9)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers put back

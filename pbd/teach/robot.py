@@ -17,8 +17,9 @@ host then changes no sample, and the same dry run records the same samples. Virt
 from running ahead of the wall clock (``pace``), so that a person at the keyboard (labels,
 Ctrl-C) sees the session in real time; on a busy host it falls behind, which nothing judges.
 
-A session that ends otherwise keeps what it recorded up to then: Ctrl-C (KeyboardInterrupt), a
-drive fault, a bus that fails (a send raises) or falls silent (no sample in ``LOST_AFTER``
+A session that ends otherwise keeps what it recorded up to then: Ctrl-C or SIGTERM (taken as a
+request between samples, pbd.exits.stop_requests, never raised inside a lock's release), a drive
+fault, a bus that fails (a send raises) or falls silent (no sample in ``LOST_AFTER``
 seconds) end the recording, and ``Recording.ended`` says why; the samples before are a valid
 demonstration like any other.
 
@@ -40,6 +41,7 @@ import numpy as np
 
 from drivers.errors import DriverError, LockstepTimeout
 from pbd.errors import InputError
+from pbd.exits import stop_requests
 from pbd.io.demo import RATE_RANGE, Demonstration
 
 log = logging.getLogger(__name__)
@@ -129,35 +131,39 @@ def record(arm, robot, task, rate_hz: float = 100.0, annotator: Annotator | None
     last = t0  # when the last complete sample was taken
     ended = None
     try:
-        while True:
-            if pace or not clock.lockstep:
-                _sleep_until(wall0 + k * period)
-            clock.wait_until(t0 + k * period, 0.0)  # lockstep: virtual time moves on to it
-            now = clock.now()
-            arm.sample_compliant()
-            after = float(answers_after(now, sent, window))  # not an answer to the previous request
-            sent = clock.now()
-            st = _answers_to(arm, after, now + 0.8 * period)
-            faults = (st or arm.read_state()).faults
-            if faults:
-                joint, code, text = faults[0]
-                ended = f"drive fault: {joint} 0x{code:04X} {text}"
-                break
-            if k > 2:
-                if st is None:
-                    skipped += 1
-                else:
-                    samples.append((now - t0, st.positions[idx], annotator.label_at(now) if annotator else ""))
-                    last = now
-            if now - last > LOST_AFTER:
-                ended = f"bus lost: no complete sample for {now - last:.2f} s"
-                break
-            k += 1
-            if duration is not None and now - t0 >= duration:
-                break
-            if annotator is not None and annotator.finished.is_set():
-                break
-    except KeyboardInterrupt:
+        with stop_requests() as stop:
+            while True:
+                if stop.is_set():  # Ctrl-C or SIGTERM, taken between samples
+                    ended = INTERRUPTED
+                    break
+                if pace or not clock.lockstep:
+                    _sleep_until(wall0 + k * period)
+                clock.wait_until(t0 + k * period, 0.0)  # lockstep: virtual time moves on to it
+                now = clock.now()
+                arm.sample_compliant()
+                after = float(answers_after(now, sent, window))  # not an answer to the previous request
+                sent = clock.now()
+                st = _answers_to(arm, after, now + 0.8 * period)
+                faults = (st or arm.read_state()).faults
+                if faults:
+                    joint, code, text = faults[0]
+                    ended = f"drive fault: {joint} 0x{code:04X} {text}"
+                    break
+                if k > 2:
+                    if st is None:
+                        skipped += 1
+                    else:
+                        samples.append((now - t0, st.positions[idx], annotator.label_at(now) if annotator else ""))
+                        last = now
+                if now - last > LOST_AFTER:
+                    ended = f"bus lost: no complete sample for {now - last:.2f} s"
+                    break
+                k += 1
+                if duration is not None and now - t0 >= duration:
+                    break
+                if annotator is not None and annotator.finished.is_set():
+                    break
+    except KeyboardInterrupt:  # raised otherwise than through stop_requests' handlers
         ended = INTERRUPTED
     except LockstepTimeout:
         raise  # the simulation is stuck: no end of the session, an error
