@@ -4,7 +4,6 @@ of them: every edge on its C-surface and out of the supports, the goal from the 
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
