@@ -494,6 +494,37 @@ def test_a_segment_whose_label_the_data_contradict_is_refused(task, default_plan
     assert "## Refused segments" in report and f"{victim.demo} #{r.index}" in report
 
 
+def test_a_label_a_surface_not_usable_for_planning_refutes_is_refused_by_that_surfaces_own_uncertainty(
+        task, default_planner):
+    """With no surface usable for planning (min_points above every surface's count), the
+    same relabelled visit (about 20 mm from the other base vertex's floor) is still refused:
+    its fitted surface is known to a fraction of a millimetre there (three sigma of its position,
+    from its covariance), far less than the 20 mm. The default's own segments keep their
+    verdicts, and a contact without a covariance is not judged (before, an unusable surface
+    judged nothing)."""
+    from dataclasses import replace
+
+    from pbd.plan.planner import Planner, PlannerSettings
+
+    pl = default_planner
+    demos = list(pl.demos.values())
+    labels = {d.name: _labels_of(pl, d.name) for d in demos}
+    inner = [s for d in demos for s in pl.segments[1:-1] if s.demo == d.name]
+    victim = max((s for s in inner if s.state == "body.v0/bottom.e4" and s not in pl.refused), key=len)
+    labels[victim.demo][victim.start:victim.stop] = ["body.v1/bottom.e4"] * len(victim)
+    none_usable = PlannerSettings(min_points=10 ** 9)
+    bad = Planner(task, pl.model, demos, labels, none_usable)
+    (wrong,) = [s for s in bad.refused if s.start == victim.start and s.demo == victim.demo]
+    why = bad.refused[wrong]
+    assert "contact body.v1/bottom.e4" in why and "whose position is known to" in why and "contradicts" in why
+    known = float(why.split("known to ")[1].split(" mm")[0])
+    away = float(why.split("is ")[1].split(" mm")[0])
+    assert 0 < known < 1.5 and away > 10  # millimetres
+    assert set(bad.refused) - {wrong} == set(pl.refused)
+    without_cov = replace(pl.model, surfaces={k: replace(v, cov=None) for k, v in pl.model.surfaces.items()})
+    assert not Planner(task, without_cov, demos, labels, none_usable).refused
+
+
 def test_roadmap_of_one_chain_cuts_its_own_back_and_forth(task):
     """One demonstration, no boundary: where it comes back through itself the chain is joined
     to itself, so the detour out and back is cut (never below the chord, on the surface)."""

@@ -74,7 +74,8 @@ class PlannerSettings:
     into the support; push_out_depth [m]: the deepest a path point may be inside such a
     surface and be pushed back onto it (deeper, the equation is not believed there);
     label_contradiction [m]: a segment whose points (smoothed) lie further than this, median,
-    from the usable fitted surface of one of its labelled contacts contradicts its label (the
+    from the usable fitted surface of one of its labelled contacts (from one not usable, further
+    than this beyond ``clearance_sigmas`` standard deviations of its position) contradicts its label (the
     contact was not there: a missed state, a wrong edge): it is refused, neither planned nor
     passed through at the task level; clearance_sigmas: where the model gives a surface's
     parameter covariance, how many standard deviations of its position (ModelSurface.position_sd)
@@ -274,20 +275,33 @@ class Planner:
 
     def contradiction(self, seg: Segment) -> str:
         """Why the data contradict a segment's label ('' if they do not): one of its labelled
-        contacts, with a usable fitted surface, is further than ``label_contradiction`` (median
-        over the segment) from where the segment was. A contact whose surface is not usable
-        cannot be judged and is taken as labelled."""
+        contacts is further from where the segment was (median over the segment) than
+        ``label_contradiction`` beyond how far its fitted surface may be from the truth there:
+        nothing for a usable surface, ``clearance_sigmas`` standard deviations of its position
+        for one the model gives a covariance for (known to millimetres, not to be planned on,
+        but enough to refute a label ten millimetres away). A contact whose surface has
+        neither cannot be judged and is taken as labelled."""
         if seg.state == FREE:
             return ""
         sm = self.smoothed(seg)
         for c in sorted(parse_formation(seg.state, self.task)):
-            if not _usable(self.model, c.label, self.cfg):
+            ms = self.model.surfaces.get(c.label)
+            if ms is None:
                 continue
-            one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
+            if _usable(self.model, c.label, self.cfg):
+                known = 0.0
+            elif ms.cov is not None:
+                known = self.cfg.clearance_sigmas * float(np.median(ms.position_sd(sm, self.task)))
+            else:
+                continue
+            one = CSurface(self.task, (c,), (ms.params,))
             away = float(np.median(np.abs(one.phi(sm)[:, 0])))
-            if away > self.cfg.label_contradiction:
-                return (f"contact {c.label} is {1e3 * away:.1f} mm (median) from its fitted surface "
-                        f"(more than {1e3 * self.cfg.label_contradiction:.1f} mm): the label contradicts the data")
+            if away > self.cfg.label_contradiction + known:
+                where = f", whose position is known to {1e3 * known:.1f} mm there ({self.cfg.clearance_sigmas:g} sigma)" \
+                    if known else ""
+                return (f"contact {c.label} is {1e3 * away:.1f} mm (median) from its fitted surface{where} "
+                        f"(more than {1e3 * (self.cfg.label_contradiction + known):.1f} mm): the label contradicts "
+                        f"the data")
         return ""
 
     def usable_state(self, state: str) -> tuple[bool, str]:
