@@ -525,6 +525,39 @@ def test_a_label_a_surface_not_usable_for_planning_refutes_is_refused_by_that_su
     assert not Planner(task, without_cov, demos, labels, none_usable).refused
 
 
+def test_a_demonstration_followed_on_a_state_with_one_unusable_contact_is_put_onto_its_usable_ones(
+        task, default_planner):
+    """The base on the seat floor and a rebate corner on the body (demo6 #2 and #4), with the
+    corner's surface made unusable (no points): the state is not trusted, so its segments follow
+    the demonstration, and every vertex of each, via points included, now lies on the floor's
+    planning surface (to round-off) instead of where the smoothed recording put it (0.08-0.1 mm
+    off, median, on this tracker; a drifting one's millimetres)."""
+    from dataclasses import replace
+
+    from pbd.plan.planner import Planner
+
+    pl = default_planner
+    state = "body.v0/bottom.e4+bottom.v6/body.e3"
+    weak = replace(pl.model, surfaces={k: replace(v, n_points=0) if k == "bottom.v6/body.e3" else v
+                                       for k, v in pl.model.surfaces.items()})
+    demos = list(pl.demos.values())
+    part = Planner(task, weak, demos, {d.name: _labels_of(pl, d.name) for d in demos})
+    assert pl.trusted(state) and not part.trusted(state)
+    floor = part.usable_part(state)
+    assert [c.label for c in floor.contacts] == ["body.v0/bottom.e4"] and part.own_surface(state) is floor
+    done = 0
+    for demo, segs in part.by_demo.items():
+        for i, seg in enumerate(segs):
+            if seg.state != state:
+                continue
+            got = part.denoise_segment(demo, i)
+            assert got.method == "demonstrated"
+            assert np.abs(floor.phi(got.derived)).max() < 1e-12
+            assert np.median(np.abs(floor.phi(part.smoothed(seg)))) > 5e-5
+            done += 1
+    assert done == 2
+
+
 def test_roadmap_of_one_chain_cuts_its_own_back_and_forth(task):
     """One demonstration, no boundary: where it comes back through itself the chain is joined
     to itself, so the detour out and back is cut (never below the chord, on the surface)."""

@@ -213,6 +213,7 @@ class Planner:
         self._planning_params: dict[str, dict] = {}
         self.command_parts: dict[tuple, tuple[np.ndarray, str, str]] = {}  # see command_part
         self._boundary_chains: dict[str, list[np.ndarray]] = {}  # see boundary_chains
+        self._usable_parts: dict[str, CSurface | None] = {}  # see usable_part
 
     @cached_property
     def by_demo(self) -> dict[str, list[Segment]]:
@@ -297,8 +298,8 @@ class Planner:
             one = CSurface(self.task, (c,), (ms.params,))
             away = float(np.median(np.abs(one.phi(sm)[:, 0])))
             if away > self.cfg.label_contradiction + known:
-                where = f", whose position is known to {1e3 * known:.1f} mm there ({self.cfg.clearance_sigmas:g} sigma)" \
-                    if known else ""
+                sigmas = self.cfg.clearance_sigmas
+                where = f", whose position is known to {1e3 * known:.1f} mm there ({sigmas:g} sigma)" if known else ""
                 return (f"contact {c.label} is {1e3 * away:.1f} mm (median) from its fitted surface{where} "
                         f"(more than {1e3 * (self.cfg.label_contradiction + known):.1f} mm): the label contradicts "
                         f"the data")
@@ -338,6 +339,26 @@ class Planner:
         """A contact state whose fitted surfaces serve planning: usable and consistent with
         where it was demonstrated (free space is not a surface)."""
         return state != FREE and self.usable_state(state)[0] and self.consistent_state(state)[0]
+
+    def usable_part(self, state: str) -> CSurface | None:
+        """The C-surface of a state's usable contacts alone, as paths are planned on them
+        (:meth:`planning_params`), where it has some and that surface passes where the state
+        was demonstrated (within ``projection_reach``, median, as :meth:`consistent_state`
+        asks of the whole); else None. A demonstration followed on a state that is not trusted
+        is put onto it: its drift off a floor the data place is taken out even where another of
+        its contacts is not known well enough to plan on."""
+        if state not in self._usable_parts:
+            part = None
+            if state != FREE and state in self.graph.nodes:
+                usable = tuple(sorted(c for c in parse_formation(state, self.task)
+                                      if _usable(self.model, c.label, self.cfg)))
+                if usable:
+                    surf = CSurface(self.task, usable, tuple(self.planning_params(c.label) for c in usable))
+                    pts = np.vstack([self.points(sg) for sg in self.graph.nodes[state]["segments"]])
+                    if self.projection_move(surf, pts) <= self.cfg.projection_reach:
+                        part = surf
+            self._usable_parts[state] = part
+        return self._usable_parts[state]
 
     def boundary_chains(self, state: str) -> list[np.ndarray]:
         """Each demonstrated segment of ``state`` projected onto its surface, the points whose
@@ -481,12 +502,12 @@ class Planner:
         """x (N, 4) with every point that is shallowly inside a touched surface (by more than
         a tenth of a millimetre, less than ``push_out_depth``, within the touched stretch
         of its edge and where its equation is known there, :meth:`known_at`, since a fitted
-        equation is only known near its data) projected back onto it, and onto the state's
-        own surfaces if they are trusted: the teacher's noise or a path's shortcut must not
+        equation is only known near its data) projected back onto it, and onto the surface
+        the state's paths keep to (:meth:`own_surface`): the teacher's noise or a path's shortcut must not
         take the robot through a support the demonstrations showed."""
         x = np.array(x, dtype=float)
         own = set(parse_formation(state, self.task)) if state != FREE else set()
-        surf = self.surface(state) if self.trusted(state) else None
+        surf = self.own_surface(state)
         for _ in range(2):  # a push out of one surface can go into another
             moved = False
             for one, (lo, hi), tree in self.touched_surfaces:
@@ -601,8 +622,8 @@ class Planner:
         (the holder fit knows every edge, touched or not) than its stand-off
         (:meth:`contact_stand_off`) by more than ``depth`` [m], but goes less than
         ``push_out_depth`` into it, projected onto the stood-off surface of the contact that
-        goes deepest (:meth:`stand_off_params`), with the state's own surfaces if they are
-        trusted (onto that surface alone where the two do not meet there; a projection that
+        goes deepest (:meth:`stand_off_params`), with the surface the state's paths keep to
+        (:meth:`own_surface`; onto that surface alone where the two do not meet there; a projection that
         moves a point further than twice ``push_out_depth`` is not taken); twice, since a
         push out of one solid can go into another. A model without a holder fit leaves x as
         it is (its nominal geometry is not known to be where the supports are)."""
@@ -648,8 +669,10 @@ class Planner:
         return self.model.geometry(self.task) or self.task
 
     def own_surface(self, state: str) -> CSurface | None:
-        """The state's fitted C-surface where it is trusted (:meth:`trusted`), else None."""
-        return self.surface(state) if self.trusted(state) else None
+        """The surface paths on ``state`` keep to: its fitted C-surface where it is trusted
+        (:meth:`trusted`), else that of its usable contacts alone (:meth:`usable_part`), else
+        None."""
+        return self.surface(state) if self.trusted(state) else self.usable_part(state)
 
     def refine(self, state: str, path: np.ndarray, onto: bool = True) -> tuple[np.ndarray, PathCheck]:
         """A path made to lie on its state's C-surface along every edge and kept out of the
@@ -770,12 +793,14 @@ class Planner:
     def fallback(self, state: str, smooth: np.ndarray) -> np.ndarray:
         """The demonstrated path, its tracker noise smoothed out (:meth:`smoothed`: projecting
         onto the surface does not remove the noise along it, which can reach into a support
-        the demonstration never touched), projected onto its C-surface (as it is where that
-        is not trusted). Its callers push it back out of any touched surface it crosses
-        (:meth:`push_out`) once its via points are in place."""
-        if not self.trusted(state):
+        the demonstration never touched), projected onto its C-surface; where that is not
+        trusted, onto the surface of the state's usable contacts (:meth:`usable_part`), and as
+        it is where there is none. Its callers push it back out of any touched surface it
+        crosses (:meth:`push_out`) once its via points are in place."""
+        surf = self.own_surface(state)
+        if surf is None:
             return smooth
-        x, ok = self.surface(state).project(smooth)
+        x, ok = surf.project(smooth)
         return np.where(ok[:, None], x, smooth)
 
     def plan_on(self, state: str, start: np.ndarray, goal: np.ndarray, demonstrated: np.ndarray) -> tuple[np.ndarray, str, str]:
@@ -816,10 +841,16 @@ class Planner:
 
     def via_point(self, p: np.ndarray, state: str, neighbour: str | None) -> np.ndarray:
         """A segment's end, projected onto its surface and, where the neighbouring state is
-        one of its boundaries, onto that boundary as well (where the contact changes)."""
+        one of its boundaries, onto that boundary as well (where the contact changes); where
+        neither is trusted, onto the surface of the state's usable contacts
+        (:meth:`usable_part`), and as it is where there is none."""
         target = self.via_target(state, neighbour)
         if target is None:
-            return p
+            part = self.usable_part(state)
+            if part is None:
+                return p
+            x, ok = part.project(p)
+            return x[0] if ok[0] else p
         # no per-point reach test: the last sample of a state can already be across a fast
         # change (the head springing out), and belongs on this state's surface all the same
         x, ok = self.surface(target).project(p)
