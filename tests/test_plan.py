@@ -558,6 +558,36 @@ def test_a_demonstration_followed_on_a_state_with_one_unusable_contact_is_put_on
     assert done == 2
 
 
+def test_a_label_given_early_loses_the_samples_that_lie_further_from_its_contact_than_the_data_allow(
+        task, default_planner):
+    """demo1's first visit of the cap face (head.v2/top.e0, with the base on the seat floor)
+    labelled 40 samples early, while the head is still approaching: the segment's span starts
+    at the first sample within 3 mm (label_contradiction) of the contact's fitted surface, so
+    the samples before it, some more than 3 mm away, are neither planned on nor judged; its end
+    stays where it was (before, the whole early stretch was the state's)."""
+    from pbd.plan.csurface import CSurface
+    from pbd.plan.planner import Planner
+    from pbd.task.contacts import parse_contact
+
+    pl = default_planner
+    state = "body.v0/bottom.e4+head.v2/top.e0"
+    seg = next(s for s in pl.by_demo["demo1"] if s.state == state)
+    demos = list(pl.demos.values())
+    labels = {d.name: _labels_of(pl, d.name) for d in demos}
+    early = seg.start - 40
+    labels["demo1"][early:seg.start] = [state] * 40
+    moved = Planner(task, pl.model, demos, labels)
+    got = next(s for s in moved.by_demo["demo1"] if s.state == state)
+    assert (got.start, got.stop) == (early, seg.stop) and got not in moved.refused
+    a, b = moved.span(got)
+    assert early < a <= seg.start + 2 and b == pl.span(seg)[1]
+    contact = parse_contact("head.v2/top.e0", task)
+    face = CSurface(task, (contact,), (pl.model.surfaces[contact.label].params,))
+    track = moved._track("demo1")
+    assert np.abs(face.phi(track[a:b])[:, 0]).max() <= 3e-3
+    assert np.abs(face.phi(track[a - 1:a])[0, 0]) > 3e-3
+
+
 def test_roadmap_of_one_chain_cuts_its_own_back_and_forth(task):
     """One demonstration, no boundary: where it comes back through itself the chain is joined
     to itself, so the detour out and back is cut (never below the chord, on the surface)."""

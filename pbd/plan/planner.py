@@ -197,6 +197,7 @@ class Planner:
         self.segments: list[Segment] = [s for d in demos for s in segments_of(d.name, labels[d.name])]
         self._smoothed: dict[str, np.ndarray] = {}
         self._delta_jumps: dict[str, np.ndarray] = {}  # see span
+        self._spans: dict[Segment, tuple[int, int]] = {}  # see span
         self.refused: dict[Segment, str] = {}
         for seg in self.segments:
             why = self.contradiction(seg)
@@ -230,11 +231,19 @@ class Planner:
 
     def span(self, seg: Segment) -> tuple[int, int]:
         """Samples [a, b) of a segment that are in its state: the longest stretch without a
-        jump of the head's compression delta (:func:`pbd.plan.smoothing.jumps`). The head
-        springs in or out only where a head contact is made or lost, so a jump inside a
-        labelled segment is a label early or late: the samples across it belong to the
-        neighbouring state (on the default's seed 1, two samples of demo2 #7 had the head
-        sprung out, 9.4 mm off the labelled contact's surface)."""
+        jump of the head's compression delta (:func:`pbd.plan.smoothing.jumps`), less the
+        samples at its ends that lie further from a labelled contact than the data allow
+        (:meth:`_label_ends`). The head springs in or out only where a head contact is made or
+        lost, so a jump inside a labelled segment is a label early or late: the samples across
+        it belong to the neighbouring state (on the default's seed 1, two samples of demo2 #7
+        had the head sprung out, 9.4 mm off the labelled contact's surface)."""
+        if seg not in self._spans:
+            a, b = self._unjumped(seg)
+            self._spans[seg] = self._label_ends(seg, a, b)
+        return self._spans[seg]
+
+    def _unjumped(self, seg: Segment) -> tuple[int, int]:
+        """The longest stretch [a, b) of a segment's samples without a jump of delta."""
         if seg.demo not in self._delta_jumps:
             self._delta_jumps[seg.demo] = np.flatnonzero(jumps(self.demos[seg.demo].q)[:, 3]) + 1
         cut = self._delta_jumps[seg.demo]
@@ -244,6 +253,40 @@ class Planner:
         edges = np.r_[seg.start, cut, seg.stop]
         k = int(np.argmax(np.diff(edges)))
         return int(edges[k]), int(edges[k + 1])
+
+    def _label_ends(self, seg: Segment, a: int, b: int) -> tuple[int, int]:
+        """[a, b) less its first and last samples (smoothed) that lie further from one of the
+        segment's labelled contacts than :meth:`label_tolerance` allows: a label given early or
+        late, those samples not yet (or no longer) in the state. Where every sample is that far
+        the stretch is kept whole (the label is wrong throughout: :meth:`contradiction`)."""
+        if seg.state == FREE or b - a < 2:
+            return a, b
+        sm = self._track(seg.demo)[a:b]
+        far = np.zeros(b - a, dtype=bool)
+        for c in sorted(parse_formation(seg.state, self.task)):
+            allowed = self.label_tolerance(c.label, sm)
+            if allowed is not None:
+                one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
+                far |= np.abs(one.phi(sm)[:, 0]) > allowed
+        near = np.flatnonzero(~far)
+        if len(near) < 2:
+            return a, b
+        return a + int(near[0]), a + int(near[-1]) + 1
+
+    def label_tolerance(self, label: str, pts: np.ndarray) -> float | None:
+        """How far [m] points pts (N, 4) said to hold a primitive contact may lie from its
+        fitted surface before the data contradict that: ``label_contradiction`` for a usable
+        surface, plus ``clearance_sigmas`` standard deviations of its position there (median)
+        for one the model gives a covariance for; None for a contact that cannot be judged (no
+        fitted surface, or neither)."""
+        ms = self.model.surfaces.get(label)
+        if ms is None:
+            return None
+        if _usable(self.model, label, self.cfg):
+            return self.cfg.label_contradiction
+        if ms.cov is None:
+            return None
+        return self.cfg.label_contradiction + self.cfg.clearance_sigmas * float(np.median(ms.position_sd(pts, self.task)))
 
     def planning_params(self, label: str) -> dict:
         """The parameters (b, c, d, e, f) paths are planned on for a primitive contact: its
@@ -264,10 +307,14 @@ class Planner:
     def smoothed(self, seg: Segment) -> np.ndarray:
         """A segment's configurations with the tracker noise taken out (smoothed over the
         whole demonstration, so that a short segment and its ends are as good as any)."""
-        if seg.demo not in self._smoothed:
-            self._smoothed[seg.demo] = smooth_track(self.demos[seg.demo].q, keep_ends=False)
         a, b = self.span(seg)
-        return self._smoothed[seg.demo][a:b]
+        return self._track(seg.demo)[a:b]
+
+    def _track(self, demo: str) -> np.ndarray:
+        """A demonstration's configurations, smoothed (:func:`pbd.plan.smoothing.smooth_track`)."""
+        if demo not in self._smoothed:
+            self._smoothed[demo] = smooth_track(self.demos[demo].q, keep_ends=False)
+        return self._smoothed[demo]
 
     def ends(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
         """First and last configuration of a segment, smoothed (:meth:`smoothed`)."""
@@ -276,33 +323,29 @@ class Planner:
 
     def contradiction(self, seg: Segment) -> str:
         """Why the data contradict a segment's label ('' if they do not): one of its labelled
-        contacts is further from where the segment was (median over the segment) than
-        ``label_contradiction`` beyond how far its fitted surface may be from the truth there:
-        nothing for a usable surface, ``clearance_sigmas`` standard deviations of its position
-        for one the model gives a covariance for (known to millimetres, not to be planned on,
+        contacts is further from where the segment was (median over its samples without a jump
+        of delta, its label's ends not trimmed) than :meth:`label_tolerance` allows:
+        ``label_contradiction`` beyond how far its fitted surface may be from the truth there
+        (nothing for a usable surface, ``clearance_sigmas`` standard deviations of its position
+        for one the model gives a covariance for: known to millimetres, not to be planned on,
         but enough to refute a label ten millimetres away). A contact whose surface has
         neither cannot be judged and is taken as labelled."""
         if seg.state == FREE:
             return ""
-        sm = self.smoothed(seg)
+        a, b = self._unjumped(seg)  # the whole of it: a label early or late is no excuse here
+        sm = self._track(seg.demo)[a:b]
         for c in sorted(parse_formation(seg.state, self.task)):
-            ms = self.model.surfaces.get(c.label)
-            if ms is None:
+            allowed = self.label_tolerance(c.label, sm)
+            if allowed is None:
                 continue
-            if _usable(self.model, c.label, self.cfg):
-                known = 0.0
-            elif ms.cov is not None:
-                known = self.cfg.clearance_sigmas * float(np.median(ms.position_sd(sm, self.task)))
-            else:
-                continue
-            one = CSurface(self.task, (c,), (ms.params,))
+            one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
             away = float(np.median(np.abs(one.phi(sm)[:, 0])))
-            if away > self.cfg.label_contradiction + known:
+            if away > allowed:
+                known = allowed - self.cfg.label_contradiction
                 sigmas = self.cfg.clearance_sigmas
                 where = f", whose position is known to {1e3 * known:.1f} mm there ({sigmas:g} sigma)" if known else ""
                 return (f"contact {c.label} is {1e3 * away:.1f} mm (median) from its fitted surface{where} "
-                        f"(more than {1e3 * (self.cfg.label_contradiction + known):.1f} mm): the label contradicts "
-                        f"the data")
+                        f"(more than {1e3 * allowed:.1f} mm): the label contradicts the data")
         return ""
 
     def usable_state(self, state: str) -> tuple[bool, str]:
