@@ -74,10 +74,12 @@ class PlannerSettings:
     into the support; push_out_depth [m]: the deepest a path point may be inside such a
     surface and be pushed back onto it (deeper, the equation is not believed there);
     label_contradiction [m]: a segment whose points (smoothed) lie further than this, median,
-    from the usable fitted surface of one of its labelled contacts (from one not usable, further
-    than this beyond ``clearance_sigmas`` standard deviations of its position) contradicts its label (the
-    contact was not there: a missed state, a wrong edge): it is refused, neither planned nor
-    passed through at the task level; clearance_sigmas: where the model gives a surface's
+    from the usable fitted surface of one of its labelled contacts (from one not usable,
+    further than this beyond ``clearance_sigmas`` standard deviations of its position)
+    contradicts its label (the contact was not there: a missed state, a wrong edge): it is
+    refused, neither planned nor passed through at the task level; samples at either end of
+    a segment that far from one of its contacts are not its state's (a label early or late,
+    :meth:`Planner.span`); clearance_sigmas: where the model gives a surface's
     parameter covariance, how many standard deviations of its position (ModelSurface.position_sd)
     count as where it may be: a path keeps that far from a boundary surface wherever it exceeds
     ``clearance_above`` [m] (or follows the demonstration there), and a touched surface pushes a
@@ -286,7 +288,8 @@ class Planner:
             return self.cfg.label_contradiction
         if ms.cov is None:
             return None
-        return self.cfg.label_contradiction + self.cfg.clearance_sigmas * float(np.median(ms.position_sd(pts, self.task)))
+        known = self.cfg.clearance_sigmas * float(np.median(ms.position_sd(pts, self.task)))
+        return self.cfg.label_contradiction + known
 
     def planning_params(self, label: str) -> dict:
         """The parameters (b, c, d, e, f) paths are planned on for a primitive contact: its
@@ -546,8 +549,8 @@ class Planner:
         a tenth of a millimetre, less than ``push_out_depth``, within the touched stretch
         of its edge and where its equation is known there, :meth:`known_at`, since a fitted
         equation is only known near its data) projected back onto it, and onto the surface
-        the state's paths keep to (:meth:`own_surface`): the teacher's noise or a path's shortcut must not
-        take the robot through a support the demonstrations showed."""
+        the state's paths keep to (:meth:`own_surface`): the teacher's noise or a path's
+        shortcut must not take the robot through a support the demonstrations showed."""
         x = np.array(x, dtype=float)
         own = set(parse_formation(state, self.task)) if state != FREE else set()
         surf = self.own_surface(state)
@@ -666,9 +669,9 @@ class Planner:
         (:meth:`contact_stand_off`) by more than ``depth`` [m], but goes less than
         ``push_out_depth`` into it, projected onto the stood-off surface of the contact that
         goes deepest (:meth:`stand_off_params`), with the surface the state's paths keep to
-        (:meth:`own_surface`; onto that surface alone where the two do not meet there; a projection that
-        moves a point further than twice ``push_out_depth`` is not taken); twice, since a
-        push out of one solid can go into another. A model without a holder fit leaves x as
+        (:meth:`own_surface`; onto that surface alone where the two do not meet there; a
+        projection that moves a point further than twice ``push_out_depth`` is not taken);
+        twice, since a push out of one solid can go into another. A model without a holder fit leaves x as
         it is (its nominal geometry is not known to be where the supports are)."""
         x = np.array(x, dtype=float)
         if self._model_catalogue is None:
