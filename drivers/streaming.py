@@ -39,7 +39,6 @@ import signal
 import sys
 import threading
 from collections import Counter
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -50,6 +49,7 @@ from drivers.arm import ArmDriver, ArmState
 from drivers.config import DrivesConfig
 from drivers.errors import HeartbeatLoss
 from drivers.stopping import StopRamp
+from pbd.exits import signals_to
 
 log = logging.getLogger(__name__)
 
@@ -359,20 +359,10 @@ class Streamer:
         with self._lock:
             return self._stop_requests
 
-    @contextmanager
     def signal_handlers(self):
-        """SIGINT and SIGTERM request stops while the context is active (main thread only)."""
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-        for s in old:
-            signal.signal(s, lambda signum, _frame: self.request_stop(signum))
-        try:
-            yield
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+        """A context in which SIGINT and SIGTERM request stops (main thread only,
+        :func:`pbd.exits.signals_to`)."""
+        return signals_to(self.request_stop)
 
     # -- the watchdogs, each one behaviour --------------------------------------------------------
 

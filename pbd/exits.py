@@ -86,26 +86,36 @@ def terminate_as_interrupt():
 
 
 @contextmanager
-def stop_requests():
-    """While the block runs (main thread only): SIGINT and SIGTERM set the yielded
-    threading.Event instead of raising, so that a loop that checks it between steps ends at a
-    step's end, never inside a lock's acquire or release; kind_of() still says which signal came.
-    Outside the main thread the event is never set (a signal then raises as before)."""
-    requested = threading.Event()
+def signals_to(handler):
+    """While the block runs (main thread only): SIGINT and SIGTERM call ``handler(signum)``
+    instead of what they called before, which is put back when the block ends, however it ends.
+    Outside the main thread (where Python takes no signal) nothing changes."""
     if threading.current_thread() is not threading.main_thread():
-        yield requested
+        yield
         return
+    old = {s: signal.signal(s, lambda signum, _frame: handler(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, previous in old.items():
+            signal.signal(s, previous)
 
-    def _on_signal(signum, frame):
+
+@contextmanager
+def stop_requests():
+    """While the block runs (main thread only, :func:`signals_to`): SIGINT and SIGTERM set the
+    yielded threading.Event instead of raising, so that a loop that checks it between steps
+    ends at a step's end, never inside a lock's acquire or release; kind_of() still says which
+    signal came. Outside the main thread the event is never set (a signal then raises as
+    before)."""
+    requested = threading.Event()
+
+    def _on_signal(signum):
         _received.add(signum)
         requested.set()
 
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with signals_to(_on_signal):
         yield requested
-    finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
 
 
 def one_line(exc: BaseException) -> tuple[str, int]:

@@ -32,12 +32,12 @@ import contextlib
 import os
 import signal
 import tempfile
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
 from pbd.errors import PbdError
+from pbd.exits import signals_to
 
 # The process's umask, read once (os.umask can only be read by setting it).
 _UMASK = os.umask(0o022)
@@ -72,16 +72,11 @@ def uninterrupted() -> Iterator[None]:
     """Hold SIGINT and SIGTERM off for the block (main thread only): one that arrives meanwhile
     is raised again, to the handler it would have gone to, once the block has ended -- so that a
     Ctrl-C does not remove the only copy of content that is being written."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
     held: list[int] = []
-    old = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        with signals_to(held.append):
+            yield
     finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
         for s in dict.fromkeys(held):
             signal.raise_signal(s)
 
