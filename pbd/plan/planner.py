@@ -200,6 +200,7 @@ class Planner:
         self._smoothed: dict[str, np.ndarray] = {}
         self._delta_jumps: dict[str, np.ndarray] = {}  # see span
         self._spans: dict[Segment, tuple[int, int]] = {}  # see span
+        self._label_distances: dict[Segment, list[tuple[str, np.ndarray, float]]] = {}  # see label_distances
         self.refused: dict[Segment, str] = {}
         for seg in self.segments:
             why = self.contradiction(seg)
@@ -240,8 +241,7 @@ class Planner:
         it belong to the neighbouring state (on the default's seed 1, two samples of demo2 #7
         had the head sprung out, 9.4 mm off the labelled contact's surface)."""
         if seg not in self._spans:
-            a, b = self._unjumped(seg)
-            self._spans[seg] = self._label_ends(seg, a, b)
+            self._spans[seg] = self._label_ends(seg)
         return self._spans[seg]
 
     def _unjumped(self, seg: Segment) -> tuple[int, int]:
@@ -256,24 +256,40 @@ class Planner:
         k = int(np.argmax(np.diff(edges)))
         return int(edges[k]), int(edges[k + 1])
 
-    def _label_ends(self, seg: Segment, a: int, b: int) -> tuple[int, int]:
-        """[a, b) less its first and last samples (smoothed) that lie further from one of the
-        segment's labelled contacts than :meth:`label_tolerance` allows: a label given early or
-        late, those samples not yet (or no longer) in the state. Where every sample is that far
-        the stretch is kept whole (the label is wrong throughout: :meth:`contradiction`)."""
+    def _label_ends(self, seg: Segment) -> tuple[int, int]:
+        """The segment's stretch without a jump of delta (:meth:`_unjumped`) less its first and
+        last samples (smoothed) that lie further from one of its labelled contacts than
+        :meth:`label_tolerance` allows (:meth:`label_distances`): a label given early or late,
+        those samples not yet (or no longer) in the state. Where every sample but one is that
+        far the stretch is kept whole (the label is wrong throughout: :meth:`contradiction`)."""
+        a, b = self._unjumped(seg)
         if seg.state == FREE or b - a < 2:
             return a, b
-        sm = self._track(seg.demo)[a:b]
         far = np.zeros(b - a, dtype=bool)
-        for c in sorted(parse_formation(seg.state, self.task)):
-            allowed = self.label_tolerance(c.label, sm)
-            if allowed is not None:
-                one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
-                far |= np.abs(one.phi(sm)[:, 0]) > allowed
+        for _, away, allowed in self.label_distances(seg):
+            far |= away > allowed
         near = np.flatnonzero(~far)
         if len(near) < 2:
             return a, b
         return a + int(near[0]), a + int(near[-1]) + 1
+
+    def label_distances(self, seg: Segment) -> list[tuple[str, np.ndarray, float]]:
+        """Per labelled contact of a segment that can be judged (:meth:`label_tolerance`), in
+        label order: its label, the distance [m] of each sample (smoothed, over the stretch
+        without a jump of delta, :meth:`_unjumped`) from its fitted surface, and the distance
+        allowed. Once per segment: :meth:`contradiction` judges the median, :meth:`span` the
+        ends."""
+        if seg not in self._label_distances:
+            a, b = self._unjumped(seg)
+            sm = self._track(seg.demo)[a:b]
+            out = []
+            for c in sorted(parse_formation(seg.state, self.task)):
+                allowed = self.label_tolerance(c.label, sm)
+                if allowed is not None:
+                    one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
+                    out.append((c.label, np.abs(one.phi(sm)[:, 0]), allowed))
+            self._label_distances[seg] = out
+        return self._label_distances[seg]
 
     def label_tolerance(self, label: str, pts: np.ndarray) -> float | None:
         """How far [m] points pts (N, 4) said to hold a primitive contact may lie from its
@@ -335,19 +351,13 @@ class Planner:
         neither cannot be judged and is taken as labelled."""
         if seg.state == FREE:
             return ""
-        a, b = self._unjumped(seg)  # the whole of it: a label early or late is no excuse here
-        sm = self._track(seg.demo)[a:b]
-        for c in sorted(parse_formation(seg.state, self.task)):
-            allowed = self.label_tolerance(c.label, sm)
-            if allowed is None:
-                continue
-            one = CSurface(self.task, (c,), (self.model.surfaces[c.label].params,))
-            away = float(np.median(np.abs(one.phi(sm)[:, 0])))
+        for label, distances, allowed in self.label_distances(seg):  # its ends not trimmed
+            away = float(np.median(distances))
             if away > allowed:
                 known = allowed - self.cfg.label_contradiction
                 sigmas = self.cfg.clearance_sigmas
                 where = f", whose position is known to {1e3 * known:.1f} mm there ({sigmas:g} sigma)" if known else ""
-                return (f"contact {c.label} is {1e3 * away:.1f} mm (median) from its fitted surface{where} "
+                return (f"contact {label} is {1e3 * away:.1f} mm (median) from its fitted surface{where} "
                         f"(more than {1e3 * allowed:.1f} mm): the label contradicts the data")
         return ""
 
@@ -364,6 +374,11 @@ class Planner:
         moved = self.task.distance(x, pts)
         return float(np.median(moved[ok])) if ok.any() else np.inf
 
+    def demonstrated_points(self, state: str) -> np.ndarray:
+        """The recorded configurations (M, 4) of every segment of ``state`` in the transition
+        graph, each within its span (:meth:`points`), stacked."""
+        return np.vstack([self.points(sg) for sg in self.graph.nodes[state]["segments"]])
+
     def consistent_state(self, state: str) -> tuple[bool, str]:
         """Whether the state's fitted surfaces pass where it was demonstrated (within
         ``projection_reach``), over all its demonstrated segments."""
@@ -371,9 +386,7 @@ class Planner:
             return self.consistency[state]
         if state not in self.graph.nodes:
             return False, "not demonstrated"
-        surf = _surface(self.task, self.model, state)
-        pts = np.vstack([self.points(sg) for sg in self.graph.nodes[state]["segments"]])
-        moved = self.projection_move(surf, pts)
+        moved = self.projection_move(_surface(self.task, self.model, state), self.demonstrated_points(state))
         out = (True, "")
         if moved > self.cfg.projection_reach:
             out = (False, f"its fitted surfaces meet {1e3 * moved:.1f} mm (median) from where it was "
@@ -400,8 +413,7 @@ class Planner:
                                       if _usable(self.model, c.label, self.cfg)))
                 if usable:
                     surf = CSurface(self.task, usable, tuple(self.planning_params(c.label) for c in usable))
-                    pts = np.vstack([self.points(sg) for sg in self.graph.nodes[state]["segments"]])
-                    if self.projection_move(surf, pts) <= self.cfg.projection_reach:
+                    if self.projection_move(surf, self.demonstrated_points(state)) <= self.cfg.projection_reach:
                         part = surf
             self._usable_parts[state] = part
         return self._usable_parts[state]
@@ -671,8 +683,8 @@ class Planner:
         goes deepest (:meth:`stand_off_params`), with the surface the state's paths keep to
         (:meth:`own_surface`; onto that surface alone where the two do not meet there; a
         projection that moves a point further than twice ``push_out_depth`` is not taken);
-        twice, since a push out of one solid can go into another. A model without a holder fit leaves x as
-        it is (its nominal geometry is not known to be where the supports are)."""
+        twice, since a push out of one solid can go into another. A model without a holder fit
+        leaves x as it is (its nominal geometry is not known to be where the supports are)."""
         x = np.array(x, dtype=float)
         if self._model_catalogue is None:
             return x
@@ -912,10 +924,13 @@ class Planner:
         whoever planned which, bit for bit; a state no process finished (a child that failed)
         is planned here."""
         jobs = self.planning_jobs()
-        order = heaviest_first(jobs, lambda job: len(job[2]))
+        by_state: dict[str, list] = {}
+        for job in jobs:
+            by_state.setdefault(job[2].state, []).append(job)
+        groups = [by_state[st] for st in heaviest_first(jobs, lambda job: len(job[2]))]
         claims = Claims(shared=parallel)
-        with Background(self._denoise_claimed, jobs, order, claims, parallel=parallel) as other:
-            done = self._denoise_claimed(jobs, order, claims)[0]
+        with Background(self._denoise_claimed, groups, claims, parallel=parallel) as other:
+            done = self._denoise_claimed(groups, claims)[0]
             found, built = other.result()
         self.adopt(built)
         done.update(found)
@@ -924,14 +939,14 @@ class Planner:
             done.update(self._denoise_states(rest)[0])
         return [done[(demo, i)] for demo, i, _ in jobs]
 
-    def _denoise_claimed(self, jobs: list[tuple[str, int, Segment]], order: list[str], claims: Claims
+    def _denoise_claimed(self, groups: list[list[tuple[str, int, Segment]]], claims: Claims
                          ) -> tuple[dict[tuple[str, int], PlanSegment], dict[str, tuple]]:
-        """The states of ``order`` this process claims (``claims``), one at a time until none
-        is left, their jobs' segments denoised (:meth:`_denoise_states`)."""
+        """The groups of jobs (one state's each) this process claims (``claims``), one at a
+        time until none is left, their segments denoised (:meth:`_denoise_states`)."""
         done: dict[tuple[str, int], PlanSegment] = {}
         built: dict[str, tuple] = {}
-        while (k := claims.take()) < len(order):
-            found, made = self._denoise_states([job for job in jobs if job[2].state == order[k]])
+        while (k := claims.take()) < len(groups):
+            found, made = self._denoise_states(groups[k])
             done.update(found)
             built.update(made)
         return done, built
