@@ -37,7 +37,6 @@ import logging
 import os
 import signal
 import sys
-import threading
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -336,9 +335,10 @@ class Streamer:
         self.period = 1.0 / config.protocol.rate_hz
         self.hook = hook
         self.measure_timing = measure_timing
-        self._stop_requests = 0
-        self._stop_signal: int | None = None  # the signal of the first request, if a signal made it
-        self._lock = threading.Lock()
+        # One entry per stop request: the signal that made it, or None. Appending to a list is
+        # atomic, so a signal handler can add a request while this thread is reading them; a lock
+        # here would deadlock when the handler interrupts this thread inside it.
+        self._stop_signals: list[int | None] = []
         self._bus = arm.bus
         self.errors_seen = 0
         self.lag = type(arm.protocol).feedback_lag_cycles if arm.is_connected else 1
@@ -349,15 +349,13 @@ class Streamer:
 
     def request_stop(self, signum: int | None = None) -> None:
         """First call: controlled stop; a second: quick stop. Safe from signal handlers; signum:
-        the signal that asked (kept from the first request, Stop.signal)."""
-        with self._lock:
-            self._stop_requests += 1
-            if self._stop_requests == 1:
-                self._stop_signal = signum
+        the signal that asked (kept from the first request, Stop.signal). Takes no lock: the
+        handler runs in the main thread between two bytecodes of whatever it interrupted,
+        possibly this class's own reading of the requests."""
+        self._stop_signals.append(signum)
 
     def _requests(self) -> int:
-        with self._lock:
-            return self._stop_requests
+        return len(self._stop_signals)
 
     def signal_handlers(self):
         """A context in which SIGINT and SIGTERM request stops (main thread only,
@@ -369,8 +367,7 @@ class Streamer:
     def _interrupt(self) -> Stop | None:
         if not self._requests():
             return None
-        with self._lock:
-            return Stop(StopReason.INTERRUPT, signal=self._stop_signal)
+        return Stop(StopReason.INTERRUPT, signal=self._stop_signals[0])
 
     @staticmethod
     def _drive_fault(state: ArmState) -> Stop | None:

@@ -1199,6 +1199,47 @@ def test_sigterm_in_the_main_thread():
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is removed afterwards
 
 
+_SIGNAL_WHILE_READING = """
+import signal, sys
+from types import SimpleNamespace
+sys.path[:0] = [{root!r}, {root!r} + '/tests']
+import drivers.streaming as streaming
+from drivers.frame_clock import FrameClock
+from test_drivers import config
+
+s = streaming.Streamer(SimpleNamespace(bus=None, protocol=None, is_connected=False,
+                                       clock=FrameClock()), config('cia402'))
+plain = streaming.Stop
+
+def stop_with_a_signal_inside(*args, **kw):  # SIGINT arrives while the requests are read
+    signal.raise_signal(signal.SIGINT)
+    return plain(*args, **kw)
+
+with s.signal_handlers():
+    s.request_stop()
+    streaming.Stop = stop_with_a_signal_inside
+    stop = s._interrupt()
+    streaming.Stop = plain
+print(stop.reason.name, stop.signal, s._requests())
+"""
+
+
+def test_a_signal_arriving_while_the_streamer_reads_its_stop_requests_is_counted_not_a_deadlock():
+    """The handler runs in the main thread in the middle of whatever it interrupts, here the
+    streamer's own reading of its requests: it must not wait on anything that reading holds.
+    In a child process, so that a deadlock fails the test after 30 s instead of hanging it."""
+    import subprocess
+    import sys
+
+    code = _SIGNAL_WHILE_READING.format(root=str(ROOT))
+    try:
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the signal handler deadlocked on the streamer's stop requests")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["INTERRUPT", "None", "2"]  # the first request's signal, two requests
+
+
 def test_deadline_misses_are_a_protective_stop():
     """The master held up 2.5 periods (of virtual time) in four cycles in a row: three late
     cycles in a row stop it, at the third."""
