@@ -267,7 +267,7 @@ def denoise(task, demos, model, out: PathLike | None = None, report: PathLike | 
     # the report's figures that need the demonstrations alone (the oracle's true shortest
     # paths, the raw and Kaiser & Dillmann baselines) on the other core while this one loads
     # the planner (networkx, scipy's interpolation) and plans
-    with Background(labelled_figures, task, demos, labels, parallel=report is not None) as figures:
+    with Background(labelled_figures, task, demos, labels, model.geometry(task), parallel=report is not None) as figures:
         from pbd.plan.planner import denoise as plan_demos
         from pbd.plan.planner import settings_from_toml
 

@@ -588,6 +588,45 @@ def test_a_label_given_early_loses_the_samples_that_lie_further_from_its_contact
     assert np.abs(face.phi(track[a - 1:a])[0, 0]) > 3e-3
 
 
+def test_without_ground_truth_the_report_judges_paths_against_the_fitted_holder_not_the_cad(task, default_planner):
+    """A customer's recordings carry no ground truth, and their CAD may be mounted millimetres
+    off: the report then judges every path against the holder fit the planner verified it
+    against, names that geometry, and gives the command's planner check to the bit; the CAD
+    as given (here moved 2 mm along y) changes none of it, only the nominal figure beside it
+    in ``pbd denoise``'s summary."""
+    from dataclasses import replace
+
+    from pbd.plan.planner import denoise
+    from pbd.plan.report import labelled_figures, markdown, rows, summary_lines
+    from pbd.plan.verify import check_path
+
+    pl = default_planner
+    labels = {name: _labels_of(pl, name) for name in pl.demos}
+    blind = [replace(d, true_q=None, true_state=None, true_noise=None, truth_geometry=None)
+             for d in pl.demos.values()]
+    plan = denoise(task, pl.model, blind, labels)
+    assert plan.geometry is not None
+    fitted = pl.model.geometry(task)
+    assert all(np.array_equal(a.polygon.vertices, b.polygon.vertices)
+               for a, b in zip(plan.geometry.supports, fitted.supports))
+    known = labelled_figures(task, blind, labels, fitted)
+    table, judge = rows(task, plan, blind, known)
+    assert judge == "fitted holder" and table == rows(task, plan, blind)[0]
+    verified = plan.info["verified"].depth
+    assert verified == check_path(plan.command, task, plan.geometry).depth <= 5e-4  # [m]
+    report = markdown(task, plan, blind, known)
+    assert f"fitted holder geometry): deepest penetration {verified * 1e3:.2f} mm (within" in report
+    moved = replace(task, supports=tuple(replace(sp, polygon=type(sp.polygon)(sp.polygon.vertices + [2e-3, 0.0]))
+                                         for sp in task.supports))
+    assert markdown(moved, plan, blind, known) == report
+    nominal = [check_path(plan.command, t, t).depth for t in (task, moved)]
+    assert nominal[1] > nominal[0] + 5e-4  # the CAD 2 mm off: the command goes that much further into it
+    for t, depth in zip((task, moved), nominal):
+        line = summary_lines(t, plan)[-1]
+        assert line.endswith(f"of the fitted holder {verified * 1e3:.2f} mm, of the nominal geometry "
+                             f"{depth * 1e3:.2f} mm (the CAD as given)")
+
+
 def test_roadmap_of_one_chain_cuts_its_own_back_and_forth(task):
     """One demonstration, no boundary: where it comes back through itself the chain is joined
     to itself, so the detour out and back is cut (never below the chord, on the surface)."""

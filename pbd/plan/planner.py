@@ -146,6 +146,9 @@ class Plan:
     refused: list[RefusedSegment] = field(default_factory=list)
     goal: str = ""  # the formation the command ends in
     goal_source: str = ""  # why that one (one sentence)
+    # the holder fit's geometry the command was verified against (Planner.geometry); None: the
+    # task's nominal one (a model without a holder fit, or a plan read from its file)
+    geometry: TaskGeometry | None = None
 
 
 def _clearance(ms, task: TaskGeometry, sigmas: float, tolerance: float, q: np.ndarray) -> np.ndarray:
@@ -1042,7 +1045,8 @@ def denoise(task: TaskGeometry, model: CSpaceModel, demos: list[Demonstration], 
     by_demo = pl.by_demo
     index = {sg: i for segs_ in by_demo.values() for i, sg in enumerate(segs_)}
     refused = [RefusedSegment(sg.state, sg.demo, index[sg], sg.start, sg.stop, why) for sg, why in pl.refused.items()]
-    return Plan(seq, segs, np.vstack(parts), cmd.methods, info, refused, goal, source)
+    fitted = None if pl.geometry is task else pl.geometry
+    return Plan(seq, segs, np.vstack(parts), cmd.methods, info, refused, goal, source, fitted)
 
 
 def chained_options(pl: Planner, best: list[str], candidates: list[list[str]], cost,

@@ -6,7 +6,8 @@ Definitions (written into the report too):
   it (every edge checked at points at most 0.5 mm apart in the C-space metric,
   :func:`pbd.plan.verify.check_path`: the robot follows the edges, not only the vertices),
   judged against the true geometry where the demonstrations carry it, else against the
-  nominal one;
+  holder fit's (the model's estimate of where the supports are, which the planner verified
+  the paths against), else against the nominal one (the task's CAD as given);
 - **on surface**: the largest distance [m] of the derived path, along its whole length, from
   its formation's C-surface given by that same geometry (at most 1.5 mm counts as on it);
 - **demonstrated length**: of the demonstrated path with the tracker's noise taken out
@@ -38,7 +39,6 @@ from pbd.learn.evaluation import truth_task
 from pbd.plan.baselines import kaiser_dillmann, most_consistent, straight_line
 from pbd.plan.oracle import true_shortest
 from pbd.plan.verify import ON_SURFACE, PENETRATION, SPACING, check_path, check_paths, true_surface
-from pbd.task.clearance import max_penetration
 from pbd.task.contacts import FREE
 from pbd.task.geometry import TaskGeometry
 
@@ -95,11 +95,16 @@ class Row:
     consistent_removed: str = ""
 
 
-def judge_geometry(task: TaskGeometry, demos: list[Demonstration]) -> tuple[TaskGeometry, str]:
-    """The geometry paths are judged against: the truth where the demonstrations carry it
-    ('true'), else the task's own ('nominal')."""
+def judge_geometry(task: TaskGeometry, demos: list[Demonstration],
+                   fitted: TaskGeometry | None = None) -> tuple[TaskGeometry, str]:
+    """The geometry paths are judged against, and its name: the truth where the demonstrations
+    carry it ('true'), else the holder fit's ``fitted`` where the model has one ('fitted
+    holder': recordings without ground truth, whose CAD may be mounted millimetres off), else
+    the task's own ('nominal')."""
     geo = next((truth_task(task, d) for d in demos if d.truth_geometry), None)
-    return (task, "nominal") if geo is None else (geo, "true")
+    if geo is not None:
+        return geo, "true"
+    return (task, "nominal") if fitted is None else (fitted, "fitted holder")
 
 
 @dataclass(frozen=True)
@@ -185,14 +190,15 @@ def _oracle_lengths(task: TaskGeometry, geo: TaskGeometry, d: Demonstration, sta
     return None, None
 
 
-def labelled_figures(task: TaskGeometry, demos: list[Demonstration],
-                     labels: dict[str, list[str]]) -> dict[tuple, DemonstrationFigures]:
+def labelled_figures(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[str]],
+                     fitted: TaskGeometry | None = None) -> dict[tuple, DemonstrationFigures]:
     """:func:`demonstration_figures` of every labelled segment (the planner's segments, refused
     ones included, :func:`pbd.learn.datasets.segments_of`), on the recorded points, keyed by
     (demo, index, state, start, stop): what :func:`rows` needs of each before the plan is
     there (``pbd denoise`` computes them on the other core while it plans), in one batch
-    (:func:`_figures_of`)."""
-    geo, _ = judge_geometry(task, demos)
+    (:func:`_figures_of`). fitted: the model's holder fit geometry, as the plan will carry it
+    (:func:`judge_geometry`)."""
+    geo, _ = judge_geometry(task, demos, fitted)
     segs = [(d, i, seg) for d in demos for i, seg in enumerate(segments_of(d.name, labels[d.name]))]
     figures = _figures_of(task, geo, [(d, d.q[seg.start:seg.stop], seg.state, i, seg.start, seg.stop)
                                       for d, i, seg in segs])
@@ -207,10 +213,11 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
 
 def rows(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
          known: dict[tuple, DemonstrationFigures] | None = None) -> tuple[list[Row], str]:
-    """The table's rows, and which geometry judged obstacle-freeness ('true' or 'nominal').
-    known: :func:`labelled_figures`, used for a segment whose planned points are the recorded
-    ones bit for bit (else its figures are computed here: the same either way)."""
-    geo, judge = judge_geometry(task, demos)
+    """The table's rows, and which geometry judged obstacle-freeness (:func:`judge_geometry`
+    with the plan's holder fit). known: :func:`labelled_figures` (given the same holder fit),
+    used for a segment whose planned points are the recorded ones bit for bit (else its
+    figures are computed here: the same either way)."""
+    geo, judge = judge_geometry(task, demos, plan.geometry)
     by_name = {d.name: d for d in demos}
 
     # neighbours of each segment, for the most consistent demonstration of the same state pair
@@ -277,7 +284,7 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
              known: dict[tuple, DemonstrationFigures] | None = None) -> str:
     """The report (Markdown); known: as for :func:`rows`."""
     rs, judge = rows(task, plan, demos, known)
-    cc = command_check(task, plan, judge_geometry(task, demos)[0])
+    cc = command_check(task, plan, judge_geometry(task, demos, plan.geometry)[0])
     goal = f" Goal `{plan.goal}`: {plan.goal_source}." if plan.goal else ""
     lines = ["# Noise removal", "", DEFINITIONS.format(judge=judge), "",
              f"Sequence: {' -> '.join(f'`{s}`' for s in plan.sequence)}; command "
@@ -329,7 +336,9 @@ def markdown(task: TaskGeometry, plan: Plan, demos: list[Demonstration],
 def summary_lines(task: TaskGeometry, plan: Plan) -> list[str]:
     """``pbd denoise``'s table: per segment its method and lengths [mm] (C-space metric) as
     shown and derived, the refused ones, the sequence, the goal and the command's length and
-    deepest penetration of the nominal geometry [mm]."""
+    deepest penetration [mm] along its whole length (:func:`pbd.plan.verify.check_path`) of
+    the holder fit's geometry it was verified against (where the plan has one) and of the
+    nominal geometry (the task's CAD as given)."""
     from pbd.plan.planner import goal_line
 
     lines = [f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}"]
@@ -338,8 +347,10 @@ def summary_lines(task: TaskGeometry, plan: Plan) -> list[str]:
         lines.append(f"{s.demo:6s} {s.index:2d} {s.state[:60]:60s} {s.method:12s} {1e3 * ld:8.1f} {1e3 * lv:11.1f} "
                      f"{lv / ld if ld > 0 else float('nan'):5.2f}")
     lines += [f"{r.demo:6s} {r.index:2d} {r.state[:60]:60s} REFUSED: {r.reason}" for r in plan.refused]
-    pen = float(max_penetration(task, plan.command).max())  # clearance().max_depth, to the bit
+    depth = f"of the nominal geometry {1e3 * check_path(plan.command, task, task).depth:.2f} mm"
+    if plan.geometry is not None:
+        fitted = check_path(plan.command, task, plan.geometry).depth
+        depth = f"of the fitted holder {1e3 * fitted:.2f} mm, {depth} (the CAD as given)"
     return lines + [f"sequence: {' -> '.join(plan.sequence)}", goal_line(plan),
                     f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space "
-                    f"metric), methods {', '.join(plan.command_methods)}; deepest penetration of the nominal "
-                    f"geometry {1e3 * pen:.2f} mm"]
+                    f"metric), methods {', '.join(plan.command_methods)}; deepest penetration {depth}"]
