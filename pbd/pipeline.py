@@ -325,14 +325,16 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
     trajectory to write (pbd-trajectory/1, .csv + .json), written only if every waypoint
     passed; reduced_speed: the TCP at the reduced speed (0.25 m/s) everywhere. The trajectory
     ends pressed into the plan's goal formation through the robot's ``[compliance]`` stiffness
-    and placement tolerance (pbd.plan.seating)."""
+    and placement tolerance (pbd.plan.seating). The press and the clearance checks use the
+    holder fit the plan was verified against where it carries one (a CAD mounted millimetres
+    off would press the spindle past its seat or short of it), else the task's CAD."""
     from pbd.io.trajectory import JointTrajectory, write_trajectory
     from robot.kinematics import RobotModel
     from robot.retarget import retarget as solve
 
-    command, goal, source = _command(plan)
+    command, goal, source, fitted = _command(plan, task)
     model = RobotModel(robot or robot_config())
-    res = solve(command, task, model, reduced_speed=reduced_speed, goal=goal)
+    res = solve(command, fitted or task, model, reduced_speed=reduced_speed, goal=goal)
     traj = JointTrajectory(res.joints, model.config.timing.rate_hz, res.timed.t, res.timed.positions,
                            res.timed.velocities, _trajectory_meta(model, source, res.report))
     if out is not None:
@@ -342,15 +344,17 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
     return Retargeting(traj, res.report)
 
 
-def _command(plan) -> tuple[np.ndarray, str | None, str | None]:
+def _command(plan, task) -> tuple[np.ndarray, str | None, str | None, object]:
     """A plan's command (n, 4), the formation it ends in (pbd.plan.planner.plan_goal: the label
-    it ends pressed into) and the file it came from (None for a Plan in memory)."""
+    it ends pressed into), the file it came from (None for a Plan in memory) and the holder fit
+    it was verified against (the task with the fitted polygons; None where the plan has none:
+    then the task's CAD)."""
     from pbd.plan.planner import plan_goal, read_plan
 
     if isinstance(plan, (str, os.PathLike)):
-        data = read_plan(plan)
-        return data["command"], plan_goal(data), str(plan)
-    return np.asarray(plan.command, dtype=float), plan_goal(plan), None
+        data = read_plan(plan, task)
+        return data["command"], plan_goal(data), str(plan), data["geometry"]
+    return np.asarray(plan.command, dtype=float), plan_goal(plan), None, plan.geometry
 
 
 def _trajectory_meta(robot, source_plan: str | None, report) -> dict:
@@ -526,8 +530,9 @@ def export(trajectory: PathLike, bag: PathLike, plan: PathLike | None = None, lo
 def preview(task, trajectory: PathLike, html: PathLike | None = None, plan: PathLike | None = None,
             robot: PathLike | None = None):
     """The meshcat scene of a trajectory file: the robot, holder and spindle animated, with the
-    plan's demonstrated and derived paths (plan: default the trajectory's source plan); the
-    self-contained page written to html if given. Returns (the meshcat Visualizer, frames)."""
+    plan's demonstrated and derived paths (plan: default the trajectory's source plan) and its
+    holder fit in place of the task's CAD where it carries one; the self-contained page written
+    to html if given. Returns (the meshcat Visualizer, frames)."""
     import contextlib
     import io
 
@@ -541,10 +546,10 @@ def preview(task, trajectory: PathLike, html: PathLike | None = None, plan: Path
     model = RobotModel(_preview_robot(traj, robot))
     if traj.joints != model.joints:
         raise InputError(f"{trajectory}: joints {traj.joints} are not the robot's {model.joints}")
-    paths = _drawn_paths(plan or traj.meta.get("source_plan"))
+    paths, holder = _drawn_paths(plan or traj.meta.get("source_plan"), task)
     with contextlib.redirect_stdout(io.StringIO()):  # meshcat prints its URL itself
         vis = meshcat.Visualizer()
-    frames = build_scene(vis, model, task, traj.positions, traj.rate_hz, paths)
+    frames = build_scene(vis, model, holder or task, traj.positions, traj.rate_hz, paths)
     if html is not None:
         write_text(html, vis.static_html())
     return vis, frames
@@ -564,20 +569,22 @@ def _preview_robot(traj, robot: PathLike | None):
     return load_robot_config(named) if named else load_default_robot()
 
 
-def _drawn_paths(plan_file) -> dict:
-    """The plan's command (derived) and demonstrated paths in (y, z) [m] with their colours."""
+def _drawn_paths(plan_file, task) -> tuple[dict, object]:
+    """The plan's command (derived) and demonstrated paths in (y, z) [m] with their colours, and
+    the holder fit it carries (the task with the fitted polygons, drawn in place of the CAD;
+    None where it has none or there is no plan)."""
     from pbd.plan.planner import read_plan
     from robot.preview import DEMO_COLOR, DERIVED_COLOR
 
     if plan_file is None or not Path(plan_file).is_file():
-        return {}
-    plan = read_plan(plan_file)
+        return {}, None
+    plan = read_plan(plan_file, task)
     paths = {"derived": (plan["command"][:, :2], DERIVED_COLOR)}
     for i, seg in enumerate(plan.get("segments", [])):
         pts = np.asarray(seg.get("demonstrated", []), dtype=float)
         if pts.ndim == 2 and len(pts) > 1 and np.all(np.isfinite(pts)):
             paths[f"demonstrated_{i}"] = (pts[:, :2], DEMO_COLOR)
-    return paths
+    return paths, plan["geometry"]
 
 
 def verify(task, trajectory, plan: PathLike | None = None, demos=None, model=None, log: PathLike | None = None,
@@ -585,7 +592,7 @@ def verify(task, trajectory, plan: PathLike | None = None, demos=None, model=Non
     """Closed-loop execution in simulation (pbd.verify): the trajectory's motion (or, with log, the
     measured joints of its execution) run through the quasi-static contact model with the arm's
     compliance, against the true holder where the demonstrations carry it, else the model's fit
-    (model: a file or CSpaceModel) or the task's CAD; with settings.error, settings.trials
+    (model: a file or CSpaceModel), the holder fit the plan carries or the task's CAD; with settings.error, settings.trials
     placements drawn around it. Also the two baselines (copying the teacher from demos, the
     straight line between the plan's via points). A pbd.verify.stage.Verification; verify.json
     written to out if given."""
@@ -595,7 +602,7 @@ def verify(task, trajectory, plan: PathLike | None = None, demos=None, model=Non
 
     traj = _trajectory(trajectory)
     plan_file = _source_plan(traj, plan)
-    plan_data = read_plan(plan_file) if plan_file is not None else None
+    plan_data = read_plan(plan_file, task) if plan_file is not None else None
     fitted = load_model(model, task) if model is not None else None
     settings = settings or VerifySettings()
     arm = RobotModel(_preview_robot(traj, robot))

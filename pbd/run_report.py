@@ -352,14 +352,15 @@ def write_report(run_dir: Path, task: TaskGeometry, out_dir: Path | None = None)
         raise InputError(f"{run_dir}: not a run directory (missing {', '.join(missing)}); run pbd run first")
     checks = read_verification(run_dir / "verify.json")
     out_dir.mkdir(parents=True, exist_ok=True)
-    plan = read_plan(run_dir / "plan.json")
+    plan = read_plan(run_dir / "plan.json", task)
     traj = read_trajectory(run_dir / "trajectory.csv")
     from robot.config import load_default_robot
     from robot.kinematics import RobotModel
 
     robot = RobotModel(load_default_robot())
     pics = {"segments": plot_segments(plan, out_dir / "segments.png"),
-            "configurations": plot_configurations(task, plan["command"], out_dir / "configurations.png"),
+            "configurations": plot_configurations(plan["geometry"] or task, plan["command"],
+                                                  out_dir / "configurations.png"),  # the holder as fitted
             "joints": plot_joints(traj, out_dir / "joints.png", robot.lower, robot.upper)}
     summary = None
     exe = run_dir / "execute"

@@ -37,7 +37,9 @@ def test_a_verified_run_s_report_has_the_section_its_table_and_both_pictures(tas
     assert "Verification (closed loop in simulation)" in html and "Verification (closed loop in simulation)" in text
     assert f"| command | {command['seated']} / {command['trials']} |" in text
     assert f"<td>{command['seated']} / {command['trials']}</td>" in html
-    assert "Holder: the task file's CAD." in text and "the task file&#x27;s CAD" in html
+    # no demonstrations or model given: the holder fit the plan carries, which its trajectory was pressed into
+    assert "Holder: the holder fit the plan carries (its uncertainty comes with --model)." in text
+    assert "the holder fit the plan carries" in html
     assert "](verify_curve.png)" in text and "](verify_forces.png)" in text
     assert html.count("data:image/png;base64,") == 3 + 2  # segments, configurations, joints (no jitter of
     # a lockstep log); the two here

@@ -298,13 +298,16 @@ def retargeted(default_plan_file, tmp_path_factory):
 
 def commanded_path(plan_file: Path, task, robot_toml: Path) -> np.ndarray:
     """What retargeting is to follow (n, 4): the plan's command and its seating press into the
-    plan's goal (pbd.plan.seating, by the robot config's [compliance])."""
+    plan's goal (pbd.plan.seating, by the robot config's [compliance]) on the holder fit the plan
+    carries (read independently of pbd.plan.planner.read_plan: the polygons as written)."""
+    from pbd.learn.evaluation import with_polygons
     from pbd.plan.seating import with_press
     from pbd.verify.campaign import seating_of
 
     plan = json.loads(Path(plan_file).read_text())
+    holder = with_polygons(task, plan["holder_geometry"])
     seating = seating_of(load_robot_config(robot_toml).compliance)
-    return with_press(np.array(plan["command"]), task, plan["goal"], seating)[0]
+    return with_press(np.array(plan["command"]), holder, plan["goal"], seating)[0]
 
 
 def _fk_cspace(meta, traj):

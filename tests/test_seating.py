@@ -246,11 +246,13 @@ def test_a_press_that_would_jam_on_the_modelled_holder_is_refused_at_the_plan_s_
         check_press(press([4.0, 6.5, 1.0]), comp, cmd)
 
 
-def test_the_retargeted_trajectory_ends_where_the_press_puts_it(task, plan, default_trajectory_file, panda, seating):
+def test_the_retargeted_trajectory_ends_where_the_press_puts_it(task, plan, default_plan_file, default_trajectory_file,
+                                                               panda, seating):
     traj = read_trajectory(default_trajectory_file)
     q_end = panda.cspace(traj.positions[-1:])[0][0]
     end = np.asarray(plan["command"][-1])
-    press = seating_press(task, plan["goal"], end, seating)
+    fitted = read_plan(default_plan_file, task)["geometry"]
+    press = seating_press(fitted, plan["goal"], end, seating)  # on the holder fit the plan carries
     w = task.metric_weights[:3]
     assert np.linalg.norm((q_end[:3] - (end + press.offset)[:3]) * w) < 0.1e-3  # where the press puts it
     assert np.linalg.norm((q_end[:3] - end[:3]) * w) > 0.5e-3  # past the plan's end
@@ -272,3 +274,60 @@ def test_a_placement_tolerance_that_is_negative_or_out_of_range_is_refused():
     assert (quiet.seat_placement, quiet.seat_angle) == (0.0, 0.0) and not seating_of(quiet).pressing
     stated = robot_config_from_dict(raw, "panda.toml").compliance
     assert (stated.seat_placement, stated.seat_angle) == (0.001, 0.5)  # the Panda's, stated
+
+
+def _moved(task, dy: float, dz: float):
+    """The task with every support moved (dy, dz) [m]: its CAD mounted that far off."""
+    return replace(task, supports=tuple(replace(sp, polygon=type(sp.polygon)(sp.polygon.vertices + [dy, dz]))
+                                        for sp in task.supports))
+
+
+def test_the_press_is_made_on_the_holder_fit_the_plan_carries_whatever_the_cad_as_given_says(
+        task, plan, default_plan_file, seating, monkeypatch):
+    """A plan carries the holder fit its command was verified against (holder_geometry, read back
+    to the bit); the robot side presses into that holder and checks clearance against it, so a
+    CAD mounted 2 mm right and 1.5 mm low changes neither, where pressing on that CAD would move
+    the press's end by about as much (on the outside variant's seed 3 the CAD's press never seated the spindle on
+    the true holder, the fit's seated it)."""
+    from pbd import pipeline
+
+    data = read_plan(default_plan_file, task)
+    fitted = data["geometry"]
+    for sp, written in zip(fitted.supports, plan["holder_geometry"]["supports"]):
+        assert sp.name == written["name"] and np.array_equal(sp.polygon.vertices, np.array(written["polygon"]))
+    moved = _moved(task, 2e-3, -1.5e-3)
+    again = read_plan(default_plan_file, moved)["geometry"]
+    assert all(np.array_equal(a.polygon.vertices, b.polygon.vertices) for a, b in zip(fitted.supports, again.supports))
+    cmd, goal = data["command"], plan["goal"]
+    on_fit = with_press(cmd, fitted, goal, seating)[0][-1]
+    assert np.array_equal(with_press(cmd, again, goal, seating)[0][-1], on_fit)
+    on_cad = with_press(cmd, moved, goal, seating)[0][-1]
+    assert np.linalg.norm((on_cad - on_fit)[:3] * task.metric_weights[:3]) > 1e-3  # [m]
+
+    seen = {}
+
+    class Seen(Exception):
+        pass
+
+    def solve(command, geometry, *args, **kw):
+        seen["supports"] = [sp.polygon.vertices for sp in geometry.supports]
+        raise Seen
+
+    monkeypatch.setattr("robot.retarget.retarget", solve)
+    with pytest.raises(Seen):
+        pipeline.retarget(moved, default_plan_file)
+    assert all(np.array_equal(a, sp.polygon.vertices) for a, sp in zip(seen["supports"], fitted.supports))
+
+
+def test_a_plan_whose_holder_geometry_lacks_a_support_of_the_task_is_refused_in_one_line(default_plan_file, task,
+                                                                                        tmp_path):
+    data = json.loads(default_plan_file.read_text())
+    data["holder_geometry"]["supports"] = data["holder_geometry"]["supports"][:1]
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(PlanFormatError, match=r"holder_geometry: its supports are \['bottom'\], the task's "
+                                              r"\['bottom', 'top'\]"):
+        read_plan(tmp_path / "bad.json", task)
+    data["holder_geometry"] = {"supports": "none"}
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(PlanFormatError, match="holder_geometry: "):
+        read_plan(tmp_path / "bad.json", task)

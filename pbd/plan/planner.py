@@ -1322,7 +1322,12 @@ def plan_dict(plan: Plan) -> dict:
     along (the first is the least total state cost's), each with the command's length from its
     first contact [m, C-space metric] and its deepest penetration of the model's geometry [m]:
     the command is the one within ``PENETRATION`` that is shortest; ``command_via_points``: where
-    the command's states meet (its first point, each state's first, and its last), in order."""
+    the command's states meet (its first point, each state's first, and its last), in order;
+    ``holder_geometry``, where the model has a holder fit: the fitted polygons the command was
+    verified against (shaped as a sidecar's ``truth.geometry``, formats.md), which the robot side
+    presses the spindle into and checks clearance against in place of the task's CAD."""
+    from pbd.io.demo import truth_geometry
+
     parts = plan.info.get("parts", [])
     via = [p[0].tolist() for p in parts] + ([parts[-1][-1].tolist()] if parts else [])
     return {
@@ -1343,6 +1348,7 @@ def plan_dict(plan: Plan) -> dict:
                                for q, n, d in plan.info.get("sequences_compared", [])],
         "refused": [{"state": r.state, "demo": r.demo, "index": r.index, "start": r.start, "stop": r.stop,
                      "reason": r.reason} for r in plan.refused],
+        **({"holder_geometry": truth_geometry(plan.geometry)} if plan.geometry is not None else {}),
     }
 
 
@@ -1392,10 +1398,12 @@ def settings_from_toml(path: str | Path) -> PlannerSettings:
         raise ConfigError(f"{path}: {exc}") from None
 
 
-def read_plan(path: str | Path) -> dict:
+def read_plan(path: str | Path, task: TaskGeometry | None = None) -> dict:
     """Read a pbd-plan/1 file for the robot side: the sidecar fields as written, with
     ``command`` checked (a list of at least two finite [y, z, theta, delta]) and turned into an
-    (n, 4) array. A bad file raises PlanFormatError naming the file and what is wrong."""
+    (n, 4) array; given the task, also ``geometry``: the task with the plan's fitted holder
+    polygons (``holder_geometry``, :func:`plan_dict`), None where the plan has none. A bad file
+    raises PlanFormatError naming the file and what is wrong."""
     from pbd.errors import PlanFormatError
 
     from pbd.io.jsonio import read_json
@@ -1419,7 +1427,27 @@ def read_plan(path: str | Path) -> dict:
     if not isinstance(sequence, list) or not all(isinstance(st, str) for st in sequence):
         raise PlanFormatError(path, "'sequence' must list contact states by their labels")
     data["command"] = np.asarray(command, dtype=float)
+    if task is not None:
+        data["geometry"] = _holder_geometry(data.get("holder_geometry"), task, path)
     return data
+
+
+def _holder_geometry(geo, task: TaskGeometry, path: Path) -> TaskGeometry | None:
+    """The task with a plan's ``holder_geometry`` polygons (None for none): every support of the
+    task, by name, and the body and head, each a polygon of finite points."""
+    from pbd.errors import ConfigError, PlanFormatError
+    from pbd.learn.evaluation import with_polygons
+
+    if geo is None:
+        return None
+    names = sorted(s.name for s in task.supports)
+    try:
+        given = sorted(s["name"] for s in geo["supports"])
+        if given != names:
+            raise ValueError(f"its supports are {given}, the task's {names}")
+        return with_polygons(task, geo)
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
+        raise PlanFormatError(path, f"holder_geometry: {exc}") from None
 
 
 def plan_goal(plan) -> str | None:

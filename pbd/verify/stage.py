@@ -92,8 +92,11 @@ def truth_of(task, demos):
     return None
 
 
-def trusted_holder(task, truth=None, model=None) -> tuple[object, str, HolderError | None]:
-    """(the geometry verified against, what it is in words, the placement error it implies)."""
+def trusted_holder(task, truth=None, model=None, carried=None) -> tuple[object, str, HolderError | None]:
+    """(the geometry verified against, what it is in words, the placement error it implies): the
+    truth, else the model's holder fit with its uncertainty, else the holder fit the plan
+    carries (``carried``: what its command was verified against and its trajectory pressed
+    into), else the task's CAD."""
     if truth is not None:
         return truth, "the true holder (the recordings' sidecars)", None
     if model is not None and model.holder is not None:
@@ -103,6 +106,8 @@ def trusted_holder(task, truth=None, model=None) -> tuple[object, str, HolderErr
         err = HolderError(float(max(sd["y"], sd["z"])), float(sd["angle_rad"]), "gaussian",
                           (float(about[0]), float(about[1])))
         return model.geometry(task), "the model's holder fit, its uncertainty as the placement error", err
+    if carried is not None:
+        return carried, "the holder fit the plan carries (its uncertainty comes with --model)", None
     return task, "the task file's CAD", None
 
 
@@ -116,9 +121,11 @@ def goals_of(task, plan: dict | None) -> tuple[str, ...]:
     return (str(goal),) if goal else (formation_label(assembled_formation(task)),)
 
 
-def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> tuple[list[Motion], dict[str, str]]:
-    """The two baselines' motions (retargeted and pressed into the goal as the command is), and why
-    one was left out (name -> reason)."""
+def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float,
+                     pressed_on=None) -> tuple[list[Motion], dict[str, str]]:
+    """The two baselines' motions (retargeted and pressed into the goal as the command is: on
+    ``pressed_on``, the plan's holder fit, else the task's CAD), and why one was left out
+    (name -> reason)."""
     out, left = [], {}
     paths = {}
     if demos:
@@ -134,7 +141,7 @@ def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> t
     goal = goals_of(task, plan)[0]
     for name, path in paths.items():
         try:
-            out.append(retargeted_motion(name, path, task, robot, rate_hz, goal)[0])
+            out.append(retargeted_motion(name, path, pressed_on or task, robot, rate_hz, goal)[0])
         except RetargetError as exc:
             left[name] = f"not retargeted: {exc}"
     return out, left
@@ -143,12 +150,13 @@ def baseline_motions(task, robot, plan: dict | None, demos, rate_hz: float) -> t
 def verify_trajectory(task, traj, robot, plan: dict | None = None, demos=None, truth=None, model=None,
                       log_dir: str | Path | None = None, settings: VerifySettings = VerifySettings()) -> Verification:
     """Verify a trajectory (or, with log_dir, its measured execution) and the baselines."""
-    geometry, where, implied = trusted_holder(task, truth, model)
+    carried = (plan or {}).get("geometry")  # read_plan with the task: the plan's holder fit
+    geometry, where, implied = trusted_holder(task, truth, model, carried)
     error = settings.error or implied
     motion = log_motion(log_dir, robot, settings.rate_hz) if log_dir else trajectory_motion(traj, robot, settings.rate_hz)
     motions, left = [motion], {}
     if settings.baselines:
-        extra, left = baseline_motions(task, robot, plan, demos, settings.rate_hz)
+        extra, left = baseline_motions(task, robot, plan, demos, settings.rate_hz, carried)
         motions += extra
     comp = robot.config.compliance
     setup = Setup(geometry, goals_of(task, plan), grip_of(comp), comp.force_limit, settings.rule,
