@@ -517,6 +517,28 @@ def test_unknown_label_is_allowed_empty(written):
     assert back.label[1] == "" and back.label[0] == "free"
 
 
+@pytest.mark.parametrize("column", ["label", "true_state"])
+def test_a_formation_written_in_another_order_is_read_as_the_same_state_and_said_so(written, column, caplog):
+    """task-geometry.md sorts a formation's contacts as strings; a recorder that writes them in
+    another order names the same state, which must not become a second one (a second set of
+    segments, a second surface's worth of labels): it is read in the spec's order and a warning
+    gives the first such line and how many there are."""
+    demo, csv_path, _ = written
+    reversed_pair = "+".join(reversed(PAIR.split("+")))
+    lines = csv_lines(csv_path)
+    col = lines[0].split(",").index(column)
+    moved = [k for k in range(2, len(lines) + 1) if lines[k - 1].split(",")[col] == PAIR]
+    assert len(moved) > 50
+    for k in moved:
+        set_cell(csv_path, k, column, reversed_pair)
+    with caplog.at_level("WARNING", logger="pbd.io.demo"):
+        back = read_demo(csv_path, TASK)
+    assert getattr(back, column) == getattr(demo, column)
+    (msg,) = [r.getMessage() for r in caplog.records]
+    assert f"demo1.csv:{moved[0]}: column {column}: {len(moved)} formation(s)" in msg
+    assert repr(reversed_pair) in msg and repr(PAIR) in msg
+
+
 # --- find_demos -------------------------------------------------------------------------------
 
 

@@ -56,7 +56,7 @@ import numpy as np
 from pbd.errors import DemoFormatError, LabelError
 from pbd.io.atomic import WriteError, replacing, uninterrupted
 from pbd.io.jsonio import read_json
-from pbd.task.contacts import parse_formation
+from pbd.task.contacts import formation_label, parse_formation
 from pbd.task.geometry import TaskGeometry
 
 logger = logging.getLogger(__name__)
@@ -731,7 +731,8 @@ def _check_times(t: np.ndarray, lines: list[int], rate: float, csv_path: Path, j
 def _read_formations(columns: dict[str, tuple[str, ...]], lines: list[int], order: dict[str, int],
                      task: TaskGeometry, csv_path: Path) -> dict[str, list[str]]:
     """The formation columns present (label, true_state), cells stripped, each a formation of
-    the task or empty, else DemoFormatError at the earliest bad one."""
+    the task or empty, else DemoFormatError at the earliest bad one; each in the order
+    task-geometry.md gives it (contacts sorted as strings, :func:`_in_spec_order`)."""
     strings: dict[str, list[str]] = {}
     problems = []
     for col in STRING_COLUMNS:
@@ -741,7 +742,21 @@ def _read_formations(columns: dict[str, tuple[str, ...]], lines: list[int], orde
             if problem:
                 problems.append(problem)
     _raise_first(problems, csv_path)
-    return strings
+    return {col: _in_spec_order(col, values, lines, task, csv_path) for col, values in strings.items()}
+
+
+def _in_spec_order(col: str, values: list[str], lines: list[int], task: TaskGeometry, csv_path: Path) -> list[str]:
+    """Valid formation cells with their contacts in the spec's order (sorted as strings), so
+    that a formation written in another order is the same state, not a new one; a warning
+    names the first such cell and how many there are (the file does not follow the spec)."""
+    canon = {v: formation_label(parse_formation(v, task)) if v else v for v in set(values)}
+    moved = [i for i, v in enumerate(values) if canon[v] != v]
+    if moved:
+        i = moved[0]
+        logger.warning("%s:%d: column %s: %d formation(s) not in the order task-geometry.md gives (contacts "
+                       "sorted as strings), read as that: %r as %r", csv_path, lines[i], col, len(moved),
+                       values[i], canon[values[i]])
+    return [canon[v] for v in values]
 
 
 def _demonstration(csv_path: Path, side: dict, header: list[str], kinds: dict[str, str],
