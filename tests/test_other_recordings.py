@@ -83,3 +83,22 @@ def test_drifting_tracker_with_and_without_the_drift_estimation(task):
         deep.append(check_path(plan.command, task, truth).depth)
     assert free[0] >= 0.9 and free[1] >= 0.75
     assert max(deep) <= 5e-4
+
+
+def test_recordings_timed_in_seconds_since_1970_learn_exactly_what_they_learn_timed_from_zero(task):
+    """A tracker that stamps its samples in Unix time (1.8e9 s, a resolution of 0.2 us left)
+    describes the same demonstrations: the refined labels and every fitted surface are the
+    same, bit for bit. (The sensor-bias estimate leaves out samples within 0.3 s of a label
+    change; at 120 Hz, 36 samples are 0.3 s to the last bit, and before a tie margin the two
+    time bases put some of them on different sides.)"""
+    from pbd.io.demo import read_demo
+    from pbd.pipeline import default_demos_dir
+
+    demos = [read_demo(f, task) for f in sorted(default_demos_dir().glob("*.csv"))]
+    unix = [replace(d, t=d.t + 1_797_500_000.123) for d in demos]
+    assert any(np.any(np.diff(u.t) != np.diff(d.t)) for u, d in zip(unix, demos))  # the steps differ in their last bits
+    a, b = quiet_learn(task, demos), quiet_learn(task, unix)
+    assert a.labels == b.labels
+    assert a.fits.keys() == b.fits.keys()
+    for label, fit in a.fits.items():
+        assert np.array_equal(fit.x, b.fits[label].x), label

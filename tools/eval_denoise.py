@@ -83,10 +83,13 @@ def main() -> None:
     p.add_argument("--task", help="task TOML the demonstrations were recorded for (with --demos)")
     p.add_argument("--demos", help="directory of demonstrations (pbd-demo/1) to evaluate on")
     p.add_argument("--variant", help="a simulator variant of pbd.sim.variants (tools/make_variant.py --list)")
+    p.add_argument("--drift", action="store_true", help="estimate the tracker's drift and fit without it, as pbd fit --drift")
     a = p.parse_args()
     logging.disable(logging.WARNING)
     task, demos, name, truth = demonstrations(a)
-    res = learn(task, demos, "refined")
+    from pbd.learn.drift import DriftSettings
+
+    res = learn(task, demos, "refined", drift=DriftSettings() if a.drift else None)
     with tempfile.TemporaryDirectory() as tmp:  # through the file, as pbd denoise reads it
         model = read_model(write_model(res, Path(tmp) / "model.json"), task)
     t0 = time.perf_counter()

@@ -32,6 +32,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--variant", help="a simulator variant of pbd.sim.variants (tools/make_variant.py --list)")
     p.add_argument("--auto", action="store_true", help="also evaluate automatic labelling (slow)")
+    p.add_argument("--drift", action="store_true", help="estimate the tracker's drift and fit without it, as pbd fit --drift")
     a = p.parse_args()
     logging.disable(logging.WARNING)
     if a.variant:
@@ -42,7 +43,9 @@ def main() -> None:
     else:
         task = load_default_task()
         demos = demo_set(task, a.seed)
-    res = learn(task, demos, "refined")
+    from pbd.learn.drift import DriftSettings
+
+    res = learn(task, demos, "refined", drift=DriftSettings() if a.drift else None)
     name = f"{a.variant or 'default'} seed {a.seed}"
     seg = res.evaluation["segmentation"]
     raw = np.concatenate([boundary_errors(d.label, d.true_state) for d in demos])

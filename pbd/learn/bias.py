@@ -43,15 +43,21 @@ def _unloaded(task: TaskGeometry, labels: list[str], support: str) -> np.ndarray
     return out
 
 
+#: [s] a sample this close to ``guard`` from a change counts as within it: at 120 Hz, 36 samples
+#: are 0.3 s to the last bit, and which way such a tie went depended on how the times were
+#: written (seconds from the start, or since 1970, which leaves 0.2 us of resolution)
+TIE = 1e-6
+
+
 def _away_from_changes(t: np.ndarray, labels: list[str], guard: float) -> np.ndarray:
-    """(N,) True for samples more than ``guard`` [s] from every change of label."""
+    """(N,) True for samples more than ``guard`` [s] (and ``TIE``) from every change of label."""
     lab = np.asarray(labels, dtype=object)
     changes = t[1:][lab[1:] != lab[:-1]]
     if not len(changes):
         return np.ones(len(t), dtype=bool)
     k = np.clip(np.searchsorted(changes, t), 1, len(changes)) - 1
     nearest = np.minimum(np.abs(t - changes[k]), np.abs(t - changes[np.minimum(k + 1, len(changes) - 1)]))
-    return nearest > guard
+    return nearest > guard + TIE
 
 
 def sensor_bias(task: TaskGeometry, demo: Demonstration, labels: list[str], guard: float = 0.3
