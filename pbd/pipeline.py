@@ -327,12 +327,15 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
     ends pressed into the plan's goal formation through the robot's ``[compliance]`` stiffness
     and placement tolerance (pbd.plan.seating). The press and the clearance checks use the
     holder fit the plan was verified against where it carries one (a CAD mounted millimetres
-    off would press the spindle past its seat or short of it), else the task's CAD."""
+    off would press the spindle past its seat or short of it), else the task's CAD. A plan whose
+    own check says its command goes deeper than 0.5 mm into those supports is refused
+    (RetargetError, exit code 2): pbd denoise found no command within it."""
     from pbd.io.trajectory import JointTrajectory, write_trajectory
     from robot.kinematics import RobotModel
     from robot.retarget import retarget as solve
 
-    command, goal, source, fitted = _command(plan, task)
+    command, goal, source, fitted, verified = _command(plan, task)
+    _refuse_penetrating(command, verified)
     model = RobotModel(robot or robot_config())
     res = solve(command, fitted or task, model, reduced_speed=reduced_speed, goal=goal)
     traj = JointTrajectory(res.joints, model.config.timing.rate_hz, res.timed.t, res.timed.positions,
@@ -344,17 +347,43 @@ def retarget(task, plan, robot=None, out: PathLike | None = None, reduced_speed:
     return Retargeting(traj, res.report)
 
 
-def _command(plan, task) -> tuple[np.ndarray, str | None, str | None, object]:
+def _refuse_penetrating(command: np.ndarray, verified: tuple[float, float] | None) -> None:
+    """RetargetError where the plan's own check (``verified``: its command's deepest penetration
+    [m] of the geometry it was verified against and where, as edge index + fraction) goes
+    beyond PENETRATION: ``pbd denoise`` found no command within it (it warned, and its report
+    says where), and an arm driven along it would press a support by that much. None (a plan
+    written by hand, or by an older pbd, without that check): taken as it is."""
+    from pbd.errors import RetargetError
+    from pbd.plan.verify import PENETRATION
+
+    if verified is None or not verified[0] > PENETRATION:
+        return
+    depth, at = verified
+    k = int(np.clip(int(at), 0, len(command) - 1))
+    raise RetargetError(k, command[k], f"the plan's command goes {1e3 * depth:.2f} mm into the supports it was "
+                                       f"verified against, at its edge {at:.2f} (more than {1e3 * PENETRATION:.1f} mm; "
+                                       f"pbd denoise found no command within it, its report says where): not retargeted")
+
+
+def _command(plan, task) -> tuple[np.ndarray, str | None, str | None, object, tuple[float, float] | None]:
     """A plan's command (n, 4), the formation it ends in (pbd.plan.planner.plan_goal: the label
-    it ends pressed into), the file it came from (None for a Plan in memory) and the holder fit
+    it ends pressed into), the file it came from (None for a Plan in memory), the holder fit
     it was verified against (the task with the fitted polygons; None where the plan has none:
-    then the task's CAD)."""
+    then the task's CAD) and that check's deepest penetration [m] and where (edge index +
+    fraction; None where the plan does not say)."""
     from pbd.plan.planner import plan_goal, read_plan
 
     if isinstance(plan, (str, os.PathLike)):
         data = read_plan(plan, task)
-        return data["command"], plan_goal(data), str(plan), data["geometry"]
-    return np.asarray(plan.command, dtype=float), plan_goal(plan), None, plan.geometry
+        checked = data.get("command_verified")
+        verified = None
+        if isinstance(checked, dict) and all(isinstance(checked.get(k), (int, float)) and not isinstance(
+                checked.get(k), bool) for k in ("max_penetration", "max_penetration_at")):
+            verified = (float(checked["max_penetration"]), float(checked["max_penetration_at"]))
+        return data["command"], plan_goal(data), str(plan), data["geometry"], verified
+    check = plan.info.get("verified")
+    verified = (check.depth, check.depth_at) if check is not None else None
+    return np.asarray(plan.command, dtype=float), plan_goal(plan), None, plan.geometry, verified
 
 
 def _trajectory_meta(robot, source_plan: str | None, report) -> dict:

@@ -423,6 +423,26 @@ def test_unreachable_placement_is_one_line_and_exit_2(default_plan_file, tmp_pat
     assert not out.exists() and not out.with_suffix(".json").exists()
 
 
+def test_a_plan_whose_own_check_finds_its_command_in_the_supports_is_not_retargeted(default_plan_file, tmp_path,
+                                                                                      capsys):
+    """pbd denoise keeps the least bad command when none passes its check (it warns, and its
+    report says where); an arm driven along one 8 mm into a support would press it that hard,
+    so retargeting refuses it in one line, at the edge the check names, and writes nothing. The
+    default plan's own check (0.05 mm) passes."""
+    data = json.loads(default_plan_file.read_text())
+    assert data["command_verified"]["max_penetration"] <= 0.5e-3
+    data["command_verified"].update(max_penetration=8.15e-3, max_penetration_at=40.3)
+    bad = tmp_path / "plan.json"
+    bad.write_text(json.dumps(data))
+    out = tmp_path / "traj.csv"
+    assert main(["retarget", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "waypoint 40 " in err[0] and "goes 8.15 mm into the supports it was verified against, at its edge 40.30" \
+        in err[0] and "not retargeted" in err[0]
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
 def test_colliding_placement_names_the_pair(default_plan_file, task, panda):
     from robot.retarget import retarget
 
