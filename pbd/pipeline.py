@@ -375,12 +375,7 @@ def _command(plan, task) -> tuple[np.ndarray, str | None, str | None, object, tu
 
     if isinstance(plan, (str, os.PathLike)):
         data = read_plan(plan, task)
-        checked = data.get("command_verified")
-        verified = None
-        if isinstance(checked, dict) and all(isinstance(checked.get(k), (int, float)) and not isinstance(
-                checked.get(k), bool) for k in ("max_penetration", "max_penetration_at")):
-            verified = (float(checked["max_penetration"]), float(checked["max_penetration_at"]))
-        return data["command"], plan_goal(data), str(plan), data["geometry"], verified
+        return data["command"], plan_goal(data), str(plan), data["geometry"], data["verified"]
     check = plan.info.get("verified")
     verified = (check.depth, check.depth_at) if check is not None else None
     return np.asarray(plan.command, dtype=float), plan_goal(plan), None, plan.geometry, verified

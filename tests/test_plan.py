@@ -599,6 +599,7 @@ def test_without_ground_truth_the_report_judges_paths_against_the_fitted_holder_
     from pbd.plan.planner import denoise
     from pbd.plan.report import labelled_figures, markdown, rows, summary_lines
     from pbd.plan.verify import check_path
+    from pbd.verify.holder import placed
 
     pl = default_planner
     labels = {name: _labels_of(pl, name) for name in pl.demos}
@@ -616,8 +617,7 @@ def test_without_ground_truth_the_report_judges_paths_against_the_fitted_holder_
     assert verified == check_path(plan.command, task, plan.geometry).depth <= 5e-4  # [m]
     report = markdown(task, plan, blind, known)
     assert f"fitted holder geometry): deepest penetration {verified * 1e3:.2f} mm (within" in report
-    moved = replace(task, supports=tuple(replace(sp, polygon=type(sp.polygon)(sp.polygon.vertices + [2e-3, 0.0]))
-                                         for sp in task.supports))
+    moved = placed(task, (2e-3, 0.0, 0.0))
     assert markdown(moved, plan, blind, known) == report
     nominal = [check_path(plan.command, t, t).depth for t in (task, moved)]
     assert nominal[1] > nominal[0] + 5e-4  # the CAD 2 mm off: the command goes that much further into it

@@ -276,12 +276,6 @@ def test_a_placement_tolerance_that_is_negative_or_out_of_range_is_refused():
     assert (stated.seat_placement, stated.seat_angle) == (0.001, 0.5)  # the Panda's, stated
 
 
-def _moved(task, dy: float, dz: float):
-    """The task with every support moved (dy, dz) [m]: its CAD mounted that far off."""
-    return replace(task, supports=tuple(replace(sp, polygon=type(sp.polygon)(sp.polygon.vertices + [dy, dz]))
-                                        for sp in task.supports))
-
-
 def test_the_press_is_made_on_the_holder_fit_the_plan_carries_whatever_the_cad_as_given_says(
         task, plan, default_plan_file, seating, monkeypatch):
     """A plan carries the holder fit its command was verified against (holder_geometry, read back
@@ -295,7 +289,7 @@ def test_the_press_is_made_on_the_holder_fit_the_plan_carries_whatever_the_cad_a
     fitted = data["geometry"]
     for sp, written in zip(fitted.supports, plan["holder_geometry"]["supports"]):
         assert sp.name == written["name"] and np.array_equal(sp.polygon.vertices, np.array(written["polygon"]))
-    moved = _moved(task, 2e-3, -1.5e-3)
+    moved = placed(task, (2e-3, -1.5e-3, 0.0))  # the CAD as given, mounted that far off
     again = read_plan(default_plan_file, moved)["geometry"]
     assert all(np.array_equal(a.polygon.vertices, b.polygon.vertices) for a, b in zip(fitted.supports, again.supports))
     cmd, goal = data["command"], plan["goal"]

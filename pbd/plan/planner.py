@@ -1401,7 +1401,9 @@ def settings_from_toml(path: str | Path) -> PlannerSettings:
 def read_plan(path: str | Path, task: TaskGeometry | None = None) -> dict:
     """Read a pbd-plan/1 file for the robot side: the sidecar fields as written, with
     ``command`` checked (a list of at least two finite [y, z, theta, delta]) and turned into an
-    (n, 4) array; given the task, also ``geometry``: the task with the plan's fitted holder
+    (n, 4) array; ``verified``: the command's own check as written (:func:`_verified`) as
+    (deepest penetration [m], where: edge index + fraction), None where the file does not give
+    both as numbers; given the task, also ``geometry``: the task with the plan's fitted holder
     polygons (``holder_geometry``, :func:`plan_dict`), None where the plan has none. A bad file
     raises PlanFormatError naming the file and what is wrong."""
     from pbd.errors import PlanFormatError
@@ -1427,9 +1429,20 @@ def read_plan(path: str | Path, task: TaskGeometry | None = None) -> dict:
     if not isinstance(sequence, list) or not all(isinstance(st, str) for st in sequence):
         raise PlanFormatError(path, "'sequence' must list contact states by their labels")
     data["command"] = np.asarray(command, dtype=float)
+    data["verified"] = _verified_read(data.get("command_verified"))
     if task is not None:
         data["geometry"] = _holder_geometry(data.get("holder_geometry"), task, path)
     return data
+
+
+def _verified_read(checked) -> tuple[float, float] | None:
+    """(deepest penetration [m], where) of a path's verification as :func:`_verified` writes
+    it; None unless both are numbers."""
+    keys = ("max_penetration", "max_penetration_at")
+    if not isinstance(checked, dict) or not all(
+            isinstance(checked.get(k), (int, float)) and not isinstance(checked.get(k), bool) for k in keys):
+        return None
+    return float(checked[keys[0]]), float(checked[keys[1]])
 
 
 def _holder_geometry(geo, task: TaskGeometry, path: Path) -> TaskGeometry | None:

@@ -337,8 +337,8 @@ def summary_lines(task: TaskGeometry, plan: Plan) -> list[str]:
     """``pbd denoise``'s table: per segment its method and lengths [mm] (C-space metric) as
     shown and derived, the refused ones, the sequence, the goal and the command's length and
     deepest penetration [mm] along its whole length (:func:`pbd.plan.verify.check_path`) of
-    the holder fit's geometry it was verified against (where the plan has one) and of the
-    nominal geometry (the task's CAD as given)."""
+    the holder fit's geometry it was verified against (where the plan has one: that check,
+    ``info['verified']``) and of the nominal geometry (the task's CAD as given)."""
     from pbd.plan.planner import goal_line
 
     lines = [f"{'demo':6s} {'#':>2s} {'state':60s} {'method':12s} {'demo[mm]':>8s} {'derived[mm]':>11s} {'ratio':>5s}"]
@@ -348,9 +348,8 @@ def summary_lines(task: TaskGeometry, plan: Plan) -> list[str]:
                      f"{lv / ld if ld > 0 else float('nan'):5.2f}")
     lines += [f"{r.demo:6s} {r.index:2d} {r.state[:60]:60s} REFUSED: {r.reason}" for r in plan.refused]
     depth = f"of the nominal geometry {1e3 * check_path(plan.command, task, task).depth:.2f} mm"
-    if plan.geometry is not None:
-        fitted = check_path(plan.command, task, plan.geometry).depth
-        depth = f"of the fitted holder {1e3 * fitted:.2f} mm, {depth} (the CAD as given)"
+    if plan.geometry is not None:  # the planner's own check of the command, against that holder
+        depth = f"of the fitted holder {1e3 * plan.info['verified'].depth:.2f} mm, {depth} (the CAD as given)"
     return lines + [f"sequence: {' -> '.join(plan.sequence)}", goal_line(plan),
                     f"command: {len(plan.command)} points, {1e3 * task.path_length(plan.command):.1f} mm (C-space "
                     f"metric), methods {', '.join(plan.command_methods)}; deepest penetration {depth}"]
