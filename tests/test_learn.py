@@ -66,6 +66,30 @@ def test_surface_model_matches_contact_phi_and_fd_jacobian(task, label):
         np.testing.assert_allclose(jac[:, j], fd, atol=1e-7)
 
 
+
+@pytest.mark.parametrize("label", ["body.v0/bottom.e4", "head.v2/top.e2", "bottom.v6/body.e3", "top.v1/head.e2"])
+def test_the_grid_guess_is_the_least_squares_line_at_every_angle_and_costs_its_squared_residuals(task, label):
+    """At each grid angle the guess's (c, d, b) is what numpy's lstsq gives for the residual's
+    columns built sample by sample, and its cost is the sum of the squared residuals
+    [m^2] the model itself computes there (the grid works from one Gram matrix instead)."""
+    c = parse_contact(label, task)
+    model = SurfaceModel(c.type, c.part, task)
+    rng = np.random.default_rng(7)
+    q = _surface_samples(task, c, 300, rng) + rng.normal(size=(300, 4)) * np.array([3e-4, 3e-4, 1e-3, 1e-4])
+    alphas = np.linspace(0.0, np.pi, 24, endpoint=False)
+    x, cost = model.grid_guess(q, alphas)
+    for k, a in enumerate(alphas):
+        # the residual is affine in (c, d, b) at fixed alpha: its columns by unit steps from 0
+        base = model.residual(np.array([0.0, 0.0, a, 0.0]), q)
+        cols = np.column_stack([model.residual(np.array(e), q) - base
+                                for e in ([1.0, 0.0, a, 0.0], [0.0, 1.0, a, 0.0], [0.0, 0.0, a, 1.0])])
+        sol = np.linalg.lstsq(cols, -base, rcond=None)[0]
+        direct = model.residual(np.array([sol[0], sol[1], a, sol[2]]), q)
+        np.testing.assert_allclose(cost[k], direct @ direct, rtol=1e-6, atol=1e-12)
+        own = model.residual(x[k], q)
+        np.testing.assert_allclose(own @ own, direct @ direct, rtol=1e-6, atol=1e-12)
+        assert x[k, 2] == a
+
 def _surface_samples(task, contact, n, rng, theta_range=0.5):
     """Configurations exactly on a contact's C-surface (solve phi = 0 for one coordinate)."""
     q = np.column_stack([rng.uniform(0.5, 0.6, n), rng.uniform(0.2, 0.35, n),

@@ -163,32 +163,52 @@ class SurfaceModel:
         return jac
 
     def grid_guess(self, q: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For each normal angle, the linear least-squares (c, d, b) and its cost.
+        """For each normal angle, the linear least-squares (c, d, b) and its cost [m^2].
+
+        At a fixed alpha the residual is ``cu c + cv d - b + known`` with columns that are
+        linear in (cos alpha, sin alpha): ``cu = ca U1 + sa U2`` and so on for ``cv`` and
+        ``known``, with per-sample terms U, V, K of the configurations alone. So every sum the
+        normal equations need is a quadratic form in (cos alpha, sin alpha) of one 7 x 7 Gram
+        matrix of those terms, built once: the grid costs O(N + G), not O(N G). K is
+        centred (its mean goes into b), which keeps the cost's quadratic form free of
+        cancellation.
 
         Returns (x (G, 4), cost (G,)).
         """
         th = q[:, 2]
+        ct, st = np.cos(th), np.sin(th)
         p0 = self._p0(q)
-        a = alphas[:, None]
+        y, z = q[:, 0], q[:, 1]
         if self.ctype == "VE":
-            # phi = n.t + n.R p0 + c cos(alpha - th) + d sin(alpha - th) - b
-            cu, cv = np.cos(a - th), np.sin(a - th)
-            known = np.cos(a) * q[:, 0] + np.sin(a) * q[:, 1] + cu * p0[:, 0] + cv * p0[:, 1]
+            # cu = cos(alpha - th), cv = sin(alpha - th), known = n.t + n.R p0
+            u, v = np.stack([ct, st]), np.stack([-st, ct])
+            k = np.stack([y + ct * p0[:, 0] - st * p0[:, 1], z + st * p0[:, 0] + ct * p0[:, 1]])
         else:
-            # phi = c cos(th + alpha) + d sin(th + alpha) - (R n).t - n.p0 - b
-            cu, cv = np.cos(th + a), np.sin(th + a)
-            known = -(cu * q[:, 0] + cv * q[:, 1]) - (np.cos(a) * p0[:, 0] + np.sin(a) * p0[:, 1])
-        # the normal equations of the columns (cu, cv, -1), (G, 3, 3) and (G, 3), from sums over the samples
-        suu, suv, svv = (cu * cu).sum(1), (cu * cv).sum(1), (cv * cv).sum(1)
-        su, sv, n = cu.sum(1), cv.sum(1), np.full(len(alphas), float(len(q)))
+            # cu = cos(th + alpha), cv = sin(th + alpha), known = -(R n).t - n.p0
+            u, v = np.stack([ct, -st]), np.stack([st, ct])
+            k = np.stack([-(ct * y + st * z) - p0[:, 0], st * y - ct * z - p0[:, 1]])
+        k_mean = k.mean(axis=1)
+        terms = np.vstack([u, v, k - k_mean[:, None], np.ones(len(q))])  # (7, N)
+        gram = terms @ terms.T
+        cs = np.stack([np.cos(alphas), np.sin(alphas)])  # (2, G)
+
+        def both(i: int, j: int) -> np.ndarray:  # per alpha: the sum of (cs . terms[i:i+2]) (cs . terms[j:j+2])
+            return np.einsum("ag,ab,bg->g", cs, gram[i:i + 2, j:j + 2], cs)
+
+        def one(i: int) -> np.ndarray:  # per alpha: the sum of cs . terms[i:i+2]
+            return cs.T @ gram[i:i + 2, 6]
+
+        suu, suv, svv, su, sv = both(0, 0), both(0, 2), both(2, 2), one(0), one(2)
+        n = np.full(len(alphas), float(len(q)))
+        # the normal equations of the columns (cu, cv, -1), (G, 3, 3) and (G, 3)
         ata = np.stack([np.stack([suu, suv, -su], -1), np.stack([suv, svv, -sv], -1),
                         np.stack([-su, -sv, n], -1)], 1)
-        aty = np.stack([-(cu * known).sum(1), -(cv * known).sum(1), known.sum(1)], -1)
+        aty = np.stack([-both(0, 4), -both(2, 4), one(4)], -1)
         sol = np.einsum("gij,gj->gi", np.linalg.pinv(ata, rcond=1e-10), aty)
-        res = cu * sol[:, :1] + cv * sol[:, 1:2] - sol[:, 2:] + known
-        cost = (res * res).sum(1)
-        x = np.column_stack([sol[:, 0], sol[:, 1], alphas, sol[:, 2]])
-        return x, cost
+        # |A s + known|^2 = s.(A^T A) s - 2 s.aty + |known|^2
+        cost = np.einsum("gi,gij,gj->g", sol, ata, sol) - 2 * np.einsum("gi,gi->g", sol, aty) + both(4, 4)
+        x = np.column_stack([sol[:, 0], sol[:, 1], alphas, sol[:, 2] + cs.T @ k_mean])
+        return x, np.maximum(cost, 0.0)
 
 
 def nominal_normal(contact: PrimitiveContact, task: TaskGeometry) -> np.ndarray:
