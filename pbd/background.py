@@ -11,7 +11,14 @@ stream included) gives the same figures whether it ran beside the rest or after 
 Where ``fork`` is not available (Windows; macOS does not offer it by default), in a daemonic
 process (which may have no children), where no process can be started, or if the child
 fails or dies, :meth:`Background.result` calls the function in this process instead: the
-same result, only later. Times are wall-clock seconds.
+same result, only later. A child that failed on bad input (a file the reader refuses) thus
+gives the caller the same error, raised here, as the function would have without a child.
+
+What the child logs is kept, not written: its records go back with the result and are
+handed to this process's loggers when the result is read, so a message appears once, at
+the point of the caller's work where the result is taken, whichever process computed it
+(a failed child's records are dropped with it; the call made here logs its own). Times are
+wall-clock seconds.
 """
 
 from __future__ import annotations
@@ -28,16 +35,33 @@ from pbd.errors import PbdError
 log = logging.getLogger(__name__)
 
 
+class _Kept(logging.Handler):
+    """The records logged in a child, their messages formatted (arguments need not pickle)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.exc_info and not record.exc_text:
+            record.exc_text = logging.Formatter().formatException(record.exc_info)
+        record.msg, record.args, record.exc_info = record.getMessage(), None, None
+        self.records.append(record)
+
+
 def _child(fn: Callable[..., Any], args: tuple, conn) -> None:
     """In the forked child: ignore Ctrl-C and SIGTERM (the parent reports them and ends the
-    child), call fn and send ("ok", result) or ("error", text) to the parent."""
+    child), keep what is logged (:class:`_Kept`, in place of the root logger's handlers), call
+    fn and send ("ok", result, records) or ("error", text, []) to the parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    kept = _Kept()
+    logging.getLogger().handlers[:] = [kept]
     try:
-        conn.send(("ok", fn(*args)))
+        conn.send(("ok", fn(*args), kept.records))
     except (PbdError, ArithmeticError, LookupError, ValueError, TypeError, RuntimeError, OSError,
             pickle.PicklingError) as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        conn.send(("error", f"{type(exc).__name__}: {exc}", []))
     finally:
         conn.close()
 
@@ -65,19 +89,26 @@ class Background:
             child_conn.close()
 
     def result(self) -> Any:
-        """The function's result: the child's, or (no child, or it failed) computed here."""
+        """The function's result: the child's (its log records handed to this process's
+        loggers now), or (no child, or it failed) computed here, where bad input raises its
+        error as it would have without a child."""
+        failed = None
         if self._proc is not None:
             try:
-                status, value = self._conn.recv()
+                status, value, records = self._conn.recv()
             except EOFError:  # the child died before it sent anything
-                status, value = "error", f"child process ended with exit code {self._proc.exitcode}"
+                status, value, records = "error", f"child process ended with exit code {self._proc.exitcode}", []
             finally:
                 self.close()
             if status == "ok":
+                for record in records:
+                    logging.getLogger(record.name).handle(record)
                 return value
-            # the same result, only later; but a child that fails where this process would not is a fault to see
-            log.warning("background %s failed (%s): computed in this process", self.fn.__name__, value)
-        return self.fn(*self.args)
+            failed = value
+        out = self.fn(*self.args)  # the same result, only later
+        if failed is not None:  # a child that fails where this process does not is a fault to see
+            log.warning("background %s failed (%s): computed in this process", self.fn.__name__, failed)
+        return out
 
     def close(self) -> None:
         """End the child (if still running) and release the pipe."""

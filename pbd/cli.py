@@ -58,11 +58,10 @@ def _rejected(bad: list[str], exit_code: int = 2) -> int:
     return exit_code
 
 
-def _demos_and_report(args):
-    """The task, the demonstrations named (RejectedDemos if any is refused), the report path."""
-    task = pipeline.load_task(args.task)
+def _task_and_report(args):
+    """The task and the report path."""
     report = Path(args.report) if args.report else Path(args.out).with_suffix(".md")
-    return task, pipeline.load_demos(args.demos, task), report
+    return pipeline.load_task(args.task), report
 
 
 def cmd_simulate(args) -> int:
@@ -98,12 +97,13 @@ def cmd_validate(args) -> int:
 def cmd_fit(args) -> int:
     from pbd.learn.report import terminal_table
 
-    task, demos, report = _demos_and_report(args)
+    task, report = _task_and_report(args)
     t0 = time.perf_counter()
-    res = pipeline.fit(task, demos, args.segmentation, not args.independent, args.drift, args.out, report, SAY)
+    # the files are read (RejectedDemos if any is refused) on the other core while the fitting loads
+    res = pipeline.fit(task, args.demos, args.segmentation, not args.independent, args.drift, args.out, report, SAY)
     _say(terminal_table(res))
     unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
-    _say(f"fitted {len(res.fits)} primitive C-surfaces from {len(demos)} demonstrations in "
+    _say(f"fitted {len(res.fits)} primitive C-surfaces from {len(res.labels)} demonstrations in "
          f"{time.perf_counter() - t0:.1f} s; {len(unidentified)} not identified (later stages fall back to "
          f"the demonstrated path there)")
     _say(f"model -> {args.out}; report -> {report}")
@@ -111,9 +111,10 @@ def cmd_fit(args) -> int:
 
 
 def cmd_denoise(args) -> int:
-    task, demos, report = _demos_and_report(args)
+    task, report = _task_and_report(args)
     t0 = time.perf_counter()
-    plan = pipeline.denoise(task, demos, Path(args.model), Path(args.out), report, args.config)
+    # the files are read (RejectedDemos if any is refused) on the other core while the planner loads
+    plan = pipeline.denoise(task, args.demos, Path(args.model), Path(args.out), report, args.config)
     from pbd.plan.report import summary_lines  # loaded by the denoising
 
     _say("\n".join(summary_lines(task, plan)))

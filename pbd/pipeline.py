@@ -204,17 +204,26 @@ def fit(task, demos, segmentation: str = "refined", joint: bool = True, drift: b
         out: PathLike | None = None, report: PathLike | None = None, progress: Progress | None = None):
     """Learn the C-surfaces from demonstrations (pbd.learn.pipeline.learn): a LearnResult.
 
-    segmentation: "refined" (the operator's labels moved to the force signal), "labels" (as
-    given) or "auto" (no labels); joint: one holder model fitted jointly (else each surface
-    alone); drift: estimate each recording's slow tracker drift and fit without it. out: the
-    model file (pbd-model/1) to write; report: its Markdown report."""
+    demos: the demonstrations, or the paths (files, stems or directories) to read them from
+    (:func:`load_demos`): then they are read and segmented on the other core while this one
+    loads the fitting modules (scipy.optimize), as ``pbd fit`` does. segmentation: "refined"
+    (the operator's labels moved to the force signal), "labels" (as given) or "auto" (no
+    labels); joint: one holder model fitted jointly (else each surface alone); drift: estimate
+    each recording's slow tracker drift and fit without it. out: the model file (pbd-model/1)
+    to write; report: its Markdown report."""
+    from pbd.background import Background
     from pbd.io.atomic import write_text
     from pbd.learn.drift import DriftSettings
     from pbd.learn.model import write_model
-    from pbd.learn.pipeline import learn
+    from pbd.learn.pipeline import import_fitting, learn
     from pbd.learn.report import markdown
 
     progress = progress or Progress()
+    labels = None
+    if _are_paths(demos):
+        with Background(_read_and_segment, demos, task, segmentation) as ahead:
+            import_fitting()
+            demos, labels, said = ahead.result()
     done = []
 
     def segmented(msg: str) -> None:
@@ -222,7 +231,10 @@ def fit(task, demos, segmentation: str = "refined", joint: bool = True, drift: b
             done.append(msg)
             progress.item(len(done), len(demos), msg)
 
-    res = learn(task, demos, segmentation, joint, progress=segmented, drift=DriftSettings() if drift else None)
+    for msg in said if labels is not None else ():
+        segmented(msg)
+    res = learn(task, demos, segmentation, joint, progress=segmented, drift=DriftSettings() if drift else None,
+                labels=labels)
     unidentified = [f.contact.label for f in res.fits.values() if not f.identified]
     if unidentified:
         log.warning("%d surfaces not identified (the report says why): %s", len(unidentified), ", ".join(unidentified))
@@ -231,6 +243,36 @@ def fit(task, demos, segmentation: str = "refined", joint: bool = True, drift: b
     if report is not None:
         write_text(report, markdown(res))
     return res
+
+
+def _are_paths(demos) -> bool:
+    """Whether demos name files (a path, or paths) rather than being demonstrations."""
+    return isinstance(demos, (str, os.PathLike)) or (
+        isinstance(demos, (list, tuple)) and bool(demos) and all(isinstance(d, (str, os.PathLike)) for d in demos))
+
+
+def _as_list(paths) -> list:
+    return [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+
+
+def _read_and_segment(paths, task, mode: str) -> tuple[list, dict[str, list[str]], list[str]]:
+    """The demonstrations under paths (:func:`load_demos`), their segmentation in ``mode``
+    (pbd.learn.pipeline.segment) and its progress messages."""
+    from pbd.learn.pipeline import segment_saying
+
+    demos = load_demos(_as_list(paths), task)
+    return (demos,) + segment_saying(task, demos, mode)
+
+
+def _denoise_inputs(demos, model, task) -> tuple[list, object, dict[str, list[str]]]:
+    """What denoising starts from: the demonstrations (read from paths where they are paths,
+    :func:`load_demos`), the model (:func:`load_model`) and the demonstrations' segmentation in
+    the model's mode."""
+    from pbd.learn.pipeline import segment
+
+    demos = load_demos(_as_list(demos), task) if _are_paths(demos) else demos
+    model = load_model(model, task)
+    return demos, model, segment(task, demos, model.segmentation)
 
 
 def load_model(model, task):
@@ -251,19 +293,18 @@ def denoise(task, demos, model, out: PathLike | None = None, report: PathLike | 
     """Remove the teacher's noise (pbd.plan.planner.denoise): a Plan with every segment's
     derived path, the chosen state sequence and the robot's command.
 
-    model: a model file, a LearnResult or a CSpaceModel; out: the plan file (pbd-plan/1) to
-    write; report: its Markdown report with the baselines; config: a TOML with a [denoise]
-    table (config/denoise/paper.toml)."""
+    demos: the demonstrations, or the paths (files, stems or directories) to read them from
+    (:func:`load_demos`); model: a model file, a LearnResult or a CSpaceModel; out: the plan
+    file (pbd-plan/1) to write; report: its Markdown report with the baselines; config: a TOML
+    with a [denoise] table (config/denoise/paper.toml)."""
     from pbd.background import Background
-    from pbd.learn.pipeline import segment
 
-    model = load_model(model, task)
-    # the segmentation (numpy alone) on the other core while this one loads the report's
-    # modules (scipy's k-d trees and sparse graphs)
-    with Background(segment, task, demos, model.segmentation) as seg:
+    # reading (where demos are paths), the model and the segmentation (numpy alone) on the
+    # other core while this one loads the report's modules (scipy's k-d trees and sparse graphs)
+    with Background(_denoise_inputs, demos, model, task) as ahead:
         from pbd.plan.report import labelled_figures
 
-        labels = seg.result()
+        demos, model, labels = ahead.result()
     # the report's figures that need the demonstrations alone (the oracle's true shortest
     # paths, the raw and Kaiser & Dillmann baselines) on the other core while this one loads
     # the planner (networkx, scipy's interpolation) and plans

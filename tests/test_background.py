@@ -114,3 +114,69 @@ def test_the_segmentation_s_progress_messages_reach_the_caller_in_order(task):
     said = []
     learn(task, demos, progress=said.append)
     assert [m for m in said if m.startswith("segmented")] == ["segmented demo1", "segmented demo2"]
+
+
+def _logs_its_pid(x: float) -> float:
+    import logging
+
+    logging.getLogger("pbd.test.background").warning("computed in process %d", os.getpid())
+    return 2.0 * x
+
+
+def _refuses(path: str) -> None:
+    from pbd.errors import InputError
+
+    raise InputError(f"{path}: not a demonstration")
+
+
+def test_what_the_child_logs_reaches_this_process_once_when_its_result_is_read(caplog):
+    """The record is kept in the child and handed to this process's loggers with the result:
+    one record, the child's message (its pid), none before the result is taken."""
+    with caplog.at_level("WARNING", logger="pbd.test.background"), Background(_logs_its_pid, 1.5) as job:
+        before = list(caplog.records)
+        assert job.result() == 3.0
+    assert before == []
+    msgs = [r.getMessage() for r in caplog.records if r.name == "pbd.test.background"]
+    assert len(msgs) == 1 and msgs[0].startswith("computed in process ") and msgs[0] != f"computed in process {PARENT}"
+
+
+def test_bad_input_in_the_child_is_this_process_s_error_with_no_word_of_the_child(caplog):
+    """A child refusing its input is the function's result: the same InputError raised here,
+    and no warning that the background failed (this process fails the same way)."""
+    import pytest
+
+    from pbd.errors import InputError
+
+    with caplog.at_level("WARNING"), Background(_refuses, "x.csv") as job, \
+            pytest.raises(InputError, match="x.csv: not a demonstration"):
+        job.result()
+    assert not [r for r in caplog.records if "background" in r.getMessage()]
+
+
+def test_pbd_fit_reads_a_refused_file_on_the_other_core_and_says_so_in_one_line_after_one_warning(tmp_path):
+    """pbd fit reads its files in a child while the fitting loads: a directory with a file whose
+    labels warn and one that the reader refuses gives that warning once, then the refusal in
+    one line, exit code 2."""
+    import csv
+    import shutil
+    import subprocess
+    import sys
+
+    for name in ("demo1", "demo2"):
+        for ext in (".csv", ".json"):
+            shutil.copy(default_demos_dir() / f"{name}{ext}", tmp_path / f"{name}{ext}")
+    rows = list(csv.reader(open(tmp_path / "demo1.csv")))
+    col = rows[0].index("label")
+    for r in rows[1:]:
+        r[col] = "+".join(reversed(r[col].split("+")))
+    with open(tmp_path / "demo1.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    lines = (tmp_path / "demo2.csv").read_text().splitlines()
+    lines[4] = "abc," + lines[4].split(",", 1)[1]
+    (tmp_path / "demo2.csv").write_text("\n".join(lines) + "\n")
+    res = subprocess.run([sys.executable, "-m", "pbd.cli", "fit", str(tmp_path), "--out", str(tmp_path / "m.json")],
+                         capture_output=True, text=True, timeout=120)
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and not (tmp_path / "m.json").exists()
+    assert len(err) == 2 and "not in the order" in err[0] and "demo1.csv" in err[0]
+    assert err[1].startswith(f"{tmp_path / 'demo2.csv'}:5:") and "is not a number" in err[1]

@@ -29,7 +29,7 @@ from pbd.learn.segmentation import (
 )
 from pbd.task.geometry import TaskGeometry
 
-if TYPE_CHECKING:  # the fitting modules import scipy.optimize: only learn() loads them (_import_fitting)
+if TYPE_CHECKING:  # the fitting modules import scipy.optimize: only learning loads them (import_fitting)
     from pbd.learn.holder import HolderFit
     from pbd.learn.regression import FitSettings, SurfaceFit
 
@@ -99,7 +99,7 @@ def segment(task: TaskGeometry, demos: list[Demonstration], mode: str,
 
 def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "refined", joint: bool = True,
           settings: FitSettings | None = None, progress: Callable[[str], None] | None = None,
-          drift: DriftSettings | None = None) -> LearnResult:
+          drift: DriftSettings | None = None, labels: dict[str, list[str]] | None = None) -> LearnResult:
     """Segment, collect data sets and fit every primitive C-surface the demonstrations touch.
 
     joint: fit one holder model (:mod:`pbd.learn.holder`: the supports as one rigid part placed
@@ -108,20 +108,28 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     either way, as the baseline.
     drift: also estimate each demonstration's slow tracker drift from its contacts
     (:mod:`pbd.learn.drift`) and fit again without it, ``drift.rounds`` times (None: the
-    recordings are taken as they are)."""
+    recordings are taken as they are).
+    labels: the segmentation made already (:func:`segment` in this mode; pbd.pipeline.fit
+    makes it on the other core while this process loads the fitting modules), None: made
+    here."""
     if not demos:
         raise InputError("no demonstrations to learn from")
     names = [d.name for d in demos]
     if len(set(names)) != len(names):
         raise InputError(f"two demonstrations share a name: {sorted(n for n in names if names.count(n) > 1)[0]}")
-    # the segmentation (numpy alone) on the other core while this one loads the fitting
-    # modules, where there is that to overlap (a fresh process: not a notebook, a test or a
-    # tool that has fitted before); its progress messages are passed on when it is done
-    with Background(_segment_saying, task, demos, segmentation, parallel=not _fitting_loaded()) as seg:
-        _import_fitting()
-        labels, said = seg.result()
-    for msg in said if progress else ():
-        progress(msg)
+    if labels is None:
+        # the segmentation (numpy alone) on the other core while this one loads the fitting
+        # modules, where there is that to overlap (a fresh process: not a notebook, a test or
+        # a tool that has fitted before); its progress messages are passed on when it is done
+        with Background(segment_saying, task, demos, segmentation, parallel=not fitting_loaded()) as seg:
+            import_fitting()
+            labels, said = seg.result()
+        for msg in said if progress else ():
+            progress(msg)
+    elif sorted(labels) != sorted(names):
+        raise InputError(f"labels given for {sorted(labels)}, demonstrations {sorted(names)}")
+    else:
+        import_fitting()
     evidence = confident_labels(demos, labels) if segmentation == "refined" else labels
     ds, indep, holder, fits = _fit(task, demos, labels, evidence, joint, settings, progress)
     offsets: dict[str, np.ndarray] = {}
@@ -143,18 +151,18 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     return res
 
 
-def _segment_saying(task: TaskGeometry, demos: list[Demonstration], mode: str) -> tuple[dict[str, list[str]], list[str]]:
+def segment_saying(task: TaskGeometry, demos: list[Demonstration], mode: str) -> tuple[dict[str, list[str]], list[str]]:
     """:func:`segment`, and the progress messages it gave, in order."""
     said: list[str] = []
     return segment(task, demos, mode, said.append), said
 
 
-def _fitting_loaded() -> bool:
-    """Whether the fitting modules (:func:`_import_fitting`) are loaded already."""
+def fitting_loaded() -> bool:
+    """Whether the fitting modules (:func:`import_fitting`) are loaded already."""
     return "pbd.learn.holder" in sys.modules and "pbd.learn.regression" in sys.modules
 
 
-def _import_fitting() -> None:
+def import_fitting() -> None:
     """Load the fitting modules (holder, regression: scipy.optimize, about 0.3 s)."""
     import pbd.learn.holder  # noqa: F401
     import pbd.learn.regression  # noqa: F401
