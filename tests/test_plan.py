@@ -1049,11 +1049,11 @@ def test_a_command_part_handing_over_to_a_state_without_its_contacts_keeps_to_it
     assert followed >= 2
 
 
-@pytest.mark.parametrize("turn", [0.02, 0.04, 0.06])
+@pytest.mark.parametrize("turn", [0.03, 0.045, 0.06])
 def test_the_head_springing_from_a_turned_pose_goes_round_the_top_supports_corner(task, default_planner, turn):
     """demo1's head springs from top vertex 1 on its edge 2 into the top rebate (about 9 mm
     of compression). From a pose turned ``turn`` rad further on the compressed surface, the
-    straight edge to where it lands cuts the top support by 0.6-3.3 mm; the command goes
+    straight edge to where it lands cuts the top support by 1.4-3.1 mm; the command goes
     through the corner with the compression held (the pose first), within 0.5 mm of the
     model's and the true supports. From where it did spring the edge is free and kept."""
     from pbd.learn.evaluation import truth_task

@@ -51,6 +51,16 @@ def plan(default_plan_file):
 
 
 @pytest.fixture(scope="module")
+def fitted(default_plan_file, task):
+    """The default plan's holder fit as a task (its ``holder_geometry``)."""
+    from pbd.plan.planner import read_plan
+
+    geometry = read_plan(default_plan_file, task)["geometry"]
+    assert geometry is not None
+    return geometry
+
+
+@pytest.fixture(scope="module")
 def seating(panda) -> Seating:
     return seating_of(panda.config.compliance)
 
@@ -67,9 +77,13 @@ def narrow():
     return task, q
 
 
-def _seats(task, plan, narrow):
-    """(task, formation, seated q) of the default goal and of the offset-narrow one."""
-    return [(task, plan["goal"], np.asarray(plan["command"][-1], dtype=float)), (narrow[0], NARROW_GOAL, narrow[1])]
+def _seats(fitted, plan, narrow):
+    """(task, formation, seated q) of the default goal and of the offset-narrow one. The
+    default's is the plan's end on the holder fit the plan carries (``fitted``), where
+    retargeting makes its press (pipeline.retarget): that end is on the fit's seat, which is
+    turned a little from the CAD's (1.4 mrad on the default; on the CAD's seat the spindle
+    settles by that much under any press)."""
+    return [(fitted, plan["goal"], np.asarray(plan["command"][-1], dtype=float)), (narrow[0], NARROW_GOAL, narrow[1])]
 
 
 def test_a_holder_s_placement_opens_the_contacts_as_the_moved_holder_s_finite_differences_say(task, plan):
@@ -87,11 +101,11 @@ def test_a_holder_s_placement_opens_the_contacts_as_the_moved_holder_s_finite_di
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_the_linear_seat_solves_its_complementarity_problem(task, plan, narrow, seating, seed):
+def test_the_linear_seat_solves_its_complementarity_problem(fitted, plan, narrow, seating, seed):
     """Gaps g = W lambda + e, g >= 0, lambda >= 0, g . lambda = 0 (the goal's contacts and the
     head's two stroke stops): for random offsets and placements around either seat."""
     rng = np.random.default_rng(seed)
-    for t, formation, q in _seats(task, plan, narrow):
+    for t, formation, q in _seats(fitted, plan, narrow):
         seat = LinearSeat(t, sorted(parse_formation(formation, t)), q, seating)
         offsets = rng.uniform(-1, 1, (40, 3)) * [2e-3, 2e-3, 0.02]
         placements = rng.uniform(-1, 1, (6, 3)) * [1e-3, 1e-3, math.radians(0.5)]
@@ -127,9 +141,9 @@ def _support_forces(task, contacts, forces) -> dict[str, float]:
 
 
 @pytest.mark.parametrize("which", ["default", "narrow"])
-def test_the_press_leaves_the_spindle_on_its_seat_with_the_contact_model_s_forces(task, plan, narrow, seating, panda,
+def test_the_press_leaves_the_spindle_on_its_seat_with_the_contact_model_s_forces(fitted, plan, narrow, seating, panda,
                                                                                    which):
-    t, formation, q = _seats(task, plan, narrow)[which == "narrow"]
+    t, formation, q = _seats(fitted, plan, narrow)[which == "narrow"]
     press = seating_press(t, formation, q, seating)
     assert press.pressing and press.margin > 0.0
     assert press.offset[3] == 0.0  # delta is not commanded
@@ -147,8 +161,8 @@ def test_the_press_leaves_the_spindle_on_its_seat_with_the_contact_model_s_force
 
 
 @pytest.mark.parametrize("which", ["default", "narrow"])
-def test_no_offset_a_random_search_finds_has_a_wider_margin(task, plan, narrow, seating, which):
-    t, formation, q = _seats(task, plan, narrow)[which == "narrow"]
+def test_no_offset_a_random_search_finds_has_a_wider_margin(fitted, plan, narrow, seating, which):
+    t, formation, q = _seats(fitted, plan, narrow)[which == "narrow"]
     press = seating_press(t, formation, q, seating)
     seat = LinearSeat(t, sorted(parse_formation(formation, t)), q, seating)
     tol = np.asarray(seating.tolerance)

@@ -185,13 +185,19 @@ class CadUncertainty:
     placement_sd: one sigma of how the holder is mounted: (y [m], z [m], angle [rad])
     feature_sd [m]: one sigma of a support edge's position at its ends (manufacturing)
     part_feature_sd [m]: the same for the edges of the spindle's body and head
-    max_edge_turn [rad]: largest one-sigma turn of a short edge
+    max_edge_turn [rad]: largest one-sigma turn of a short edge. The supports are one
+    machined part: their edges keep the CAD's angles to each other far better than the part is
+    mounted (the placement's angle carries that), and what turns a short edge in a fit is the
+    data of one or two drifting visits (at 0.2 deg, the four support edges of 130 and 240 mm
+    that one or two demonstrations of a 100 Hz recording with 0.75 mm of tracker drift touched
+    came out 0.24-0.30 deg off, each line's offset 2.4-3.3 mm off at the task origin; at
+    0.05 deg every surface of that set is within 2 mm / 1 deg / 2 mm)
     """
 
     placement_sd: tuple[float, float, float] = (5e-3, 5e-3, float(np.deg2rad(2.0)))
     feature_sd: float = 1e-3
     part_feature_sd: float = 5e-4
-    max_edge_turn: float = float(np.deg2rad(0.2))
+    max_edge_turn: float = float(np.deg2rad(0.05))
 
 
 @dataclass(frozen=True, eq=False)
