@@ -87,3 +87,23 @@ def test_rejected_demonstrations_are_one_input_error_naming_the_file(tmp_path, t
     with pytest.raises(pipeline.RejectedDemos) as err:
         pipeline.load_demos([bad], task)
     assert err.value.exit_code == 2 and "demo1" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_stages_given_the_files_learn_and_plan_what_they_learn_and_plan_from_the_demonstrations(tmp_path, task):
+    """pipeline.fit and pipeline.denoise given paths read them on the other core while the
+    fitting and the planner load (pbd.background): the same model and the same plan, bit for
+    bit, as from the demonstrations read first."""
+    import json
+    import shutil
+
+    for name in ("demo1", "demo2", "demo3"):
+        for ext in (".csv", ".json"):
+            shutil.copy(pipeline.default_demos_dir() / f"{name}{ext}", tmp_path / f"{name}{ext}")
+    demos = pipeline.load_demos([tmp_path], task)
+    pipeline.fit(task, demos, out=tmp_path / "read.json", progress=pipeline.QUIET)
+    pipeline.fit(task, [tmp_path], out=tmp_path / "paths.json", progress=pipeline.QUIET)
+    assert (tmp_path / "read.json").read_bytes() == (tmp_path / "paths.json").read_bytes()
+    a = pipeline.denoise(task, demos, tmp_path / "read.json", out=tmp_path / "plan_read.json")
+    b = pipeline.denoise(task, tmp_path, tmp_path / "read.json", out=tmp_path / "plan_paths.json")
+    assert json.loads((tmp_path / "plan_read.json").read_text()) == json.loads((tmp_path / "plan_paths.json").read_text())
+    assert (a.command == b.command).all() and a.sequence == b.sequence
