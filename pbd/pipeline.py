@@ -219,7 +219,7 @@ def fit(task, demos, segmentation: str = "refined", joint: bool = True, drift: b
     from pbd.learn.report import markdown
 
     progress = progress or Progress()
-    labels = None
+    labels, said = None, []
     if _are_paths(demos):
         with Background(_read_and_segment, demos, task, segmentation) as ahead:
             import_fitting()
@@ -231,7 +231,7 @@ def fit(task, demos, segmentation: str = "refined", joint: bool = True, drift: b
             done.append(msg)
             progress.item(len(done), len(demos), msg)
 
-    for msg in said if labels is not None else ():
+    for msg in said:  # the segmentation's, where it was made here (else learn() passes them on)
         segmented(msg)
     res = learn(task, demos, segmentation, joint, progress=segmented, drift=DriftSettings() if drift else None,
                 labels=labels)
@@ -251,8 +251,11 @@ def _are_paths(demos) -> bool:
         isinstance(demos, (list, tuple)) and bool(demos) and all(isinstance(d, (str, os.PathLike)) for d in demos))
 
 
-def _as_list(paths) -> list:
-    return [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+def _demos_of(demos, task) -> list:
+    """The demonstrations, read (:func:`load_demos`) where they are given as a path or paths."""
+    if not _are_paths(demos):
+        return demos
+    return load_demos([demos] if isinstance(demos, (str, os.PathLike)) else list(demos), task)
 
 
 def _read_and_segment(paths, task, mode: str) -> tuple[list, dict[str, list[str]], list[str]]:
@@ -260,17 +263,17 @@ def _read_and_segment(paths, task, mode: str) -> tuple[list, dict[str, list[str]
     (pbd.learn.pipeline.segment) and its progress messages."""
     from pbd.learn.pipeline import segment_saying
 
-    demos = load_demos(_as_list(paths), task)
+    demos = _demos_of(paths, task)
     return (demos,) + segment_saying(task, demos, mode)
 
 
 def _denoise_inputs(demos, model, task) -> tuple[list, object, dict[str, list[str]]]:
     """What denoising starts from: the demonstrations (read from paths where they are paths,
-    :func:`load_demos`), the model (:func:`load_model`) and the demonstrations' segmentation in
+    :func:`_demos_of`), the model (:func:`load_model`) and the demonstrations' segmentation in
     the model's mode."""
     from pbd.learn.pipeline import segment
 
-    demos = load_demos(_as_list(demos), task) if _are_paths(demos) else demos
+    demos = _demos_of(demos, task)
     model = load_model(model, task)
     return demos, model, segment(task, demos, model.segmentation)
 
