@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -164,6 +165,31 @@ def test_the_model_file_keeps_the_holder_and_each_surfaces_covariance(tmp_path, 
     path.write_text(json.dumps(data))
     with pytest.raises(ModelFormatError, match=r"surfaces\[0\]: cov must be a finite symmetric"):
         read_model(path, task)
+
+
+def test_a_model_whose_holder_fit_lacks_a_support_of_the_task_is_refused_in_one_line(tmp_path, task, learned):
+    """A holder fit that leaves a support out does not put that support where its CAD is: the
+    planner would check paths against a holder nobody fitted. The reader names the file, the
+    field and both lists of supports, and pbd denoise stops there with exit code 2."""
+    import subprocess
+    import sys
+
+    path = write_model(learned, tmp_path / "m.json")
+    data = json.loads(path.read_text())
+    data["holder"]["geometry"]["supports"] = [s for s in data["holder"]["geometry"]["supports"] if s["name"] != "top"]
+    path.write_text(json.dumps(data))
+    with pytest.raises(ModelFormatError, match=r"holder\.geometry: its supports are \['bottom'\], the task's "
+                                                r"\['bottom', 'top'\]"):
+        read_model(path, task)
+    import pbd
+
+    demos_dir = Path(pbd.__file__).parent / "data" / "demos"
+    run = subprocess.run([sys.executable, "-m", "pbd.cli", "denoise", str(demos_dir), "--model", str(path), "--out",
+                          str(tmp_path / "p.json")], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "its supports are ['bottom']" in lines[0], run.stderr
+    assert not (tmp_path / "p.json").exists()
 
 
 def test_the_cad_table_of_a_task_file_is_read_and_checked(task):

@@ -20,9 +20,14 @@ def truth_task(task: TaskGeometry, demo: Demonstration) -> TaskGeometry | None:
 
 def with_polygons(task: TaskGeometry, geo: dict) -> TaskGeometry:
     """The task with the polygons of a ``truth.geometry``-shaped dict (formats.md): supports by
-    name, body, head with its origin, axis and delta_max."""
+    name, body, head with its origin, axis and delta_max. Every support of the task and no
+    other must be given (ValueError naming both lists): a support left out is not where its CAD
+    puts it just because a file does not say where it is."""
     polys = {s["name"]: np.asarray(s["polygon"], dtype=float) for s in geo["supports"]}
-    supports = tuple(replace(s, polygon=Polygon(polys[s.name])) if s.name in polys else s for s in task.supports)
+    given, names = sorted(s["name"] for s in geo["supports"]), sorted(s.name for s in task.supports)
+    if given != names:
+        raise ValueError(f"its supports are {given}, the task's {names}")
+    supports = tuple(replace(s, polygon=Polygon(polys[s.name])) for s in task.supports)
     body = Body(Polygon(np.asarray(geo["body"]["polygon"], dtype=float)), task.body.base_edge, task.body.seat)
     h = geo["head"]
     head = Head(Polygon(np.asarray(h["polygon"], dtype=float)), np.asarray(h["origin"], dtype=float),

@@ -1453,11 +1453,7 @@ def _holder_geometry(geo, task: TaskGeometry, path: Path) -> TaskGeometry | None
 
     if geo is None:
         return None
-    names = sorted(s.name for s in task.supports)
     try:
-        given = sorted(s["name"] for s in geo["supports"])
-        if given != names:
-            raise ValueError(f"its supports are {given}, the task's {names}")
         return with_polygons(task, geo)
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise PlanFormatError(path, f"holder_geometry: {exc}") from None
