@@ -312,6 +312,17 @@ def test_bad_sidecar_values(written, key, value, what):
     rejected(csv_path, ["demo1.json", what])
 
 
+def test_a_truth_geometry_without_a_support_of_the_task_is_refused(written):
+    """An evaluation against a holder that names only the bottom support would take the top
+    from the CAD: the sidecar is refused, naming both lists of supports."""
+    _, csv_path, json_path = written
+    side = json.loads(json_path.read_text())
+    geo = side["truth"]["geometry"]
+    geo["supports"] = [s for s in geo["supports"] if s["name"] == "bottom"]
+    edit_sidecar(json_path, truth=dict(side["truth"], geometry=geo))
+    rejected(csv_path, ["demo1.json", "truth.geometry: its supports are ['bottom'], the task's ['bottom', 'top']"])
+
+
 # --- CSV structure ----------------------------------------------------------------------------
 
 

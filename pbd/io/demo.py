@@ -470,6 +470,17 @@ def _check_truth_geometry(geo, json_path: Path) -> None:
         raise DemoFormatError(json_path, f"{where}.head.delta_max must be a positive number [m], got {dm!r}")
 
 
+def _check_truth_supports(side: dict, task: TaskGeometry, json_path: Path) -> None:
+    """A sidecar's truth geometry names every support of the task and no other (an evaluation
+    against a holder half of which is the CAD's is no evaluation)."""
+    geo = (side.get("truth") or {}).get("geometry")
+    if geo is None:
+        return
+    given, names = sorted(s["name"] for s in geo["supports"]), sorted(s.name for s in task.supports)
+    if given != names:
+        raise DemoFormatError(json_path, f"truth.geometry: its supports are {given}, the task's {names}")
+
+
 def _read_rows(csv_path: Path) -> tuple[list[str], list[list[str]], list[int]]:
     """Header, data rows and the 1-based line of each data row."""
     if not csv_path.is_file():
@@ -800,6 +811,7 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
     """
     csv_path, json_path = _paths(path)
     side = _read_sidecar(json_path, csv_path)
+    _check_truth_supports(side, task, json_path)
     header, rows, lines = _read_rows(csv_path)
     kinds = _check_header(header, csv_path, json_path, task, side["units"])
     order = {col: i for i, col in enumerate(header)}
