@@ -62,9 +62,13 @@ def test_drifting_tracker_with_and_without_the_drift_estimation(task):
     """A 2 mm random-walk drift, judged along every path at 0.5 mm spacing against the truth.
     The holder fit's noise model (an offset per contact and demonstration) keeps nearly every
     segment out of the true supports as recorded (the vertex-by-vertex planner of independent
-    fits had half of them inside). Estimating the drift and taking it out (pbd fit --drift) no
-    longer adds to that: it keeps three quarters free (the README's limits say why it is not
-    on by default); the command is within the 0.5 mm of the free criterion either way."""
+    fits had half of them inside). Estimating the drift and taking it out (pbd fit --drift)
+    keeps them free too (the README's limits say why it is not on by default); the command is
+    within the 0.5 mm of the free criterion either way. With the drift taken out, the fit
+    still states its surfaces no better than the recordings showed them: the position error
+    where touched is within 3 of its SD on all but one surface (the noise model of the
+    compensated recordings alone saw no offsets and put 6 of 17 beyond, one at 7.4, and the
+    planner, trusting those surfaces, had 46 of 51 segments free)."""
     from pbd.learn.drift import DriftSettings
     from pbd.learn.pipeline import learn
     from pbd.plan.verify import check_path
@@ -76,12 +80,16 @@ def test_drifting_tracker_with_and_without_the_drift_estimation(task):
     free, deep = [], []
     for drift in (None, DriftSettings()):
         res = learn(task, demos, "refined", drift=drift)
+        ev = res.evaluation["surfaces"]
+        ratio = [ev[k]["position_error"] / res.fits[k].position_se for k in ev
+                 if res.fits[k].n_points and ev[k]["position_error"] is not None]
+        assert len(ratio) >= 10 and sum(r > 3 for r in ratio) <= 1, sorted(ratio)
         with tempfile.TemporaryDirectory() as tmp:
             model = read_model(write_model(res, Path(tmp) / "m.json"), task)
         plan = denoise(task, model, demos, res.labels)
         free.append(np.mean([check_path(s.derived, task, truth).depth <= 5e-4 for s in plan.segments]))
         deep.append(check_path(plan.command, task, truth).depth)
-    assert free[0] >= 0.9 and free[1] >= 0.75
+    assert free[0] >= 0.9 and free[1] >= 0.95
     assert max(deep) <= 5e-4
 
 

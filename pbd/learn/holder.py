@@ -458,14 +458,17 @@ def noise_model(residual: np.ndarray, keep: np.ndarray, visits: Visits, floor: f
 
 def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
                contacts: list[PrimitiveContact] = (), settings: FitSettings | None = None,
-               rounds: int = 2) -> HolderFit:
+               rounds: int = 2, offset_floor: float = MIN_OFFSET_SD) -> HolderFit:
     """MAP fit of the holder model to every labelled contact sample (module header), with the
     task's ``cad`` uncertainty as the prior.
 
     contacts: further contacts whose surfaces are wanted (those without samples follow from
     the features the others determine, or from the CAD). First a robust pass with the tracker
     noise of ``settings`` (``noise`` [m]) as the scale; then ``rounds`` passes in which the noise
-    model (:func:`noise_model`) and the inliers come from the previous pass's residuals."""
+    model (:func:`noise_model`) and the inliers come from the previous pass's residuals, its
+    series offsets never below ``offset_floor`` [m] (recordings whose drift an estimate has taken
+    out show no offsets, yet are known no better than that estimate: pbd.learn.pipeline.learn
+    gives the offsets the recordings showed before)."""
     cfg = settings or FitSettings()
     visits = collect_visits(task, demos, labels, extra=contacts)
     model = HolderModel(task, visits.contacts)
@@ -476,7 +479,7 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
     for _ in range(rounds):
         r = problem.data_residual(z * model.sd)
         keep = _inliers(r, visits, cfg)
-        noise = noise_model(r, keep, visits, MIN_OFFSET_SD)
+        noise = noise_model(r, keep, visits, max(MIN_OFFSET_SD, offset_floor))
         problem = _Problem(model, visits, keep, noise)
         z = problem.solve(z, "linear")
     jz = problem.jacobian(z, exact=True)

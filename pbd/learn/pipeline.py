@@ -133,11 +133,13 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     evidence = confident_labels(demos, labels) if segmentation == "refined" else labels
     ds, indep, holder, fits = _fit(task, demos, labels, evidence, joint, settings, progress)
     offsets: dict[str, np.ndarray] = {}
+    # the series offsets the recordings showed: what an estimate of their drift leaves is not known better
+    shown = holder.noise.offset_sd if holder is not None else 0.0
     for _ in range(drift.rounds if drift is not None else 0):
         # the drift of the original recordings against the latest fits, then fit again
         surfaces = {label: f.params for label, f in fits.items() if usable_surface(f.n_points, f.position_se)}
         fixed, offsets = compensate(task, demos, labels, surfaces, drift)
-        ds, indep, holder, fits = _fit(task, fixed, labels, evidence, joint, settings, None)
+        ds, indep, holder, fits = _fit(task, fixed, labels, evidence, joint, settings, None, shown)
         if progress:
             largest = max((float(np.abs(o).max(initial=0.0)) for o in offsets.values()), default=0.0)
             progress(f"tracker drift taken out (largest {1e3 * largest:.2f} mm), fitted again")
@@ -181,10 +183,11 @@ def confident_labels(demos: list[Demonstration], labels: dict[str, list[str]]) -
 
 def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[str]],
          evidence: dict[str, list[str]], joint: bool, settings: FitSettings | None,
-         progress: Callable[[str], None] | None
+         progress: Callable[[str], None] | None, offset_floor: float = 0.0
          ) -> tuple[DataSets, dict[str, SurfaceFit], HolderFit | None, dict[str, SurfaceFit]]:
     """Data sets, independent fits (from ``labels``), the holder fit (None unless joint; from
-    the samples ``evidence`` labels) and the reported fits."""
+    the samples ``evidence`` labels; its series offsets at least ``offset_floor`` [m],
+    :func:`pbd.learn.holder.fit_holder`) and the reported fits."""
     from pbd.learn.holder import fit_holder, surface_fits
     from pbd.learn.regression import fit_independent
 
@@ -192,8 +195,8 @@ def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[
     # the baseline's independent fits on the other core while this one fits the holder model
     # (which wants the same contacts: those of the data sets, in their order)
     with Background(fit_independent, ds.surfaces, task, settings, parallel=joint) as baseline:
-        holder = fit_holder(task, demos, evidence, [sd.contact for sd in ds.surfaces.values()], settings) \
-            if joint else None
+        holder = fit_holder(task, demos, evidence, [sd.contact for sd in ds.surfaces.values()], settings,
+                            offset_floor=offset_floor) if joint else None
         indep = baseline.result()
     if progress:
         progress(f"fitted {len(indep)} surfaces independently (the paper's baseline)")
