@@ -323,6 +323,17 @@ def test_a_truth_geometry_without_a_support_of_the_task_is_refused(written):
     rejected(csv_path, ["demo1.json", "truth.geometry: its supports are ['bottom'], the task's ['bottom', 'top']"])
 
 
+def test_a_truth_geometry_whose_support_runs_clockwise_is_refused(written):
+    """Its points are finite and there are enough of them, but they make no support: the
+    sidecar is refused where it is read, not where an evaluation first builds the holder."""
+    _, csv_path, json_path = written
+    side = json.loads(json_path.read_text())
+    geo = side["truth"]["geometry"]
+    geo["supports"][0]["polygon"] = geo["supports"][0]["polygon"][::-1]
+    edit_sidecar(json_path, truth=dict(side["truth"], geometry=geo))
+    rejected(csv_path, ["demo1.json", "truth.geometry: ", "counter-clockwise"])
+
+
 # --- CSV structure ----------------------------------------------------------------------------
 
 

@@ -64,8 +64,8 @@ def test_drifting_tracker_with_and_without_the_drift_estimation(task):
     segment out of the true supports as recorded (the vertex-by-vertex planner of independent
     fits had half of them inside). Estimating the drift and taking it out (pbd fit --drift)
     keeps them free too (the README's limits say why it is not on by default); the command is
-    within the 0.5 mm of the free criterion either way. With the drift taken out, the fit
-    still states its surfaces no better than the recordings showed them: the position error
+    within the 0.5 mm of the free criterion either way. With the drift taken out as without,
+    the fit states its surfaces no better than the recordings showed them: the position error
     where touched is within 3 of its SD on all but one surface (the noise model of the
     compensated recordings alone saw no offsets and put 6 of 17 beyond, one at 7.4, and the
     planner, trusting those surfaces, had 46 of 51 segments free)."""

@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbd.errors import DemoFormatError, LabelError
+from pbd.errors import ConfigError, DemoFormatError, LabelError
 from pbd.io.atomic import WriteError, replacing, uninterrupted
 from pbd.io.jsonio import read_json
 from pbd.task.contacts import formation_label, parse_formation
@@ -471,14 +471,18 @@ def _check_truth_geometry(geo, json_path: Path) -> None:
 
 
 def _check_truth_supports(side: dict, task: TaskGeometry, json_path: Path) -> None:
-    """A sidecar's truth geometry names every support of the task and no other (an evaluation
-    against a holder half of which is the CAD's is no evaluation)."""
+    """A sidecar's truth geometry makes a valid task with this one's (every support of the task
+    and no other, each polygon counter-clockwise: :func:`pbd.learn.evaluation.with_polygons`),
+    so that every evaluation against it reads the holder the file describes."""
+    from pbd.learn.evaluation import with_polygons
+
     geo = (side.get("truth") or {}).get("geometry")
     if geo is None:
         return
-    given, names = sorted(s["name"] for s in geo["supports"]), sorted(s.name for s in task.supports)
-    if given != names:
-        raise DemoFormatError(json_path, f"truth.geometry: its supports are {given}, the task's {names}")
+    try:
+        with_polygons(task, geo)
+    except (ConfigError, ValueError) as exc:
+        raise DemoFormatError(json_path, f"truth.geometry: {exc}") from None
 
 
 def _read_rows(csv_path: Path) -> tuple[list[str], list[list[str]], list[int]]:

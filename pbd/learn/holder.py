@@ -25,7 +25,8 @@ in one demonstration, its visits in time order) from the surface are Gaussian wi
 ``sigma^2 tau_c I + s^2 1 1^T``: white noise ``sigma`` (the tracker's, as the residuals show
 it), its integrated autocorrelation time ``tau_c`` (Sokal's automatic window), and an offset
 common to the series with one sigma ``s`` (slow tracker drift, calibration; estimated from the
-spread of the series' means, never below ``MIN_OFFSET_SD``). Drift makes neighbouring samples'
+spread of the series' means, never below ``MIN_OFFSET_SD``, nor, once a drift estimate has been
+taken out, below the spread the recordings showed before). Drift makes neighbouring samples'
 errors alike, so ``n`` samples are not ``n`` samples' worth of information, and a feature that
 one demonstration alone touched is known no better than that demonstration's offset.
 
@@ -466,9 +467,9 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
     the features the others determine, or from the CAD). First a robust pass with the tracker
     noise of ``settings`` (``noise`` [m]) as the scale; then ``rounds`` passes in which the noise
     model (:func:`noise_model`) and the inliers come from the previous pass's residuals, its
-    series offsets never below ``offset_floor`` [m] (recordings whose drift an estimate has taken
-    out show no offsets, yet are known no better than that estimate: pbd.learn.pipeline.learn
-    gives the offsets the recordings showed before)."""
+    series offsets never below ``offset_floor`` [m] nor ``MIN_OFFSET_SD`` (recordings whose drift
+    an estimate has taken out show no offsets, yet are known no better than that estimate:
+    pbd.learn.pipeline.learn gives the offsets the recordings showed before)."""
     cfg = settings or FitSettings()
     visits = collect_visits(task, demos, labels, extra=contacts)
     model = HolderModel(task, visits.contacts)

@@ -107,8 +107,9 @@ def learn(task: TaskGeometry, demos: list[Demonstration], segmentation: str = "r
     prior); else each surface alone (the paper's regression). The independent fits are made
     either way, as the baseline.
     drift: also estimate each demonstration's slow tracker drift from its contacts
-    (:mod:`pbd.learn.drift`) and fit again without it, ``drift.rounds`` times (None: the
-    recordings are taken as they are).
+    (:mod:`pbd.learn.drift`) and fit again without it, ``drift.rounds`` times, the holder fit's
+    offset per contact and demonstration never below what the recordings showed before (the
+    estimate's error is not known better; None: the recordings are taken as they are).
     labels: the segmentation made already (:func:`segment` in this mode; pbd.pipeline.fit
     makes it on the other core while this process loads the fitting modules), None: made
     here."""
@@ -186,8 +187,9 @@ def _fit(task: TaskGeometry, demos: list[Demonstration], labels: dict[str, list[
          progress: Callable[[str], None] | None, offset_floor: float = 0.0
          ) -> tuple[DataSets, dict[str, SurfaceFit], HolderFit | None, dict[str, SurfaceFit]]:
     """Data sets, independent fits (from ``labels``), the holder fit (None unless joint; from
-    the samples ``evidence`` labels; its series offsets at least ``offset_floor`` [m],
-    :func:`pbd.learn.holder.fit_holder`) and the reported fits."""
+    the samples ``evidence`` labels; its series offsets at least ``offset_floor`` [m] and the
+    holder fit's own ``MIN_OFFSET_SD``, :func:`pbd.learn.holder.fit_holder`) and the reported
+    fits."""
     from pbd.learn.holder import fit_holder, surface_fits
     from pbd.learn.regression import fit_independent
 
