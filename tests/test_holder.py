@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -181,11 +180,10 @@ def test_a_model_whose_holder_fit_lacks_a_support_of_the_task_is_refused_in_one_
     with pytest.raises(ModelFormatError, match=r"holder\.geometry: its supports are \['bottom'\], the task's "
                                                 r"\['bottom', 'top'\]"):
         read_model(path, task)
-    import pbd
+    from pbd.pipeline import default_demos_dir
 
-    demos_dir = Path(pbd.__file__).parent / "data" / "demos"
-    run = subprocess.run([sys.executable, "-m", "pbd.cli", "denoise", str(demos_dir), "--model", str(path), "--out",
-                          str(tmp_path / "p.json")], capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, "-m", "pbd.cli", "denoise", str(default_demos_dir()), "--model", str(path),
+                          "--out", str(tmp_path / "p.json")], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2, run.stderr
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and str(path) in lines[0] and "its supports are ['bottom']" in lines[0], run.stderr

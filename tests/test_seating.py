@@ -291,7 +291,7 @@ def test_a_placement_tolerance_that_is_negative_or_out_of_range_is_refused():
 
 
 def test_the_press_is_made_on_the_holder_fit_the_plan_carries_whatever_the_cad_as_given_says(
-        task, plan, default_plan_file, seating, monkeypatch):
+        task, plan, fitted, default_plan_file, seating, monkeypatch):
     """A plan carries the holder fit its command was verified against (holder_geometry, read back
     to the bit); the robot side presses into that holder and checks clearance against it, so a
     CAD mounted 2 mm right and 1.5 mm low changes neither, where pressing on that CAD would move
@@ -299,14 +299,12 @@ def test_the_press_is_made_on_the_holder_fit_the_plan_carries_whatever_the_cad_a
     the true holder, the fit's seated it)."""
     from pbd import pipeline
 
-    data = read_plan(default_plan_file, task)
-    fitted = data["geometry"]
     for sp, written in zip(fitted.supports, plan["holder_geometry"]["supports"]):
         assert sp.name == written["name"] and np.array_equal(sp.polygon.vertices, np.array(written["polygon"]))
     moved = placed(task, (2e-3, -1.5e-3, 0.0))  # the CAD as given, mounted that far off
     again = read_plan(default_plan_file, moved)["geometry"]
     assert all(np.array_equal(a.polygon.vertices, b.polygon.vertices) for a, b in zip(fitted.supports, again.supports))
-    cmd, goal = data["command"], plan["goal"]
+    cmd, goal = read_plan(default_plan_file, task)["command"], plan["goal"]
     on_fit = with_press(cmd, fitted, goal, seating)[0][-1]
     assert np.array_equal(with_press(cmd, again, goal, seating)[0][-1], on_fit)
     on_cad = with_press(cmd, moved, goal, seating)[0][-1]

@@ -470,7 +470,7 @@ def _check_truth_geometry(geo, json_path: Path) -> None:
         raise DemoFormatError(json_path, f"{where}.head.delta_max must be a positive number [m], got {dm!r}")
 
 
-def _check_truth_supports(side: dict, task: TaskGeometry, json_path: Path) -> None:
+def _check_truth_task(side: dict, task: TaskGeometry, json_path: Path) -> None:
     """A sidecar's truth geometry makes a valid task with this one's (every support of the task
     and no other, each polygon counter-clockwise: :func:`pbd.learn.evaluation.with_polygons`),
     so that every evaluation against it reads the holder the file describes."""
@@ -815,7 +815,7 @@ def read_demo(path: str | Path, task: TaskGeometry) -> Demonstration:
     """
     csv_path, json_path = _paths(path)
     side = _read_sidecar(json_path, csv_path)
-    _check_truth_supports(side, task, json_path)
+    _check_truth_task(side, task, json_path)
     header, rows, lines = _read_rows(csv_path)
     kinds = _check_header(header, csv_path, json_path, task, side["units"])
     order = {col: i for i, col in enumerate(header)}

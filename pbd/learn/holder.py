@@ -459,7 +459,7 @@ def noise_model(residual: np.ndarray, keep: np.ndarray, visits: Visits, floor: f
 
 def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
                contacts: list[PrimitiveContact] = (), settings: FitSettings | None = None,
-               rounds: int = 2, offset_floor: float = MIN_OFFSET_SD) -> HolderFit:
+               rounds: int = 2, offset_floor: float = 0.0) -> HolderFit:
     """MAP fit of the holder model to every labelled contact sample (module header), with the
     task's ``cad`` uncertainty as the prior.
 
