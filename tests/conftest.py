@@ -79,6 +79,20 @@ def default_trajectory_file(default_plan_file, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def sim_demos(task) -> list:
+    """The simulator's six demonstrations of the reference task, seed 0 (pbd.pipeline.demo_set)."""
+    from pbd.pipeline import demo_set
+
+    return demo_set(task, 0)
+
+
+@pytest.fixture(scope="session")
+def sim_learned(task, sim_demos):
+    """What learning makes of ``sim_demos`` (refined labels, the holder fit)."""
+    return quiet_learn(task, sim_demos)
+
+
 def quiet_learn(task: TaskGeometry, demos: list, segmentation: str = "refined"):
     """pbd.learn.pipeline.learn without its warnings about unidentified surfaces (expected)."""
     import logging

@@ -133,7 +133,7 @@ def test_a_holder_mounted_off_its_cad_is_found_within_its_stated_uncertainty(tas
     for d in demos:
         q = d.true_q.copy()
         q[:, :2] += rng.normal(scale=5e-4, size=(len(q), 2)) + rng.normal(scale=5e-4, size=2)
-        noisy.append(SimpleNamespace(name=d.name, q=q))
+        noisy.append(SimpleNamespace(name=d.name, q=q, t=d.t))
     labels = {d.name: list(d.true_state) for d in demos}
     fit = fit_holder(cad, noisy, labels)
     # the placement of the real holder against the CAD, about the fit's own reference point

@@ -28,14 +28,22 @@ common to the series with one sigma ``s`` (slow tracker drift, calibration; esti
 spread of the series' means, never below ``MIN_OFFSET_SD``, nor, once a drift estimate has been
 taken out, below the spread the recordings showed before). Drift makes neighbouring samples'
 errors alike, so ``n`` samples are not ``n`` samples' worth of information, and a feature that
-one demonstration alone touched is known no better than that demonstration's offset.
+one demonstration alone touched is known no better than that demonstration's offset. Besides,
+each demonstration's slow tracker drift ``o(t)`` (y, z) is fitted with the holder, common to
+every contact of the moment (:mod:`pbd.learn.tracker_drift`: a random walk whose size the data
+decide): the seat's floor and the cap's ceiling touched at once see it with opposite signs,
+which contact-by-contact offsets took for 1.45 mm of independent error per series on the
+outside variant's seed 1 and so left the holder's y placement 2.6 mm off (one sigma 2.0);
+with the drift fitted, 0.24 mm (1.35).
 
 Estimation: scipy.optimize.least_squares on the residuals whitened series by series
 (Sherman-Morrison: ``(r - gamma mean(r)) / (sigma sqrt(tau_c))``) and the prior rows
 ``theta_j / sd_j``, from the CAD (``theta = 0``). A first robust
 (soft-L1) pass finds samples that belong to no surface (a mislabelled stretch, a tracker
 glitch): they are dropped, counted, and the fit is repeated with ``sigma`` and ``tau_c`` from
-the inliers. Posterior covariance: the Laplace approximation, the inverse Gauss-Newton
+the inliers. With the drift, each such pass is one Gauss-Newton step on the normal equations
+(nearly linear in the drift's knots) that also re-estimates the drift's walk, and the last
+is iterated to convergence (:func:`_with_drift`). Posterior covariance: the Laplace approximation, the inverse Gauss-Newton
 information of the whitened system (always proper: the prior rows are the identity). A
 surface's parameter covariance is ``M C M^T``, ``M = d(c, d, alpha, b) / d theta`` by central
 differences of the feature map. Where the data determine a parameter they decide it; where they
@@ -52,7 +60,7 @@ Recognition and Machine Learning" (2006), 4.4 (Laplace approximation).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -68,6 +76,7 @@ from pbd.learn.regression import (
     inlier_mask,
     position_uncertainty,
 )
+from pbd.learn.tracker_drift import DriftBasis, DriftEstimate, DriftPrior, position_gradient
 from pbd.task.contacts import FREE, PrimitiveContact, parse_formation
 from pbd.task.geometry import PARTS, CadUncertainty, Polygon, TaskGeometry, rotation
 
@@ -246,7 +255,8 @@ class HolderModel:
 class Visits:
     """The samples of every contact, stacked: configurations q (N, 4), the contact each belongs
     to (index into ``contacts``) and its series: one contact in one demonstration, all its
-    visits, samples in time order."""
+    visits, samples in time order; per sample its demonstration (index into ``demo_names``)
+    and its time t [s] since that demonstration's recording began."""
 
     contacts: list[PrimitiveContact]
     q: np.ndarray
@@ -254,38 +264,51 @@ class Visits:
     series: np.ndarray
     states: dict[str, list[str]]
     demos: dict[str, list[str]]
+    demo: np.ndarray
+    t: np.ndarray
+    demo_names: tuple[str, ...]
 
     @property
     def n_series(self) -> int:
         return int(self.series.max(initial=-1)) + 1
 
 
+def _since_start(t: np.ndarray, cut: slice) -> np.ndarray:
+    """Times [s] of ``t[cut]`` since ``t[0]``, to the millisecond: the drift they time is slow,
+    and a clock counted from 1970 leaves the last bits of a difference to chance."""
+    return np.round((t[cut] - t[0]) * 1e3) / 1e3
+
+
 def collect_visits(task: TaskGeometry, demos: list, labels: dict[str, list[str]], trim: int = TRIM,
                    extra: list[PrimitiveContact] = ()) -> Visits:
     """Every contact's samples from the labelled segments (``trim`` samples dropped at each end
     of a segment), visit by visit; ``extra`` contacts are listed even without samples."""
-    rows: list[tuple[PrimitiveContact, np.ndarray, str, str]] = []
+    rows: list[tuple[PrimitiveContact, np.ndarray, str, str, np.ndarray]] = []
     for d in demos:
         for seg in segments_of(d.name, labels[d.name]):
             if seg.state == FREE or seg.stop - seg.start <= 2 * trim:
                 continue
             for c in sorted(parse_formation(seg.state, task)):
-                rows.append((c, d.q[seg.start + trim:seg.stop - trim], seg.state, d.name))
+                cut = slice(seg.start + trim, seg.stop - trim)
+                rows.append((c, d.q[cut], seg.state, d.name, _since_start(d.t, cut)))
     contacts = sorted({r[0] for r in rows} | set(extra))
     index = {c: i for i, c in enumerate(contacts)}
     states: dict[str, set] = {c.label: set() for c in contacts}
     names: dict[str, set] = {c.label: set() for c in contacts}
-    for c, _, state, demo in rows:
+    for c, _, state, demo, _ in rows:
         states[c.label].add(state)
         names[c.label].add(demo)
     q = np.vstack([r[1] for r in rows]) if rows else np.zeros((0, 4))
     contact = np.concatenate([np.full(len(r[1]), index[r[0]]) for r in rows]) if rows else np.zeros(0, int)
     keys: dict[tuple[str, PrimitiveContact], int] = {}
-    for c, _, _, demo in rows:
+    for c, _, _, demo, _ in rows:
         keys.setdefault((demo, c), len(keys))
     series = np.concatenate([np.full(len(r[1]), keys[r[3], r[0]]) for r in rows]) if rows else np.zeros(0, int)
+    order = tuple(d.name for d in demos)
+    demo = np.concatenate([np.full(len(r[1]), order.index(r[3])) for r in rows]) if rows else np.zeros(0, int)
+    t = np.concatenate([r[4] for r in rows]) if rows else np.zeros(0)
     return Visits(contacts, q, contact, series, {k: sorted(v) for k, v in states.items()},
-                  {k: sorted(v) for k, v in names.items()})
+                  {k: sorted(v) for k, v in names.items()}, demo, t, order)
 
 
 def autocorrelation_time(r: np.ndarray) -> float:
@@ -310,14 +333,16 @@ def autocorrelation_time(r: np.ndarray) -> float:
 @dataclass
 class HolderFit:
     """The fitted holder: parameters theta, their posterior covariance, the model, and per
-    sample its weight and whether it was kept (an inlier)."""
+    sample its weight and whether it was kept (an inlier); the tracker drift fitted with it
+    (None: fitted without)."""
 
     model: HolderModel
     theta: np.ndarray
     cov: np.ndarray
     noise: "NoiseModel"
     inliers: np.ndarray
-    visits: Visits
+    visits: Visits  # the samples with the tracker drift's estimate taken out
+    drift: DriftEstimate | None = None
 
     @property
     def sigma(self) -> float:
@@ -367,15 +392,20 @@ class NoiseModel:
 
 
 class _Problem:
-    """The whitened least-squares problem in z = theta / sd: the kept samples' distances
-    (whitened by the noise model, series by series), then the prior rows z."""
+    """The whitened least-squares problem in z = (theta / sd, the drift's knots / its walk):
+    the kept samples' distances (whitened by the noise model, series by series), then the
+    prior rows (the identity on theta's part, :class:`DriftBasis`'s rows on the drift's)."""
 
-    def __init__(self, model: HolderModel, visits: Visits, keep: np.ndarray, noise: NoiseModel):
-        self.model, self.v = model, visits
+    def __init__(self, model: HolderModel, visits: Visits, keep: np.ndarray, noise: NoiseModel,
+                 drift: DriftBasis | None = None):
+        self.model, self.v, self.drift, self.noise, self.keep = model, visits, drift, noise, keep
         self.sd = model.sd
+        self.n_theta = model.n_params
+        self.n = self.n_theta + (drift.n if drift is not None else 0)
         self.rows = [np.flatnonzero(keep & (visits.contact == j)) for j in range(len(model.contacts))]
         self.surf = [SurfaceModel(c.type, c.part, model.task) for c in model.contacts]
-        self.series = visits.series[np.concatenate(self.rows)] if self.rows else np.zeros(0, int)
+        self.order = np.concatenate(self.rows) if self.rows else np.zeros(0, int)
+        self.series = visits.series[self.order]
         counts = np.bincount(self.series, minlength=visits.n_series)
         self.counts = np.maximum(counts, 1)
         self.w, self.gamma = noise.whitening(counts)
@@ -383,13 +413,22 @@ class _Problem:
         self.mean = coo_matrix((1.0 / self.counts[self.series], (self.series, np.arange(len(self.series)))),
                                shape=(visits.n_series, len(self.series))).tocsr()
 
-    def data_residual(self, theta: np.ndarray) -> np.ndarray:
+    def corrected(self, z: np.ndarray) -> np.ndarray:
+        """Every sample's configuration with its demonstration's drift (at z) taken out."""
+        if self.drift is None:
+            return self.v.q
+        q = self.v.q.copy()
+        q[:, :2] -= self.drift.offsets(z[self.n_theta:])
+        return q
+
+    def data_residual(self, z: np.ndarray) -> np.ndarray:
         """Signed distances [m] of every sample from its contact's surface (all samples)."""
-        x = self.model.surfaces(theta)
-        out = np.empty(len(self.v.q))
+        x = self.model.surfaces(z[:self.n_theta] * self.sd)
+        q = self.corrected(z)
+        out = np.empty(len(q))
         for j, s in enumerate(self.surf):
             idx = np.flatnonzero(self.v.contact == j)
-            out[idx] = s.residual(x[j], self.v.q[idx])
+            out[idx] = s.residual(x[j], q[idx])
         return out
 
     def _whiten(self, a: np.ndarray) -> np.ndarray:
@@ -399,26 +438,41 @@ class _Problem:
             return (a - g * m[self.series]) * w
         return (a - g[:, None] * m[self.series]) * w[:, None]
 
+    def _prior(self, z: np.ndarray) -> np.ndarray:
+        if self.drift is None:
+            return z
+        return np.concatenate([z[:self.n_theta], self.drift.prior_residual(z[self.n_theta:])])
+
     def residual(self, z: np.ndarray) -> np.ndarray:
-        theta = z * self.sd
-        x = self.model.surfaces(theta)
-        raw = np.concatenate([self.surf[j].residual(x[j], self.v.q[idx]) for j, idx in enumerate(self.rows)])
-        return np.concatenate([self._whiten(raw), z])
+        x = self.model.surfaces(z[:self.n_theta] * self.sd)
+        q = self.corrected(z)
+        raw = np.concatenate([self.surf[j].residual(x[j], q[idx]) for j, idx in enumerate(self.rows)])
+        return np.concatenate([self._whiten(raw), self._prior(z)])
 
     def _map_jacobian(self, z: np.ndarray, exact: bool) -> np.ndarray:
-        """d(surface parameters)/dz, computed afresh when exact or when z has moved more than
-        REUSE_MAP (in prior sigmas) since it last was: the map is nearly linear over such a
-        move, and an approximate Jacobian only slows the convergence, never moves the minimum."""
-        if exact or self._jm is None or np.max(np.abs(z - self._jm[0])) > REUSE_MAP:
-            self._jm = (z.copy(), self.model.surface_jacobian(z * self.sd) * self.sd[None, None, :])
+        """d(surface parameters)/d(theta's z), computed afresh when exact or when z has moved
+        more than REUSE_MAP (in prior sigmas) since it last was: the map is nearly linear over
+        such a move, and an approximate Jacobian only slows the convergence, never moves the
+        minimum."""
+        zt = z[:self.n_theta]
+        if exact or self._jm is None or np.max(np.abs(zt - self._jm[0])) > REUSE_MAP:
+            self._jm = (zt.copy(), self.model.surface_jacobian(zt * self.sd) * self.sd[None, None, :])
         return self._jm[1]
 
     def jacobian(self, z: np.ndarray, exact: bool = False) -> np.ndarray:
-        theta = z * self.sd
-        x = self.model.surfaces(theta)
+        x = self.model.surfaces(z[:self.n_theta] * self.sd)
+        q = self.corrected(z)
         jm = self._map_jacobian(z, exact)
-        raw = np.vstack([self.surf[j].jacobian(x[j], self.v.q[idx]) @ jm[j] for j, idx in enumerate(self.rows)])
-        return np.vstack([self._whiten(raw), np.eye(len(z))])
+        parts = [self.surf[j].jacobian(x[j], q[idx]) for j, idx in enumerate(self.rows)]
+        raw = np.vstack([p @ jm[j] for j, p in enumerate(parts)])
+        if self.drift is None:
+            return np.vstack([self._whiten(raw), np.eye(len(z))])
+        grad = np.vstack([position_gradient(self.surf[j].ctype, x[j], p) for j, p in enumerate(parts)])
+        data = self._whiten(np.hstack([raw, self.drift.data_jacobian(self.order, grad)]))
+        pj = self.drift.prior_jacobian()
+        prior = np.block([[np.eye(self.n_theta), np.zeros((self.n_theta, self.drift.n))],
+                          [np.zeros((len(pj), self.n_theta)), pj]])
+        return np.vstack([data, prior])
 
     def solve(self, z0: np.ndarray, loss: str) -> np.ndarray:
         """The minimiser from z0: Levenberg-Marquardt for the plain loss, a trust region with the
@@ -427,6 +481,32 @@ class _Problem:
             return least_squares(self.residual, z0, jac=self.jacobian, method="lm", x_scale=1.0).x
         return least_squares(self.residual, z0, jac=self.jacobian, method="trf", loss=loss, f_scale=3.0,
                              x_scale=1.0, tr_solver="lsmr").x
+
+    def minimise(self, z: np.ndarray, steps: int = 8, tolerance: float = 1e-4) -> np.ndarray:
+        """The minimiser from z near it: Gauss-Newton steps until one moves no parameter by
+        more than ``tolerance`` prior sigmas, Levenberg-Marquardt (:meth:`solve`) from where
+        they got to if ``steps`` do not get there."""
+        for _ in range(steps):
+            new, _ = self.step(z)
+            moved = float(np.max(np.abs(new - z), initial=0.0))
+            z = new
+            if moved <= tolerance:
+                return z
+        log.debug("holder fit: Gauss-Newton still moving after %d steps, Levenberg-Marquardt from there", steps)
+        return self.solve(z, "linear")
+
+    def step(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One Gauss-Newton step from z, and the Laplace covariance at z (both with the feature
+        map's Jacobian as :meth:`jacobian` reuses it: near the minimum it moves too little
+        for the difference to show)."""
+        jz = self.jacobian(z)
+        cov = np.linalg.inv(jz.T @ jz)
+        return z - cov @ (jz.T @ self.residual(z)), cov
+
+    def posterior(self, z: np.ndarray) -> np.ndarray:
+        """The Laplace approximation's covariance of z (the inverse Gauss-Newton information)."""
+        jz = self.jacobian(z, exact=True)
+        return np.linalg.inv(jz.T @ jz)
 
 
 def _inliers(residual: np.ndarray, visits: Visits, settings: FitSettings) -> np.ndarray:
@@ -459,7 +539,7 @@ def noise_model(residual: np.ndarray, keep: np.ndarray, visits: Visits, floor: f
 
 def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
                contacts: list[PrimitiveContact] = (), settings: FitSettings | None = None,
-               rounds: int = 2, offset_floor: float = 0.0) -> HolderFit:
+               rounds: int = 2, offset_floor: float = 0.0, drift: DriftPrior | None = DriftPrior()) -> HolderFit:
     """MAP fit of the holder model to every labelled contact sample (module header), with the
     task's ``cad`` uncertainty as the prior.
 
@@ -469,28 +549,68 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
     model (:func:`noise_model`) and the inliers come from the previous pass's residuals, its
     series offsets never below ``offset_floor`` [m] nor ``MIN_OFFSET_SD`` (recordings whose drift
     an estimate has taken out show no offsets, yet are known no better than that estimate:
-    pbd.learn.pipeline.learn gives the offsets the recordings showed before)."""
+    pbd.learn.pipeline.learn gives the offsets the recordings showed before).
+    drift: each demonstration's tracker drift is fitted with the holder
+    (:mod:`pbd.learn.tracker_drift`), its walk re-estimated after each pass until it settles
+    (at most ``drift.passes`` passes, :func:`_with_drift`, in place of ``rounds``); None: the
+    recordings are taken as they are."""
     cfg = settings or FitSettings()
     visits = collect_visits(task, demos, labels, extra=contacts)
     model = HolderModel(task, visits.contacts)
     keep = np.ones(len(visits.q), dtype=bool)
     noise = NoiseModel(cfg.noise, MIN_OFFSET_SD, np.ones(visits.n_series))
+    floor = max(MIN_OFFSET_SD, offset_floor)
     problem = _Problem(model, visits, keep, noise)
     z = problem.solve(np.zeros(model.n_params), "soft_l1")
-    for _ in range(rounds):
-        r = problem.data_residual(z * model.sd)
+    if drift is not None:
+        basis = DriftBasis(visits.demo, visits.t, visits.demo_names, drift)
+        problem, z = _with_drift(_Problem(model, visits, keep, noise, basis), np.r_[z, np.zeros(basis.n)],
+                                 cfg, floor)
+    for _ in range(rounds if drift is None else 0):
+        r = problem.data_residual(z)
         keep = _inliers(r, visits, cfg)
-        noise = noise_model(r, keep, visits, max(MIN_OFFSET_SD, offset_floor))
+        noise = noise_model(r, keep, visits, floor)
         problem = _Problem(model, visits, keep, noise)
         z = problem.solve(z, "linear")
-    jz = problem.jacobian(z, exact=True)
-    cov = np.linalg.inv(jz.T @ jz) * np.outer(model.sd, model.sd)
-    theta = z * model.sd
+    n = model.n_params
+    cov = problem.posterior(z)[:n, :n] * np.outer(model.sd, model.sd)
+    theta = z[:n] * model.sd
+    noise, keep = problem.noise, problem.keep
     log.info("holder placement against its CAD: (%.2f, %.2f) mm, %.3f deg (1 SD %.2f, %.2f mm, %.3f deg); "
              "white noise %.3f mm, series offsets %.3f mm, %d of %d samples kept", *(1e3 * theta[:2]),
              np.rad2deg(theta[2]), *(1e3 * np.sqrt(np.diag(cov)[:2])), np.rad2deg(np.sqrt(cov[2, 2])),
              1e3 * noise.sigma, 1e3 * noise.offset_sd, int(keep.sum()), len(keep))
-    return HolderFit(model, theta, cov, noise, keep, visits)
+    if problem.drift is None:
+        return HolderFit(model, theta, cov, noise, keep, visits)
+    est = problem.drift.estimate(z[n:])
+    log.info("tracker drift at the contacts: rms %.2f mm, largest %.2f mm (a random walk of %.3f mm/sqrt(s))",
+             1e3 * est.rms, 1e3 * est.largest, 1e3 * est.prior.walk)
+    return HolderFit(model, theta, cov, noise, keep, replace(visits, q=problem.corrected(z)), est)
+
+
+def _with_drift(problem: _Problem, z: np.ndarray, cfg: FitSettings, floor: float) -> tuple[_Problem, np.ndarray]:
+    """The fit with each demonstration's drift, from the robust pass without it (``z`` with
+    the drift's knots at nothing): per pass the inliers and the noise model from the
+    residuals, one Gauss-Newton step (:meth:`_Problem.step`) and the drift's walk
+    re-estimated from the step's posterior (DriftBasis.updated), until the walk settles (at
+    least two passes, so that the noise model is that of residuals with the drift taken
+    out); then the minimiser under the settled walk (:meth:`_Problem.minimise`). The problem
+    is nearly linear in the knots, so one step per pass finds them."""
+    n, v, basis = problem.n_theta, problem.v, problem.drift
+    for k in range(max(basis.prior.passes, 2)):
+        r = problem.data_residual(z)
+        keep = _inliers(r, v, cfg)
+        noise = noise_model(r, keep, v, floor)
+        problem = _Problem(problem.model, v, keep, noise, basis)
+        z, cov = problem.step(z)
+        new = basis.updated(z[n:], cov[n:, n:])
+        z = np.r_[z[:n], z[n:] * (basis.prior.walk / new.walk)]
+        settled = basis.prior.settled(new)
+        basis = DriftBasis(v.demo, v.t, v.demo_names, new)
+        problem = _Problem(problem.model, v, keep, noise, basis)
+        if k >= 1 and settled:
+            break
+    return problem, problem.minimise(z)
 
 
 def surface_fits(fit: HolderFit, rule: Identification | None = None) -> dict[str, SurfaceFit]:

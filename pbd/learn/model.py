@@ -76,7 +76,19 @@ def holder_dict(res: LearnResult) -> dict:
             "placement_sd": {"y": float(sd[0]), "z": float(sd[1]), "angle_rad": float(sd[2])},
             "about": fit.model.c0.tolist(), "sigma": float(fit.sigma),
             "samples": int(len(fit.inliers)), "outliers": int(np.count_nonzero(~fit.inliers)),
-            "geometry": truth_geometry(fit.geometry())}
+            "geometry": truth_geometry(fit.geometry()), "tracker_drift": _drift_dict(fit.drift)}
+
+
+def _drift_dict(drift) -> dict | None:
+    """The tracker drift fitted with the holder (pbd.learn.tracker_drift): its walk [m /
+    sqrt(s)], knot spacing [s], rms and largest offset [m] over the contacts, and per
+    demonstration its knots (t [s since its recording began], y, z [m]). None without."""
+    if drift is None:
+        return None
+    return {"walk": drift.prior.walk, "knot_spacing": drift.prior.knot_spacing, "rms": drift.rms,
+            "largest": drift.largest,
+            "demos": {name: {"t": t.tolist(), "y": o[:, 0].tolist(), "z": o[:, 1].tolist()}
+                      for name, (t, o) in drift.knots.items()}}
 
 
 def write_model(res: LearnResult, path: str | Path) -> Path:

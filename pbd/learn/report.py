@@ -49,6 +49,10 @@ def placement_line(res: LearnResult) -> str | None:
             f"({res.holder.model.c0[0]:.3f}, {res.holder.model.c0[1]:.3f}) m); residual scale "
             f"{1e3 * res.holder.sigma:.2f} mm, {int(np.count_nonzero(~res.holder.inliers))} of "
             f"{len(res.holder.inliers)} samples dropped as belonging to no surface")
+    if res.holder.drift is not None:
+        dr = res.holder.drift
+        line += (f"; tracker drift fitted with it, a random walk of {1e3 * dr.prior.walk:.2f} mm/sqrt(s): "
+                 f"{1e3 * dr.rms:.2f} mm rms over the contacts, largest {1e3 * dr.largest:.2f} mm")
     pl = res.evaluation.get("placement")
     if pl:
         e = pl["error"]

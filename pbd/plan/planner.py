@@ -747,7 +747,9 @@ class Planner:
         ``PENETRATION`` its checked points become vertices, projected and pushed out again
         (twice at most). Returns the path and its :class:`PathCheck` (penetration of
         :attr:`geometry`, distance off the fitted surface). ``onto`` False: the path is only
-        pushed out and checked, not put onto the state's surface."""
+        pushed out and checked, not put onto the state's surface; where the pushes take it
+        deeper into :attr:`geometry` than it was (a segment labelled early or late: a push
+        out of one support into another), it is returned as it was."""
         surf = self.own_surface(state) if onto else None
         x = np.array(path, dtype=float)
         for _ in range(3):
@@ -767,6 +769,11 @@ class Planner:
                 break
             x = self._open_up(state, x, surf)
             check = check_path(x, self.task, self.geometry, surf, SPACING)
+        if surf is None and check.depth > PENETRATION:
+            given = np.array(path, dtype=float)
+            before = check_path(given, self.task, self.geometry, None, SPACING)
+            if before.depth < check.depth:
+                return given, before
         return x, check
 
     def _open_up(self, state: str, x: np.ndarray, surf: CSurface | None) -> np.ndarray:
