@@ -13,7 +13,7 @@ from conftest import quiet_learn
 from scipy.optimize import approx_fprime
 
 from pbd.learn.holder import HolderModel, NoiseModel, _Problem, collect_visits, fit_holder
-from pbd.learn.tracker_drift import MIN_WALK, DriftBasis, DriftPrior, position_gradient
+from pbd.learn.tracker_drift import DriftBasis, DriftPrior, position_gradient
 from pbd.learn.regression import SurfaceModel
 
 WALK = 4e-4  # [m / sqrt(s)] the synthetic drift's random walk
@@ -111,15 +111,52 @@ def test_a_drifting_tracker_is_found_and_the_holder_placed_within_its_uncertaint
     assert np.all(np.abs(fit.placement) <= 3 * fit.placement_sd), (fit.placement, fit.placement_sd)
 
 
-def test_a_tracker_that_does_not_drift_walks_to_nothing_and_loses_little_of_the_placement(task, sim_demos):
+def test_a_tracker_that_does_not_drift_leaves_the_fit_as_without_the_drift(task, sim_demos):
+    """White noise alone: the drift is fitted, comes out negligible, and the holder fit is the
+    fit without it, bit for bit."""
     noisy, _ = _samples(sim_demos, 0.0, seed=6)
     labels = {d.name: list(d.true_state) for d in sim_demos}
     with_drift = fit_holder(task, noisy, labels)
     without = fit_holder(task, noisy, labels, drift=None)
-    assert with_drift.drift.prior.walk <= 1e-4 and with_drift.drift.largest <= 2e-4
-    assert MIN_WALK <= with_drift.drift.prior.walk
-    assert np.all(np.abs(with_drift.placement) <= 3 * with_drift.placement_sd + np.r_[5e-5, 5e-5, 1e-5])
-    assert np.all(with_drift.placement_sd <= 1.5 * without.placement_sd)
+    # a drift that small is not told from the noise: the fit is the one without it, exactly
+    assert with_drift.drift is None
+    assert np.array_equal(with_drift.theta, without.theta) and np.array_equal(with_drift.cov, without.cov)
+
+
+def test_the_walk_estimate_of_a_tracker_that_does_not_drift_stays_under_a_tenth_of_a_millimetre(task, sim_demos):
+    """Its passes alone (pbd.learn.holder._with_drift): the walk comes out under 0.1 mm / sqrt(s)
+    and the drift it gives under the negligible 0.25 mm rms."""
+    from pbd.learn.holder import _with_drift
+    from pbd.learn.regression import FitSettings
+
+    noisy, _ = _samples(sim_demos, 0.0, seed=6)
+    labels = {d.name: list(d.true_state) for d in sim_demos}
+    visits = collect_visits(task, noisy, labels)
+    model = HolderModel(task, visits.contacts)
+    keep = np.ones(len(visits.q), dtype=bool)
+    noise = NoiseModel(4e-4, 2e-4, np.ones(visits.n_series))
+    basis = DriftBasis(visits.demo, visits.t, visits.demo_names, DriftPrior())
+    problem, z = _with_drift(_Problem(model, visits, keep, noise, basis), np.zeros(model.n_params + basis.n),
+                             FitSettings(), 2e-4)
+    est = problem.drift.estimate(z[model.n_params:])
+    assert est.prior.walk < 1e-4 and est.rms < DriftPrior().negligible
+
+
+def test_the_model_file_carries_the_fitted_drift(tmp_path):
+    import json
+
+    from pbd.learn.model import write_model
+    from pbd.sim.variants import variant_set
+
+    vs = variant_set("outside", 0, jobs=2)
+    res = quiet_learn(vs.task, vs.demos)
+    data = json.loads(write_model(res, tmp_path / "m.json").read_text())
+    drift = data["holder"]["tracker_drift"]
+    assert 1e-4 < drift["walk"] < 1e-3 and drift["rms"] >= DriftPrior().negligible
+    assert sorted(drift["demos"]) == sorted(d.name for d in vs.demos)
+    for knots in drift["demos"].values():
+        assert len(knots["t"]) == len(knots["y"]) == len(knots["z"]) >= 2
+        assert np.all(np.diff(knots["t"]) > 0) and np.all(np.abs(knots["y"] + knots["z"]) < 5e-3)
 
 
 def test_on_the_outside_variant_the_fitted_drift_places_the_holder_where_contact_offsets_could_not():

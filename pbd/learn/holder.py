@@ -41,9 +41,10 @@ Estimation: scipy.optimize.least_squares on the residuals whitened series by ser
 ``theta_j / sd_j``, from the CAD (``theta = 0``). A first robust
 (soft-L1) pass finds samples that belong to no surface (a mislabelled stretch, a tracker
 glitch): they are dropped, counted, and the fit is repeated with ``sigma`` and ``tau_c`` from
-the inliers. With the drift, each such pass is one Gauss-Newton step on the normal equations
-(nearly linear in the drift's knots) that also re-estimates the drift's walk, and the last
-is iterated to convergence (:func:`_with_drift`). Posterior covariance: the Laplace approximation, the inverse Gauss-Newton
+the inliers. Then the drift's passes, each one Gauss-Newton step on the normal equations
+(nearly linear in the drift's knots) that also re-estimates the drift's walk, the last
+iterated to convergence (:func:`_with_drift`); a drift that comes out under
+``DriftPrior.negligible`` leaves the fit without it. Posterior covariance: the Laplace approximation, the inverse Gauss-Newton
 information of the whitened system (always proper: the prior rows are the identity). A
 surface's parameter covariance is ``M C M^T``, ``M = d(c, d, alpha, b) / d theta`` by central
 differences of the feature map. Where the data determine a parameter they decide it; where they
@@ -484,7 +485,8 @@ class _Problem:
 
     def minimise(self, z: np.ndarray, steps: int = 8, tolerance: float = 1e-4) -> np.ndarray:
         """The minimiser from z near it: Gauss-Newton steps until one moves no parameter by
-        more than ``tolerance`` prior sigmas, Levenberg-Marquardt (:meth:`solve`) from where
+        more than ``tolerance`` (z units: prior sigmas, the drift's walk times a square-root
+        second), Levenberg-Marquardt (:meth:`solve`) from where
         they got to if ``steps`` do not get there."""
         for _ in range(steps):
             new, _ = self.step(z)
@@ -550,10 +552,11 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
     series offsets never below ``offset_floor`` [m] nor ``MIN_OFFSET_SD`` (recordings whose drift
     an estimate has taken out show no offsets, yet are known no better than that estimate:
     pbd.learn.pipeline.learn gives the offsets the recordings showed before).
-    drift: each demonstration's tracker drift is fitted with the holder
+    drift: then each demonstration's tracker drift is fitted with the holder
     (:mod:`pbd.learn.tracker_drift`), its walk re-estimated after each pass until it settles
-    (at most ``drift.passes`` passes, :func:`_with_drift`, in place of ``rounds``); None: the
-    recordings are taken as they are."""
+    (at most ``drift.passes`` passes, :func:`_with_drift`); a drift under ``drift.negligible``
+    [m] rms over the contact samples is not told from the tracker's noise, and the fit is the
+    one without it. None: the recordings are taken as they are."""
     cfg = settings or FitSettings()
     visits = collect_visits(task, demos, labels, extra=contacts)
     model = HolderModel(task, visits.contacts)
@@ -562,16 +565,22 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
     floor = max(MIN_OFFSET_SD, offset_floor)
     problem = _Problem(model, visits, keep, noise)
     z = problem.solve(np.zeros(model.n_params), "soft_l1")
-    if drift is not None:
-        basis = DriftBasis(visits.demo, visits.t, visits.demo_names, drift)
-        problem, z = _with_drift(_Problem(model, visits, keep, noise, basis), np.r_[z, np.zeros(basis.n)],
-                                 cfg, floor)
-    for _ in range(rounds if drift is None else 0):
+    for _ in range(rounds):
         r = problem.data_residual(z)
         keep = _inliers(r, visits, cfg)
         noise = noise_model(r, keep, visits, floor)
         problem = _Problem(model, visits, keep, noise)
         z = problem.solve(z, "linear")
+    if drift is not None:
+        basis = DriftBasis(visits.demo, visits.t, visits.demo_names, drift)
+        drifting, zd = _with_drift(_Problem(model, visits, keep, noise, basis), np.r_[z, np.zeros(basis.n)],
+                                   cfg, floor)
+        rms = drifting.drift.estimate(zd[model.n_params:]).rms
+        if rms >= drift.negligible:
+            problem, z = drifting, drifting.minimise(zd)
+        else:
+            log.info("tracker drift at the contacts %.3f mm rms (a walk of %.3f mm/sqrt(s)), under %.2f mm: "
+                     "fitted without it", 1e3 * rms, 1e3 * drifting.drift.prior.walk, 1e3 * drift.negligible)
     n = model.n_params
     cov = problem.posterior(z)[:n, :n] * np.outer(model.sd, model.sd)
     theta = z[:n] * model.sd
@@ -589,13 +598,13 @@ def fit_holder(task: TaskGeometry, demos: list, labels: dict[str, list[str]],
 
 
 def _with_drift(problem: _Problem, z: np.ndarray, cfg: FitSettings, floor: float) -> tuple[_Problem, np.ndarray]:
-    """The fit with each demonstration's drift, from the robust pass without it (``z`` with
-    the drift's knots at nothing): per pass the inliers and the noise model from the
-    residuals, one Gauss-Newton step (:meth:`_Problem.step`) and the drift's walk
-    re-estimated from the step's posterior (DriftBasis.updated), until the walk settles (at
-    least two passes, so that the noise model is that of residuals with the drift taken
-    out); then the minimiser under the settled walk (:meth:`_Problem.minimise`). The problem
-    is nearly linear in the knots, so one step per pass finds them."""
+    """The drift's passes, from the fit without it (``z`` with the drift's knots at
+    nothing): per pass the inliers and the noise model from the residuals, one Gauss-Newton
+    step (:meth:`_Problem.step`) and the drift's walk re-estimated from the step's posterior
+    (DriftBasis.updated), until the walk settles (at least two passes, so that the noise
+    model is that of residuals with the drift taken out). Returns the problem under the
+    settled walk and where the passes got to (its minimiser: :meth:`_Problem.minimise`). The
+    problem is nearly linear in the knots, so one step per pass finds them."""
     n, v, basis = problem.n_theta, problem.v, problem.drift
     for k in range(max(basis.prior.passes, 2)):
         r = problem.data_residual(z)
@@ -610,7 +619,7 @@ def _with_drift(problem: _Problem, z: np.ndarray, cfg: FitSettings, floor: float
         problem = _Problem(problem.model, v, keep, noise, basis)
         if k >= 1 and settled:
             break
-    return problem, problem.minimise(z)
+    return problem, z
 
 
 def surface_fits(fit: HolderFit, rule: Identification | None = None) -> dict[str, SurfaceFit]:

@@ -18,8 +18,9 @@ contact samples, estimated jointly with the holder's placement and features:
 - ``walk`` is the data's (type-II maximum likelihood): after each pass, MacKay's fixed point
   ``walk^2 = sum(m^2 / dt) / sum(1 - v / (walk^2 dt))`` over every step of every
   demonstration's walk and both axes (``m`` a step's posterior mean, ``v`` its posterior
-  variance), until it changes by no more than ``tolerance``. A tracker that does not drift
-  drives it to its floor (``MIN_WALK``), and the fit is then the fit without drift.
+  variance), until it changes by no more than ``tolerance`` (or ``resolution``). A tracker
+  that does not drift drives it towards its floor (``MIN_WALK``); a fitted drift under
+  ``negligible`` rms leaves the holder fit without it.
 
 On the outside variant (``python tools/eval_learning.py --variant outside --seed S``, a
 random-walk drift of 0.75 mm rms), the walk comes out at 0.3-0.6 mm / sqrt(s) (the
@@ -61,7 +62,12 @@ class DriftPrior:
     recording begins, its value held at knots every ``knot_spacing`` [s] over the contact
     samples (linear between them); ``passes``: at most this many passes re-estimating the
     walk; it is settled when it changes by no more than ``tolerance`` of itself or
-    ``resolution`` [m / sqrt(s)]; ``max_walk`` [m / sqrt(s)]: the largest estimated."""
+    ``resolution`` [m / sqrt(s)]; ``max_walk`` [m / sqrt(s)]: the largest estimated;
+    ``negligible`` [m]: a fitted drift with a smaller rms over the contact samples is not
+    told from the tracker's noise (the holder fit is then made without it). On the variant
+    sets (``tools/eval_learning.py``) the recordings without drift come out at 0.02-0.07 mm
+    rms (a walk of 0.04-0.10 mm / sqrt(s)), those with 0.75 mm rms of drift at 0.53-0.84 mm
+    (0.28-0.57)."""
 
     walk: float = 5.0e-4
     knot_spacing: float = 1.0
@@ -69,6 +75,13 @@ class DriftPrior:
     tolerance: float = 0.05
     resolution: float = 2e-5
     max_walk: float = 5e-3
+    negligible: float = 2.5e-4
+
+    def __post_init__(self):
+        for name in ("walk", "knot_spacing", "max_walk"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"DriftPrior.{name} must be finite and positive, got {value!r}")
 
     def settled(self, other: "DriftPrior") -> bool:
         """Whether ``other``'s walk is within ``tolerance`` (or ``resolution``) of this one's."""
@@ -139,7 +152,7 @@ class DriftBasis:
 
     def _knots(self, t: np.ndarray) -> np.ndarray:
         lo, hi = float(t.min()), float(t.max())
-        if not np.isfinite(self.prior.knot_spacing) or hi - lo < self.prior.knot_spacing / 2:
+        if hi - lo < self.prior.knot_spacing / 2:
             return np.array([lo])
         return np.linspace(lo, hi, int(np.ceil((hi - lo) / self.prior.knot_spacing)) + 1)
 

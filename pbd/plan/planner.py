@@ -747,9 +747,10 @@ class Planner:
         ``PENETRATION`` its checked points become vertices, projected and pushed out again
         (twice at most). Returns the path and its :class:`PathCheck` (penetration of
         :attr:`geometry`, distance off the fitted surface). ``onto`` False: the path is only
-        pushed out and checked, not put onto the state's surface; where the pushes take it
-        deeper into :attr:`geometry` than it was (a segment labelled early or late: a push
-        out of one support into another), it is returned as it was."""
+        pushed out and checked, not put onto the state's surface; where the result still goes
+        deeper than ``PENETRATION`` into :attr:`geometry` and deeper than the path as given (a
+        segment labelled early or late: a push out of one support into another), the path is
+        returned as given, unpushed."""
         surf = self.own_surface(state) if onto else None
         x = np.array(path, dtype=float)
         for _ in range(3):
