@@ -601,8 +601,9 @@ def _with_drift(problem: _Problem, z: np.ndarray, cfg: FitSettings, floor: float
     """The drift's passes, from the fit without it (``z`` with the drift's knots at
     nothing): per pass the inliers and the noise model from the residuals, one Gauss-Newton
     step (:meth:`_Problem.step`) and the drift's walk re-estimated from the step's posterior
-    (DriftBasis.updated), until the walk settles (at least two passes, so that the noise
-    model is that of residuals with the drift taken out). Returns the problem under the
+    (DriftBasis.updated), until the walk settles or the drift comes out under half of
+    ``negligible`` (at least two passes, so that the noise model is that of residuals with
+    the drift taken out). Returns the problem under the
     settled walk and where the passes got to (its minimiser: :meth:`_Problem.minimise`). The
     problem is nearly linear in the knots, so one step per pass finds them."""
     n, v, basis = problem.n_theta, problem.v, problem.drift
@@ -617,7 +618,7 @@ def _with_drift(problem: _Problem, z: np.ndarray, cfg: FitSettings, floor: float
         settled = basis.prior.settled(new)
         basis = DriftBasis(v.demo, v.t, v.demo_names, new)
         problem = _Problem(problem.model, v, keep, noise, basis)
-        if k >= 1 and settled:
+        if k >= 1 and (settled or basis.estimate(z[n:]).rms < basis.prior.negligible / 2):
             break
     return problem, z
 
