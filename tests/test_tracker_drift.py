@@ -51,7 +51,7 @@ def test_the_walk_starts_from_nothing_and_its_knots_interpolate_linearly():
     # a's first knot walked from the recording's start (2 s), then 1 s steps; b's from 1 s (the floor)
     expect = np.array([[1 / np.sqrt(2), 0, 0, 0], [-1, 1, 0, 0], [0, -1, 1, 0], [0, 0, 0, 1]])
     assert np.allclose(rows, expect)
-    pj = basis.prior_jacobian()
+    pj = basis.prior_jacobian
     assert np.allclose(pj @ zo, basis.prior_residual(zo))
 
 

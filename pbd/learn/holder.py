@@ -470,7 +470,7 @@ class _Problem:
             return np.vstack([self._whiten(raw), np.eye(len(z))])
         grad = np.vstack([position_gradient(self.surf[j].ctype, x[j], p) for j, p in enumerate(parts)])
         data = self._whiten(np.hstack([raw, self.drift.data_jacobian(self.order, grad)]))
-        pj = self.drift.prior_jacobian()
+        pj = self.drift.prior_jacobian
         prior = np.block([[np.eye(self.n_theta), np.zeros((self.n_theta, self.drift.n))],
                           [np.zeros((len(pj), self.n_theta)), pj]])
         return np.vstack([data, prior])
@@ -616,7 +616,7 @@ def _with_drift(problem: _Problem, z: np.ndarray, cfg: FitSettings, floor: float
         new = basis.updated(z[n:], cov[n:, n:])
         z = np.r_[z[:n], z[n:] * (basis.prior.walk / new.walk)]
         settled = basis.prior.settled(new)
-        basis = DriftBasis(v.demo, v.t, v.demo_names, new)
+        basis = basis.with_prior(new)
         problem = _Problem(problem.model, v, keep, noise, basis)
         if k >= 1 and (settled or basis.estimate(z[n:]).rms < basis.prior.negligible / 2):
             break

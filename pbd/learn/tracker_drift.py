@@ -42,8 +42,10 @@ Recognition and Machine Learning" (2006), 3.5.2.
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
@@ -101,8 +103,8 @@ class DriftEstimate:
 
     def at(self, name: str, t: np.ndarray) -> np.ndarray:
         """(N, 2) offset [m] of demonstration ``name`` at times ``t`` [s since its recording
-        began] (held beyond its
-        first and last knot; nothing for a demonstration without contacts)."""
+        began] (held beyond its first and last knot; nothing for a demonstration without
+        contacts)."""
         if name not in self.knots:
             return np.zeros((len(t), 2))
         times, o = self.knots[name]
@@ -118,7 +120,7 @@ class DriftBasis:
     def __init__(self, demo: np.ndarray, t: np.ndarray, names: tuple[str, ...], prior: DriftPrior):
         """demo: per sample the index of its demonstration in ``names``; t: its time [s] since
         that demonstration's recording began."""
-        self.prior, self.names = prior, names
+        self.prior = prior
         rows, cols, vals = [], [], []
         self.steps: list[tuple[int, float, bool]] = []  # (knot, dt [s] from the one before, from the start)
         self.times: dict[str, np.ndarray] = {}
@@ -156,6 +158,15 @@ class DriftBasis:
             return np.array([lo])
         return np.linspace(lo, hi, int(np.ceil((hi - lo) / self.prior.knot_spacing)) + 1)
 
+    def with_prior(self, prior: DriftPrior) -> "DriftBasis":
+        """The same knots under another prior (its walk: the knots, the map and the prior's
+        rows in z units do not depend on it, only the unit does)."""
+        if prior.knot_spacing != self.prior.knot_spacing:
+            raise ValueError("a drift basis keeps its knot spacing")
+        out = copy.copy(self)
+        out.prior = prior
+        return out
+
     def _prior_rows(self) -> np.ndarray:
         """(R, K): each step of the walk / sqrt(dt) (a demonstration's first: its first knot's
         value, the walk having started from nothing)."""
@@ -179,8 +190,9 @@ class DriftBasis:
         """The prior's unit-variance residuals: y's rows, then z's."""
         return (self.prior_rows @ zo.reshape(-1, 2)).T.ravel()
 
+    @cached_property
     def prior_jacobian(self) -> np.ndarray:
-        """d prior_residual / d zo, (2 R, 2 K)."""
+        """d prior_residual / d zo, (2 R, 2 K) (a constant)."""
         r = len(self.prior_rows)
         out = np.zeros((2 * r, self.n))
         out[:r, 0::2] = self.prior_rows
